@@ -1,0 +1,346 @@
+//! Associated-detection sets: the GMM-Det authors' JSON files and the same keys in `.npz`.
+//!
+//! Training file: `logits`, `labels`, `scores`, `ious`. Validation / test file: `logits`, `type`,
+//! `scores`, `ious` (and optionally `labels`). Loading checks structure (shapes, lengths, integer
+//! labels, known types); what a consumer needs beyond that (finite values, labels below the class
+//! count) it asks for with the `require_*` methods, so `score` can still take rows with NaN.
+
+mod json;
+mod npz;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// How a detection was associated with ground truth (REFERENCE.md, "Words").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[repr(u8)]
+pub enum DetectionType {
+    /// IoU >= 0.5 with a known ground truth of the same class.
+    Correct = 0,
+    /// IoU >= 0.5 with a known ground truth of another class.
+    Misclassified = 1,
+    /// IoU >= 0.5 with an unknown-class ground truth only.
+    OpenSet = 2,
+    /// Everything else.
+    Background = 3,
+}
+
+impl DetectionType {
+    pub fn from_code(code: i64) -> Option<Self> {
+        Some(match code {
+            0 => Self::Correct,
+            1 => Self::Misclassified,
+            2 => Self::OpenSet,
+            3 => Self::Background,
+            _ => return None,
+        })
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{}: {source}", file.display())]
+    Io {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not an associated-detections JSON object: {message}", file.display())]
+    Json { file: PathBuf, message: String },
+    #[error("{}: key \"{key}\": {message}", file.display())]
+    Npz {
+        file: PathBuf,
+        key: String,
+        message: String,
+    },
+    #[error("{}: unknown extension, expected .json or .npz", file.display())]
+    Extension { file: PathBuf },
+    #[error("{}: missing key \"{key}\"", file.display())]
+    MissingKey { file: PathBuf, key: &'static str },
+    #[error("{}: key \"logits\" has no rows", file.display())]
+    Empty { file: PathBuf },
+    #[error("{}: key \"{key}\" has {got} rows but \"logits\" has {expected}", file.display())]
+    Length {
+        file: PathBuf,
+        key: &'static str,
+        got: usize,
+        expected: usize,
+    },
+    #[error("{}: key \"{key}\", row {row}: {problem}", file.display())]
+    Row {
+        file: PathBuf,
+        key: &'static str,
+        row: usize,
+        problem: Problem,
+    },
+}
+
+/// What is wrong with one row.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Problem {
+    EmptyRow,
+    Ragged { got: usize, expected: usize },
+    NotFinite,
+    NotInteger(f64),
+    UnknownType(i64),
+    LabelOutOfRange { label: usize, classes: usize },
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Problem::EmptyRow => write!(f, "empty logit row"),
+            Problem::Ragged { got, expected } => {
+                write!(f, "{got} values, but row 0 has {expected} (ragged logits)")
+            }
+            Problem::NotFinite => write!(f, "value is NaN, infinite or null"),
+            Problem::NotInteger(v) => write!(f, "{v} is not a non-negative integer"),
+            Problem::UnknownType(t) => write!(f, "unknown detection type {t} (expected 0, 1, 2 or 3)"),
+            Problem::LabelOutOfRange { label, classes } => {
+                write!(f, "label {label} is out of range for {classes} known classes")
+            }
+        }
+    }
+}
+
+/// A loaded set. `logits` is row-major `[len, dim]` and may hold non-finite values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Detections {
+    pub file: PathBuf,
+    pub dim: usize,
+    pub logits: Vec<f64>,
+    pub labels: Option<Vec<usize>>,
+    pub types: Option<Vec<DetectionType>>,
+    pub scores: Option<Vec<f64>>,
+    pub ious: Option<Vec<f64>>,
+}
+
+/// The columns as a file gives them, before checks.
+#[derive(Debug, Default)]
+struct Columns {
+    /// Row-major values and the length of every row (so ragged JSON can be reported).
+    logits: Vec<f64>,
+    row_lens: Vec<usize>,
+    labels: Option<Vec<f64>>,
+    types: Option<Vec<f64>>,
+    scores: Option<Vec<f64>>,
+    ious: Option<Vec<f64>>,
+}
+
+impl Detections {
+    /// Reads `.json` or `.npz` by extension.
+    pub fn load(path: &Path) -> Result<Self, DataError> {
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+        let columns = match ext.to_ascii_lowercase().as_str() {
+            "json" => json::read(path)?,
+            "npz" => npz::read(path)?,
+            _ => {
+                return Err(DataError::Extension {
+                    file: path.to_owned(),
+                })
+            }
+        };
+        Self::from_columns(path, columns)
+    }
+
+    /// Builds a set in memory (tests, synthetic data); the same checks as a file gets.
+    pub fn from_rows(
+        name: &str,
+        logits: &[Vec<f64>],
+        labels: Option<Vec<usize>>,
+        types: Option<Vec<DetectionType>>,
+        scores: Option<Vec<f64>>,
+        ious: Option<Vec<f64>>,
+    ) -> Result<Self, DataError> {
+        let columns = Columns {
+            logits: logits.iter().flatten().copied().collect(),
+            row_lens: logits.iter().map(Vec::len).collect(),
+            labels: labels.map(|v| v.into_iter().map(|l| l as f64).collect()),
+            types: types.map(|v| v.into_iter().map(|t| t as u8 as f64).collect()),
+            scores,
+            ious,
+        };
+        Self::from_columns(Path::new(name), columns)
+    }
+
+    fn from_columns(file: &Path, c: Columns) -> Result<Self, DataError> {
+        let file = file.to_owned();
+        let row_err = |key, row, problem| DataError::Row {
+            file: file.clone(),
+            key,
+            row,
+            problem,
+        };
+        let n = c.row_lens.len();
+        if n == 0 {
+            return Err(DataError::Empty { file });
+        }
+        let dim = c.row_lens[0];
+        for (row, &len) in c.row_lens.iter().enumerate() {
+            if len == 0 {
+                return Err(row_err("logits", row, Problem::EmptyRow));
+            }
+            if len != dim {
+                return Err(row_err("logits", row, Problem::Ragged { got: len, expected: dim }));
+            }
+        }
+        for (key, col) in [
+            ("labels", &c.labels),
+            ("type", &c.types),
+            ("scores", &c.scores),
+            ("ious", &c.ious),
+        ] {
+            if let Some(v) = col {
+                if v.len() != n {
+                    return Err(DataError::Length {
+                        file,
+                        key,
+                        got: v.len(),
+                        expected: n,
+                    });
+                }
+            }
+        }
+        let integers = |key, v: Vec<f64>| -> Result<Vec<i64>, DataError> {
+            v.into_iter()
+                .enumerate()
+                .map(|(row, x)| {
+                    if x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x < 1e15 {
+                        Ok(x as i64)
+                    } else {
+                        Err(row_err(key, row, Problem::NotInteger(x)))
+                    }
+                })
+                .collect()
+        };
+        let labels = match c.labels {
+            Some(v) => Some(integers("labels", v)?.into_iter().map(|l| l as usize).collect()),
+            None => None,
+        };
+        let types = match c.types {
+            Some(v) => Some(
+                integers("type", v)?
+                    .into_iter()
+                    .enumerate()
+                    .map(|(row, t)| {
+                        DetectionType::from_code(t).ok_or_else(|| row_err("type", row, Problem::UnknownType(t)))
+                    })
+                    .collect::<Result<_, _>>()?,
+            ),
+            None => None,
+        };
+        Ok(Self {
+            file,
+            dim,
+            logits: c.logits,
+            labels,
+            types,
+            scores: c.scores,
+            ious: c.ious,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.logits.len() / self.dim
+    }
+    pub fn is_empty(&self) -> bool {
+        self.logits.is_empty()
+    }
+    pub fn row(&self, i: usize) -> &[f64] {
+        &self.logits[i * self.dim..(i + 1) * self.dim]
+    }
+
+    fn missing(&self, key: &'static str) -> DataError {
+        DataError::MissingKey {
+            file: self.file.clone(),
+            key,
+        }
+    }
+
+    fn first_non_finite(&self, key: &'static str, values: &[f64], width: usize) -> Result<(), DataError> {
+        match values.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(DataError::Row {
+                file: self.file.clone(),
+                key,
+                row: i / width,
+                problem: Problem::NotFinite,
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Every logit finite (fitting and selection need this; scoring does not).
+    pub fn require_finite_logits(&self) -> Result<(), DataError> {
+        self.first_non_finite("logits", &self.logits, self.dim)
+    }
+
+    /// A column that must be present and finite.
+    pub fn require_column(&self, key: &'static str) -> Result<&[f64], DataError> {
+        let col = match key {
+            "scores" => self.scores.as_deref(),
+            "ious" => self.ious.as_deref(),
+            _ => unreachable!("only float columns"),
+        }
+        .ok_or_else(|| self.missing(key))?;
+        self.first_non_finite(key, col, 1)?;
+        Ok(col)
+    }
+
+    /// Labels, each below `classes`.
+    pub fn require_labels(&self, classes: usize) -> Result<&[usize], DataError> {
+        let labels = self.labels.as_deref().ok_or_else(|| self.missing("labels"))?;
+        if let Some(row) = labels.iter().position(|&l| l >= classes) {
+            return Err(DataError::Row {
+                file: self.file.clone(),
+                key: "labels",
+                row,
+                problem: Problem::LabelOutOfRange {
+                    label: labels[row],
+                    classes,
+                },
+            });
+        }
+        Ok(labels)
+    }
+
+    pub fn require_types(&self) -> Result<&[DetectionType], DataError> {
+        self.types.as_deref().ok_or_else(|| self.missing("type"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detects_ragged_empty_and_length_mismatch() {
+        let e = Detections::from_rows("t.json", &[vec![1.0, 2.0], vec![1.0]], None, None, None, None)
+            .unwrap_err();
+        assert_eq!(e.to_string(), "t.json: key \"logits\", row 1: 1 values, but row 0 has 2 (ragged logits)");
+        let e = Detections::from_rows("t.json", &[vec![]], None, None, None, None).unwrap_err();
+        assert!(e.to_string().contains("row 0: empty logit row"));
+        let e = Detections::from_rows("t.json", &[], None, None, None, None).unwrap_err();
+        assert!(matches!(e, DataError::Empty { .. }));
+        let e = Detections::from_rows("t.json", &[vec![1.0]], Some(vec![0, 1]), None, None, None)
+            .unwrap_err();
+        assert_eq!(e.to_string(), "t.json: key \"labels\" has 2 rows but \"logits\" has 1");
+    }
+
+    #[test]
+    fn requirements_name_the_first_bad_row() {
+        let d = Detections::from_rows(
+            "v.json",
+            &[vec![1.0], vec![f64::NAN], vec![f64::INFINITY]],
+            Some(vec![0, 3, 1]),
+            None,
+            Some(vec![0.9, 0.8, f64::NAN]),
+            None,
+        )
+        .unwrap();
+        assert!(d.require_finite_logits().unwrap_err().to_string().contains("row 1: value is NaN"));
+        assert!(d.require_column("scores").unwrap_err().to_string().contains("\"scores\", row 2"));
+        assert!(d.require_column("ious").unwrap_err().to_string().contains("missing key \"ious\""));
+        let e = d.require_labels(2).unwrap_err().to_string();
+        assert!(e.contains("\"labels\", row 1: label 3 is out of range for 2"), "{e}");
+        assert!(d.require_types().is_err());
+    }
+}

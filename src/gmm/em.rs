@@ -1,0 +1,321 @@
+//! Expectation-maximisation for a full-covariance mixture, step for step as scikit-learn's
+//! `GaussianMixture`: k-means responsibilities to start, `reg_covar` on every covariance diagonal,
+//! stop when the mean log-likelihood (the lower bound) changes by less than `tol`, keep the best of
+//! `n_init` starts. All in f64, with Cholesky factors rather than inverses.
+
+use std::f64::consts::PI;
+
+use nalgebra::{DMatrix, DVector};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{kmeans, Gmm};
+
+/// The fit settings of scikit-learn's `GaussianMixture`; defaults are the GMM-Det authors'.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EmSettings {
+    pub n_init: usize,
+    pub max_iter: usize,
+    pub tol: f64,
+    pub reg_covar: f64,
+    pub seed: u64,
+}
+
+impl Default for EmSettings {
+    fn default() -> Self {
+        Self {
+            n_init: 2,
+            max_iter: 200,
+            tol: 1e-3,
+            reg_covar: 1e-6,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum FitError {
+    #[error("{n} samples cannot fit {k} components (need at least max(k, 2))")]
+    TooFewSamples { n: usize, k: usize },
+    #[error("invalid settings: {0}")]
+    Settings(&'static str),
+    #[error("the covariance of component {component} is not positive definite (ill-conditioned data); increase --reg-covar or lower the number of components")]
+    IllConditioned { component: usize },
+}
+
+/// A fitted mixture with how the fit went.
+#[derive(Debug, Clone)]
+pub struct FitReport {
+    pub gmm: Gmm,
+    /// Mean log-likelihood of the training points under the parameters before the last M-step
+    /// (scikit-learn's `lower_bound_`).
+    pub lower_bound: f64,
+    pub n_iter: usize,
+    pub converged: bool,
+}
+
+/// Parameters in the shape EM works on.
+struct Params {
+    weights: Vec<f64>,
+    means: DMatrix<f64>,               // k x d
+    precisions_chol: Vec<DMatrix<f64>>, // k of d x d, upper triangular
+}
+
+/// Fits `k` components to row-major `points` with `dim` columns.
+pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitReport, FitError> {
+    let n = points.len() / dim.max(1);
+    if dim == 0 || k == 0 || s.n_init == 0 || s.max_iter == 0 {
+        return Err(FitError::Settings("dim, k, n_init and max_iter must be >= 1"));
+    }
+    if !(s.tol >= 0.0 && s.reg_covar >= 0.0) {
+        return Err(FitError::Settings("tol and reg_covar must be >= 0"));
+    }
+    if n < k.max(2) {
+        return Err(FitError::TooFewSamples { n, k });
+    }
+    let x = DMatrix::from_row_slice(n, dim, points);
+    // One generator across all starts, as scikit-learn shares one RandomState.
+    let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
+    let mut best: Option<(Params, f64, usize, bool)> = None;
+    for _ in 0..s.n_init {
+        let labels = kmeans::labels(points, dim, k, &mut rng);
+        let mut resp = DMatrix::<f64>::zeros(n, k);
+        for (i, &l) in labels.iter().enumerate() {
+            resp[(i, l)] = 1.0;
+        }
+        let mut params = m_step(&x, &resp, s.reg_covar)?;
+        let mut lower_bound = f64::NEG_INFINITY;
+        let mut converged = false;
+        let mut n_iter = 0;
+        for it in 1..=s.max_iter {
+            n_iter = it;
+            let prev = lower_bound;
+            let (log_prob_norm, resp) = e_step(&x, &params);
+            params = m_step(&x, &resp, s.reg_covar)?;
+            lower_bound = log_prob_norm;
+            if (lower_bound - prev).abs() < s.tol {
+                converged = true;
+                break;
+            }
+        }
+        if best.as_ref().is_none_or(|b| lower_bound > b.1 || b.1 == f64::NEG_INFINITY) {
+            best = Some((params, lower_bound, n_iter, converged));
+        }
+    }
+    let (params, lower_bound, n_iter, converged) = best.expect("n_init >= 1");
+    Ok(FitReport {
+        gmm: to_gmm(&params, dim)?,
+        lower_bound,
+        n_iter,
+        converged,
+    })
+}
+
+/// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
+fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
+    let mut w = estimate_weighted_log_prob(x, p);
+    let mut total = 0.0;
+    for mut row in w.row_iter_mut() {
+        let m = row.max();
+        let norm = m + row.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+        total += norm;
+        row.apply(|v| *v = (*v - norm).exp());
+    }
+    (total / x.nrows() as f64, w)
+}
+
+/// `ln pi_c + ln N(x_i; mu_c, Sigma_c)`, n x k.
+fn estimate_weighted_log_prob(x: &DMatrix<f64>, p: &Params) -> DMatrix<f64> {
+    let (n, d) = x.shape();
+    let k = p.weights.len();
+    let norm = -0.5 * d as f64 * (2.0 * PI).ln();
+    let mut out = DMatrix::zeros(n, k);
+    for c in 0..k {
+        let pc = &p.precisions_chol[c];
+        let log_det: f64 = pc.diagonal().iter().map(|v| v.ln()).sum();
+        // y = x P - mu P, one GEMM per component.
+        let shift = p.means.row(c) * pc;
+        let y = x * pc;
+        let mut maha = DVector::<f64>::zeros(n);
+        for (j, col) in y.column_iter().enumerate() {
+            for (m, v) in maha.iter_mut().zip(col.iter()) {
+                let t = v - shift[j];
+                *m += t * t;
+            }
+        }
+        let base = p.weights[c].ln() + norm + log_det;
+        for (o, m) in out.column_mut(c).iter_mut().zip(maha.iter()) {
+            *o = base - 0.5 * m;
+        }
+    }
+    out
+}
+
+/// M-step: weights, means and regularised covariances from responsibilities, then the
+/// precision-Cholesky factors.
+fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
+    let (n, d) = x.shape();
+    let k = resp.ncols();
+    // scikit-learn adds 10 eps so an empty component divides by something.
+    let nk: Vec<f64> = resp
+        .column_iter()
+        .map(|c| c.sum() + 10.0 * f64::EPSILON)
+        .collect();
+    let mut means = resp.tr_mul(x);
+    for (c, mut row) in means.row_iter_mut().enumerate() {
+        row /= nk[c];
+    }
+    let total: f64 = nk.iter().sum();
+    let weights = nk.iter().map(|v| v / total).collect();
+    let mut precisions_chol = Vec::with_capacity(k);
+    let mut diff = DMatrix::zeros(n, d);
+    for c in 0..k {
+        diff.copy_from(x);
+        for mut row in diff.row_iter_mut() {
+            row -= means.row(c);
+        }
+        let mut weighted = diff.clone();
+        for (mut row, r) in weighted.row_iter_mut().zip(resp.column(c).iter()) {
+            row *= *r;
+        }
+        let mut cov = weighted.tr_mul(&diff) / nk[c];
+        for i in 0..d {
+            cov[(i, i)] += reg_covar;
+        }
+        precisions_chol.push(precision_cholesky(cov).ok_or(FitError::IllConditioned { component: c })?);
+    }
+    Ok(Params {
+        weights,
+        means,
+        precisions_chol,
+    })
+}
+
+/// `P = (L^-1)^T` for `Sigma = L L^T`: upper triangular, `Sigma^-1 = P P^T`.
+fn precision_cholesky(cov: DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let d = cov.nrows();
+    let l = nalgebra::Cholesky::new(cov)?.unpack();
+    let inv = l.solve_lower_triangular(&DMatrix::identity(d, d))?;
+    let p = inv.transpose();
+    (p.iter().all(|v| v.is_finite()) && p.diagonal().iter().all(|&v| v > 0.0)).then_some(p)
+}
+
+fn to_gmm(p: &Params, d: usize) -> Result<Gmm, FitError> {
+    let k = p.weights.len();
+    let mut means = Vec::with_capacity(k * d);
+    let mut prec = Vec::with_capacity(k * d * d);
+    for c in 0..k {
+        means.extend(p.means.row(c).iter());
+        let pc = &p.precisions_chol[c];
+        for i in 0..d {
+            // Exact zeros below the diagonal: the triangular solve leaves rounding dust nowhere,
+            // but the file format promises a triangle, so write one.
+            prec.extend((0..d).map(|j| if j < i { 0.0 } else { pc[(i, j)] }));
+        }
+    }
+    // Renormalise in f64 so the stored weights sum to 1 to rounding.
+    let sum: f64 = p.weights.iter().sum();
+    let weights = p.weights.iter().map(|w| w / sum).collect();
+    Gmm::new(d, weights, means, prec).map_err(|_| FitError::IllConditioned { component: 0 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    /// Points from two well separated 2-D Gaussians with known parameters.
+    fn two_blobs(n: usize) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut gauss = || {
+            // Box-Muller
+            let (u, v): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+            (-2.0 * u.ln()).sqrt() * (2.0 * PI * v).cos()
+        };
+        let mut pts = Vec::new();
+        for i in 0..n {
+            let (cx, cy, s) = if i % 4 == 0 { (8.0, 8.0, 0.5) } else { (0.0, 0.0, 1.0) };
+            pts.push(cx + s * gauss());
+            pts.push(cy + s * gauss());
+        }
+        pts
+    }
+
+    #[test]
+    fn recovers_two_components() {
+        let pts = two_blobs(4000);
+        let r = fit(&pts, 2, 2, &EmSettings::default()).unwrap();
+        assert!(r.converged);
+        let g = &r.gmm;
+        let small = if g.mean(0)[0] > 4.0 { 0 } else { 1 };
+        assert!((g.weights()[small] - 0.25).abs() < 0.02, "{:?}", g.weights());
+        assert!((g.mean(small)[0] - 8.0).abs() < 0.1 && (g.mean(1 - small)[1]).abs() < 0.1);
+        // Precision-Cholesky diagonal of an isotropic sigma is 1/sigma.
+        let p = g.precision_cholesky(small);
+        assert!((p[0] - 2.0).abs() < 0.15 && (p[3] - 2.0).abs() < 0.15, "{p:?}");
+        // The lower bound is the mean log-likelihood before the final M-step: close to the final one.
+        assert!((r.lower_bound - g.mean_log_likelihood(&pts)).abs() < 1e-3);
+    }
+
+    #[test]
+    fn each_em_iteration_does_not_lower_the_likelihood() {
+        let pts = two_blobs(500);
+        let x = DMatrix::from_row_slice(500, 2, &pts);
+        let mut resp = DMatrix::zeros(500, 3);
+        for i in 0..500 {
+            resp[(i, i % 3)] = 1.0; // a poor start, so EM has work to do
+        }
+        let mut p = m_step(&x, &resp, 1e-6).unwrap();
+        let mut prev = f64::NEG_INFINITY;
+        for _ in 0..30 {
+            let (ll, r) = e_step(&x, &p);
+            assert!(ll >= prev - 1e-9, "{ll} < {prev}");
+            prev = ll;
+            p = m_step(&x, &r, 1e-6).unwrap();
+        }
+    }
+
+    #[test]
+    fn m_step_matches_weighted_moments() {
+        // One component, all responsibilities 1: the sample mean and biased covariance + reg.
+        let pts = [0.0, 0.0, 2.0, 0.0, 0.0, 4.0, 2.0, 4.0];
+        let x = DMatrix::from_row_slice(4, 2, &pts);
+        let p = m_step(&x, &DMatrix::from_element(4, 1, 1.0), 0.5).unwrap();
+        assert!((p.means[(0, 0)] - 1.0).abs() < 1e-12 && (p.means[(0, 1)] - 2.0).abs() < 1e-12);
+        // var x = 1, var y = 4, cov 0 -> Sigma = diag(1.5, 4.5), P = diag(1/sqrt 1.5, 1/sqrt 4.5)
+        let pc = &p.precisions_chol[0];
+        assert!((pc[(0, 0)] - 1.5f64.sqrt().recip()).abs() < 1e-9);
+        assert!((pc[(1, 1)] - 4.5f64.sqrt().recip()).abs() < 1e-9);
+        assert!(pc[(0, 1)].abs() < 1e-12 && pc[(1, 0)] == 0.0);
+    }
+
+    #[test]
+    fn deterministic_for_a_seed() {
+        let pts = two_blobs(300);
+        let s = EmSettings::default();
+        let a = fit(&pts, 2, 3, &s).unwrap();
+        let b = fit(&pts, 2, 3, &s).unwrap();
+        assert_eq!(a.gmm, b.gmm);
+    }
+
+    #[test]
+    fn degenerate_data_is_an_error_not_nan() {
+        // All points on a line in 2-D and no regularisation: singular covariance.
+        let pts: Vec<f64> = (0..40).flat_map(|i| [i as f64, 2.0 * i as f64]).collect();
+        let s = EmSettings {
+            reg_covar: 0.0,
+            ..Default::default()
+        };
+        assert!(matches!(fit(&pts, 2, 2, &s), Err(FitError::IllConditioned { .. })));
+        // The default regularisation makes the same data fittable.
+        assert!(fit(&pts, 2, 2, &EmSettings::default()).is_ok());
+    }
+
+    #[test]
+    fn too_few_samples() {
+        assert_eq!(
+            fit(&[1.0, 2.0], 1, 3, &EmSettings::default()).unwrap_err(),
+            FitError::TooFewSamples { n: 2, k: 3 }
+        );
+    }
+}

@@ -1,0 +1,220 @@
+//! k-means for EM initialisation, as scikit-learn's `KMeans(n_init=1)`: greedy k-means++ seeding
+//! (2 + ln k local trials per centre), then Lloyd iterations until the labels stop changing or the
+//! squared centre shift falls below `tol * mean(var(X))`.
+
+use rand::Rng;
+
+pub const MAX_ITER: usize = 300;
+pub const TOL: f64 = 1e-4;
+
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// k-means++ seeding over row-major `points` (`n` rows of `dim`). Returns `[k, dim]` centres.
+pub fn plus_plus<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> Vec<f64> {
+    let n = points.len() / dim;
+    let row = |i: usize| &points[i * dim..(i + 1) * dim];
+    let trials = 2 + (k as f64).ln() as usize;
+    let mut centres = Vec::with_capacity(k * dim);
+    let first = rng.random_range(0..n);
+    centres.extend_from_slice(row(first));
+    let mut closest: Vec<f64> = (0..n).map(|i| sq_dist(row(i), row(first))).collect();
+    let mut pot: f64 = closest.iter().sum();
+    let mut cumsum = vec![0.0; n];
+    let mut candidate_dist = vec![0.0; n];
+    for _ in 1..k {
+        let mut acc = 0.0;
+        for (c, d) in cumsum.iter_mut().zip(&closest) {
+            acc += d;
+            *c = acc;
+        }
+        let mut best: Option<(usize, f64, Vec<f64>)> = None;
+        for _ in 0..trials {
+            let r = rng.random::<f64>() * pot;
+            // searchsorted(cumsum, r), clipped to the last row.
+            let cand = cumsum.partition_point(|&c| c < r).min(n - 1);
+            let mut cand_pot = 0.0;
+            for (i, cd) in candidate_dist.iter_mut().enumerate() {
+                *cd = closest[i].min(sq_dist(row(i), row(cand)));
+                cand_pot += *cd;
+            }
+            if best.as_ref().is_none_or(|b| cand_pot < b.1) {
+                best = Some((cand, cand_pot, candidate_dist.clone()));
+            }
+        }
+        let (cand, cand_pot, dist) = best.expect("at least two trials");
+        centres.extend_from_slice(row(cand));
+        pot = cand_pot;
+        closest = dist;
+    }
+    centres
+}
+
+/// Full k-means: seeding, then Lloyd. Returns the label of every row.
+pub fn labels<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> Vec<usize> {
+    let n = points.len() / dim;
+    let row = |i: usize| &points[i * dim..(i + 1) * dim];
+    let mut centres = plus_plus(points, dim, k, rng);
+    let tol = TOL * mean_variance(points, dim);
+    let mut labels = vec![usize::MAX; n];
+    let mut sums = vec![0.0; k * dim];
+    let mut counts = vec![0usize; k];
+    let mut strict = false;
+    for _ in 0..MAX_ITER {
+        let changed = assign(points, dim, &centres, &mut labels);
+        sums.iter_mut().for_each(|s| *s = 0.0);
+        counts.iter_mut().for_each(|c| *c = 0);
+        for (i, &l) in labels.iter().enumerate() {
+            counts[l] += 1;
+            for (s, x) in sums[l * dim..(l + 1) * dim].iter_mut().zip(row(i)) {
+                *s += x;
+            }
+        }
+        relocate_empty(points, dim, &centres, &labels, &mut sums, &mut counts);
+        let mut shift = 0.0;
+        for c in 0..k {
+            let new = &mut sums[c * dim..(c + 1) * dim];
+            if counts[c] > 0 {
+                new.iter_mut().for_each(|s| *s /= counts[c] as f64);
+            } else {
+                new.copy_from_slice(&centres[c * dim..(c + 1) * dim]);
+            }
+            shift += sq_dist(new, &centres[c * dim..(c + 1) * dim]);
+        }
+        centres.copy_from_slice(&sums);
+        if !changed {
+            strict = true;
+            break;
+        }
+        if shift <= tol {
+            break;
+        }
+    }
+    if !strict {
+        assign(points, dim, &centres, &mut labels);
+    }
+    labels
+}
+
+/// Nearest centre for every row; returns whether any label changed.
+fn assign(points: &[f64], dim: usize, centres: &[f64], labels: &mut [usize]) -> bool {
+    let mut changed = false;
+    for (x, l) in points.chunks_exact(dim).zip(labels.iter_mut()) {
+        let best = centres
+            .chunks_exact(dim)
+            .map(|c| sq_dist(x, c))
+            .enumerate()
+            .fold((0, f64::INFINITY), |b, (j, d)| if d < b.1 { (j, d) } else { b })
+            .0;
+        changed |= *l != best;
+        *l = best;
+    }
+    changed
+}
+
+/// scikit-learn's rule: an empty cluster takes the row farthest from its own centre.
+fn relocate_empty(
+    points: &[f64],
+    dim: usize,
+    centres: &[f64],
+    labels: &[usize],
+    sums: &mut [f64],
+    counts: &mut [usize],
+) {
+    let empty: Vec<usize> = (0..counts.len()).filter(|&c| counts[c] == 0).collect();
+    if empty.is_empty() {
+        return;
+    }
+    let mut far: Vec<(f64, usize)> = points
+        .chunks_exact(dim)
+        .zip(labels)
+        .enumerate()
+        .map(|(i, (x, &l))| (sq_dist(x, &centres[l * dim..(l + 1) * dim]), i))
+        .collect();
+    far.sort_by(|a, b| b.0.total_cmp(&a.0));
+    for (&target, &(_, i)) in empty.iter().zip(&far) {
+        let x = &points[i * dim..(i + 1) * dim];
+        let old = labels[i];
+        if counts[old] <= 1 {
+            continue; // moving it would empty its own cluster
+        }
+        for j in 0..dim {
+            sums[old * dim + j] -= x[j];
+            sums[target * dim + j] = x[j];
+        }
+        counts[old] -= 1;
+        counts[target] = 1;
+    }
+}
+
+fn mean_variance(points: &[f64], dim: usize) -> f64 {
+    let n = (points.len() / dim) as f64;
+    (0..dim)
+        .map(|j| {
+            let m = points.iter().skip(j).step_by(dim).sum::<f64>() / n;
+            points
+                .iter()
+                .skip(j)
+                .step_by(dim)
+                .map(|x| (x - m) * (x - m))
+                .sum::<f64>()
+                / n
+        })
+        .sum::<f64>()
+        / dim as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn blobs() -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let centres = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]];
+        let mut pts = Vec::new();
+        for c in centres {
+            for _ in 0..50 {
+                pts.push(c[0] + rng.random::<f64>() - 0.5);
+                pts.push(c[1] + rng.random::<f64>() - 0.5);
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn separates_three_blobs() {
+        let pts = blobs();
+        let l = labels(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(0));
+        for b in 0..3 {
+            let first = l[b * 50];
+            assert!(l[b * 50..(b + 1) * 50].iter().all(|&x| x == first));
+        }
+        assert!(l[0] != l[50] && l[50] != l[100] && l[0] != l[100]);
+    }
+
+    #[test]
+    fn plus_plus_picks_distinct_rows_and_is_seeded() {
+        let pts = blobs();
+        let a = plus_plus(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(7));
+        let b = plus_plus(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(7));
+        assert_eq!(a, b);
+        // Greedy seeding on well-separated blobs lands one centre in each blob.
+        let mut blobs_hit: Vec<usize> = a
+            .chunks(2)
+            .map(|c| if c[0] > 5.0 { 1 } else if c[1] > 5.0 { 2 } else { 0 })
+            .collect();
+        blobs_hit.sort();
+        assert_eq!(blobs_hit, vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn no_cluster_stays_empty_with_duplicate_rows() {
+        // Four identical rows and one outlier, k = 2: every label is still used by someone.
+        let pts = vec![0.0, 0.0, 0.0, 0.0, 5.0];
+        let l = labels(&pts, 1, 2, &mut ChaCha8Rng::seed_from_u64(0));
+        assert!(l.contains(&0) && l.contains(&1));
+    }
+}
