@@ -1,2 +1,10 @@
 pub mod data;
+pub mod eval;
+pub mod fit;
 pub mod gmm;
+pub mod kernel;
+pub mod model;
+pub mod scorer;
+
+pub use model::Model;
+pub use scorer::{Scorer, Verdict};

@@ -1,0 +1,5 @@
+//! Evaluation: how well an uncertainty score separates detections to keep from errors.
+
+pub mod roc;
+
+pub use roc::{auroc, roc_curve, Roc, RocError};

@@ -1,0 +1,66 @@
+//! Choosing k: fit every class for every candidate k, score the validation set, keep the k whose
+//! max-log-likelihood best separates correct (type 0) from misclassified (type 1) detections.
+
+use rayon::prelude::*;
+
+use super::{build_model, fit_all, FitSettings, PipelineError, Progress, Training};
+use crate::data::{DetectionType, Detections};
+use crate::eval::auroc;
+use crate::model::{Model, SelectionRow};
+
+/// The selection table and the model at the chosen k.
+#[derive(Debug, Clone)]
+pub struct Selection {
+    pub table: Vec<SelectionRow>,
+    pub best_k: usize,
+    pub model: Model,
+}
+
+/// Validation AUROC of a model: type 0 positives, type 1 negatives, reference f64 scores.
+pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, PipelineError> {
+    let types = val.require_types()?;
+    let scores: Vec<f64> = (0..val.len()).into_par_iter().map(|i| model.max_log_likelihood(val.row(i)).0).collect();
+    let pick = |t| scores.iter().zip(types).filter(|(_, &ty)| ty == t).map(|(s, _)| *s).collect::<Vec<_>>();
+    auroc(&pick(DetectionType::Correct), &pick(DetectionType::Misclassified)).map_err(|e| PipelineError::Validation {
+        file: val.file.clone(),
+        message: format!("type 0 against type 1: {e}"),
+    })
+}
+
+/// Fits all `ks` and keeps the best; ties go to the smaller k.
+pub fn select(
+    train: &Detections,
+    val: &Detections,
+    ks: &[usize],
+    s: &FitSettings,
+    progress: Progress,
+) -> Result<Selection, PipelineError> {
+    if ks.is_empty() {
+        return Err(PipelineError::NoComponents);
+    }
+    let t = Training::check(train, s.head)?;
+    if val.dim != train.dim {
+        return Err(PipelineError::Dimension {
+            file: val.file.clone(),
+            got: val.dim,
+            expected: train.dim,
+        });
+    }
+    val.require_finite_logits()?;
+    val.require_types()?;
+    let mut best: Option<(f64, usize, Model)> = None;
+    let mut table = Vec::with_capacity(ks.len());
+    for (&k, (sets, gmms)) in ks.iter().zip(fit_all(&t, ks, s, progress)?) {
+        let model = build_model(&t, k, ks, sets, gmms, s, Vec::new());
+        let val_auroc = validation_auroc(&model, val)?;
+        table.push(SelectionRow { k, val_auroc });
+        if best.as_ref().is_none_or(|b| val_auroc > b.0) {
+            best = Some((val_auroc, k, model));
+        }
+    }
+    let (_, best_k, model) = best.expect("ks is not empty");
+    let mut meta = model.meta().clone();
+    meta.selection = table.clone();
+    let model = Model::new(meta, model.gmms().to_vec()).expect("only the table changed");
+    Ok(Selection { table, best_k, model })
+}

@@ -1,0 +1,215 @@
+//! The scoring policy: logits in, verdicts out, into buffers the caller owns. A detection is
+//! valid when all its logits are finite; a valid detection is accepted when its max class
+//! log-likelihood is at least the model's threshold theta_OSE (every valid one when there is none).
+
+use crate::kernel::{Kernel, KernelError};
+use crate::model::Model;
+
+/// The verdict on one detection.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Verdict {
+    /// `max_i log p(l; G_i)`; NaN when the detection is invalid.
+    pub max_log_likelihood: f32,
+    /// The known class attaining it.
+    pub best_class: u32,
+    /// All logits finite.
+    pub valid: bool,
+    /// Valid and not below the threshold.
+    pub accept: bool,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ScoreError {
+    #[error("{logits} logit values are not {rows} rows of dimension {dim}")]
+    Shape { logits: usize, rows: usize, dim: usize },
+    #[error("per-class buffer holds {got} values, {rows} rows x {classes} classes need {expected}")]
+    PerClass {
+        got: usize,
+        rows: usize,
+        classes: usize,
+        expected: usize,
+    },
+}
+
+/// A model ready to score: kernel parameters and threshold. Immutable, so one scorer may serve
+/// several threads.
+#[derive(Debug, Clone)]
+pub struct Scorer {
+    kernel: Kernel,
+    threshold: f32,
+    has_threshold: bool,
+}
+
+impl Scorer {
+    pub fn new(model: &Model) -> Result<Self, KernelError> {
+        Ok(Self {
+            kernel: Kernel::new(model)?,
+            threshold: model.threshold().map_or(f32::NEG_INFINITY, |t| t as f32),
+            has_threshold: model.threshold().is_some(),
+        })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.kernel.dim()
+    }
+    pub fn num_classes(&self) -> usize {
+        self.kernel.num_classes()
+    }
+    pub fn has_threshold(&self) -> bool {
+        self.has_threshold
+    }
+
+    /// Scores `out.len()` detections whose logits are `logits` (row-major, `dim` per row), and
+    /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing.
+    pub fn score(&self, logits: &[f32], out: &mut [Verdict], mut per_class: Option<&mut [f32]>) -> Result<(), ScoreError> {
+        let (d, c, n) = (self.dim(), self.num_classes(), out.len());
+        if logits.len() != n * d {
+            return Err(ScoreError::Shape {
+                logits: logits.len(),
+                rows: n,
+                dim: d,
+            });
+        }
+        if let Some(pc) = per_class.as_deref() {
+            if pc.len() != n * c {
+                return Err(ScoreError::PerClass {
+                    got: pc.len(),
+                    rows: n,
+                    classes: c,
+                    expected: n * c,
+                });
+            }
+        }
+        for (i, (x, v)) in logits.chunks_exact(d).zip(out.iter_mut()).enumerate() {
+            let row_pc = per_class.as_deref_mut().map(|pc| &mut pc[i * c..(i + 1) * c]);
+            let (ll, best) = self.kernel.score_row(x, row_pc);
+            // Masked, not branched on: the kernel did the same work for a NaN row.
+            let valid = x.iter().fold(true, |ok, v| ok & v.is_finite());
+            *v = Verdict {
+                max_log_likelihood: if valid { ll } else { f32::NAN },
+                best_class: best,
+                valid,
+                accept: valid & (ll >= self.threshold),
+            };
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gmm::Gmm;
+    use crate::model::{ClassInfo, Head, ModelMeta, FORMAT_VERSION};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A random softmax-head model: `classes` known classes, every other one without a GMM.
+    fn random_model(d: usize, k: usize, classes: usize, seed: u64) -> Model {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let gmms: Vec<Option<Gmm>> = (0..classes)
+            .map(|c| {
+                if c % 3 == 2 {
+                    return None;
+                }
+                let raw: Vec<f64> = (0..k).map(|_| rng.random_range(0.2..1.0)).collect();
+                let s: f64 = raw.iter().sum();
+                let means = (0..k * d).map(|i| if i % d == c { 5.0 } else { -5.0 } + rng.random_range(-1.0..1.0)).collect();
+                let mut prec = vec![0.0; k * d * d];
+                for comp in 0..k {
+                    for i in 0..d {
+                        for j in i..d {
+                            prec[comp * d * d + i * d + j] = if i == j { rng.random_range(0.5..3.0) } else { rng.random_range(-0.3..0.3) };
+                        }
+                    }
+                }
+                Some(Gmm::new(d, raw.iter().map(|w| w / s).collect(), means, prec).unwrap())
+            })
+            .collect();
+        let meta = ModelMeta {
+            format_version: FORMAT_VERSION,
+            head: Head::Softmax,
+            dim: d,
+            num_classes: classes,
+            classes: gmms
+                .iter()
+                .map(|g| ClassInfo { name: None, has_gmm: g.is_some(), n_correct: None, n_fit: None, fit_set: None })
+                .collect(),
+            components: Some(k),
+            fit: None,
+            selection: vec![],
+            threshold: Some(-60.0),
+            producer: "test".into(),
+        };
+        Model::new(meta, gmms).unwrap()
+    }
+
+    #[test]
+    fn f32_kernel_is_within_the_documented_bound_of_the_f64_reference() {
+        for (d, k, classes) in [(16, 5, 15), (51, 5, 50), (4, 1, 3), (16, 15, 15)] {
+            let model = random_model(d, k, classes, d as u64);
+            let scorer = Scorer::new(&model).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let n = 200;
+            // Near the clusters, and far away (spread 1..50).
+            let rows: Vec<f64> = (0..n * d)
+                .map(|i| {
+                    let (r, j) = (i / d, i % d);
+                    let spread = if r % 2 == 0 { 1.0 } else { 50.0 };
+                    (if j == r % classes { 5.0 } else { -5.0 }) + spread * rng.random_range(-1.0..1.0)
+                })
+                .collect();
+            let x32: Vec<f32> = rows.iter().map(|&v| v as f32).collect();
+            let mut out = vec![Verdict::default(); n];
+            let mut pc = vec![0f32; n * classes];
+            scorer.score(&x32, &mut out, Some(&mut pc)).unwrap();
+            let mut refs = vec![0.0; classes];
+            for r in 0..n {
+                let x = &rows[r * d..(r + 1) * d];
+                // The reference on the f32-rounded input: the bound is about the arithmetic.
+                let xr: Vec<f64> = x32[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+                let (ll, best) = model.max_log_likelihood(&xr);
+                let tol = 1e-3 + 1e-5 * ll.abs();
+                assert!((out[r].max_log_likelihood as f64 - ll).abs() <= tol, "d={d} k={k} row {r}: {} vs {ll}", out[r].max_log_likelihood);
+                model.log_likelihoods(&xr, &mut refs);
+                for c in 0..classes {
+                    let (got, want) = (pc[r * classes + c] as f64, refs[c]);
+                    if want == f64::NEG_INFINITY {
+                        assert_eq!(got, want);
+                    } else {
+                        assert!((got - want).abs() <= 1e-3 + 1e-5 * want.abs(), "class {c}: {got} vs {want}");
+                    }
+                }
+                // The argmax may differ only where two classes are within the bound.
+                if out[r].best_class as usize != best {
+                    assert!((refs[out[r].best_class as usize] - ll).abs() <= tol);
+                }
+                assert!(out[r].valid);
+                assert_eq!(out[r].accept, out[r].max_log_likelihood >= -60.0);
+                let _ = x;
+            }
+        }
+    }
+
+    #[test]
+    fn non_finite_rows_are_invalid_and_rejected_others_untouched() {
+        let model = random_model(4, 2, 3, 9);
+        let scorer = Scorer::new(&model).unwrap();
+        let rows = [5.0, -5.0, -5.0, -5.0, f32::NAN, 0.0, 0.0, 0.0, 1.0, f32::INFINITY, 0.0, 0.0, -5.0, 5.0, -5.0, -5.0];
+        let mut out = vec![Verdict::default(); 4];
+        scorer.score(&rows, &mut out, None).unwrap();
+        assert!(out[0].valid && out[3].valid && !out[1].valid && !out[2].valid);
+        assert!(!out[1].accept && !out[2].accept && out[1].max_log_likelihood.is_nan());
+        let mut single = vec![Verdict::default(); 1];
+        scorer.score(&rows[12..], &mut single, None).unwrap();
+        assert_eq!(single[0], out[3]);
+    }
+
+    #[test]
+    fn buffer_shapes_are_checked() {
+        let scorer = Scorer::new(&random_model(4, 2, 3, 9)).unwrap();
+        let mut out = vec![Verdict::default(); 2];
+        assert!(matches!(scorer.score(&[0.0; 7], &mut out, None), Err(ScoreError::Shape { .. })));
+        assert!(matches!(scorer.score(&[0.0; 8], &mut out, Some(&mut [0.0; 5])), Err(ScoreError::PerClass { .. })));
+    }
+}
