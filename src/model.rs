@@ -20,7 +20,7 @@ pub const FORMAT_VERSION: u32 = 1;
 const META_KEY: &str = "gmmdet";
 
 /// The detector's classification head, which fixes how logits relate to classes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Head {
     /// Faster R-CNN style: D = N + 1 logits, background last.

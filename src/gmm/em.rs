@@ -6,9 +6,8 @@
 use std::f64::consts::PI;
 
 use nalgebra::{DMatrix, DVector};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
+use super::numpy_random::NumpyRandomState;
 use super::{kmeans, Gmm};
 
 /// The fit settings of scikit-learn's `GaussianMixture`; defaults are the GMM-Det authors'.
@@ -18,7 +17,8 @@ pub struct EmSettings {
     pub max_iter: usize,
     pub tol: f64,
     pub reg_covar: f64,
-    pub seed: u64,
+    /// numpy `RandomState` seed (scikit-learn's `random_state`).
+    pub seed: u32,
 }
 
 impl Default for EmSettings {
@@ -75,7 +75,7 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
     }
     let x = DMatrix::from_row_slice(n, dim, points);
     // One generator across all starts, as scikit-learn shares one RandomState.
-    let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
+    let mut rng = NumpyRandomState::new(s.seed);
     let mut best: Option<(Params, f64, usize, bool)> = None;
     for _ in 0..s.n_init {
         let labels = kmeans::labels(points, dim, k, &mut rng);
@@ -222,7 +222,8 @@ fn to_gmm(p: &Params, d: usize) -> Result<Gmm, FitError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::Rng;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     /// Points from two well separated 2-D Gaussians with known parameters.
     fn two_blobs(n: usize) -> Vec<f64> {

@@ -1,8 +1,9 @@
 //! k-means for EM initialisation, as scikit-learn's `KMeans(n_init=1)`: greedy k-means++ seeding
-//! (2 + ln k local trials per centre), then Lloyd iterations until the labels stop changing or the
-//! squared centre shift falls below `tol * mean(var(X))`.
+//! (2 + ln k local trials per centre) drawing from numpy's random stream in scikit-learn's order,
+//! then Lloyd iterations until the labels stop changing or the squared centre shift falls below
+//! `tol * mean(var(X))`.
 
-use rand::Rng;
+use super::numpy_random::NumpyRandomState;
 
 pub const MAX_ITER: usize = 300;
 pub const TOL: f64 = 1e-4;
@@ -12,12 +13,12 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// k-means++ seeding over row-major `points` (`n` rows of `dim`). Returns `[k, dim]` centres.
-pub fn plus_plus<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> Vec<f64> {
+pub fn plus_plus(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) -> Vec<f64> {
     let n = points.len() / dim;
     let row = |i: usize| &points[i * dim..(i + 1) * dim];
     let trials = 2 + (k as f64).ln() as usize;
     let mut centres = Vec::with_capacity(k * dim);
-    let first = rng.random_range(0..n);
+    let first = rng.choice_uniform(n);
     centres.extend_from_slice(row(first));
     let mut closest: Vec<f64> = (0..n).map(|i| sq_dist(row(i), row(first))).collect();
     let mut pot: f64 = closest.iter().sum();
@@ -29,9 +30,9 @@ pub fn plus_plus<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> V
             acc += d;
             *c = acc;
         }
+        let draws: Vec<f64> = (0..trials).map(|_| rng.random_sample() * pot).collect();
         let mut best: Option<(usize, f64, Vec<f64>)> = None;
-        for _ in 0..trials {
-            let r = rng.random::<f64>() * pot;
+        for r in draws {
             // searchsorted(cumsum, r), clipped to the last row.
             let cand = cumsum.partition_point(|&c| c < r).min(n - 1);
             let mut cand_pot = 0.0;
@@ -52,7 +53,7 @@ pub fn plus_plus<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> V
 }
 
 /// Full k-means: seeding, then Lloyd. Returns the label of every row.
-pub fn labels<R: Rng>(points: &[f64], dim: usize, k: usize, rng: &mut R) -> Vec<usize> {
+pub fn labels(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) -> Vec<usize> {
     let n = points.len() / dim;
     let row = |i: usize| &points[i * dim..(i + 1) * dim];
     let mut centres = plus_plus(points, dim, k, rng);
@@ -168,7 +169,7 @@ fn mean_variance(points: &[f64], dim: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     fn blobs() -> Vec<f64> {
@@ -187,7 +188,7 @@ mod tests {
     #[test]
     fn separates_three_blobs() {
         let pts = blobs();
-        let l = labels(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(0));
+        let l = labels(&pts, 2, 3, &mut NumpyRandomState::new(0));
         for b in 0..3 {
             let first = l[b * 50];
             assert!(l[b * 50..(b + 1) * 50].iter().all(|&x| x == first));
@@ -198,8 +199,8 @@ mod tests {
     #[test]
     fn plus_plus_picks_distinct_rows_and_is_seeded() {
         let pts = blobs();
-        let a = plus_plus(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(7));
-        let b = plus_plus(&pts, 2, 3, &mut ChaCha8Rng::seed_from_u64(7));
+        let a = plus_plus(&pts, 2, 3, &mut NumpyRandomState::new(7));
+        let b = plus_plus(&pts, 2, 3, &mut NumpyRandomState::new(7));
         assert_eq!(a, b);
         // Greedy seeding on well-separated blobs lands one centre in each blob.
         let mut blobs_hit: Vec<usize> = a
@@ -214,7 +215,7 @@ mod tests {
     fn no_cluster_stays_empty_with_duplicate_rows() {
         // Four identical rows and one outlier, k = 2: every label is still used by someone.
         let pts = vec![0.0, 0.0, 0.0, 0.0, 5.0];
-        let l = labels(&pts, 1, 2, &mut ChaCha8Rng::seed_from_u64(0));
+        let l = labels(&pts, 1, 2, &mut NumpyRandomState::new(0));
         assert!(l.contains(&0) && l.contains(&1));
     }
 }

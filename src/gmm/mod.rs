@@ -7,6 +7,7 @@
 
 pub mod em;
 pub mod kmeans;
+mod numpy_random;
 
 pub use em::{fit, EmSettings, FitError, FitReport};
 

@@ -1,0 +1,121 @@
+"""gmmdet model files from numpy: safetensors tensors plus JSON metadata under key "gmmdet".
+
+Tensors, per known class ``i`` that has a GMM (all float64):
+  class_{i}.weights             [k]
+  class_{i}.means               [k, D]
+  class_{i}.precisions_cholesky [k, D, D], upper triangular (scikit-learn's precisions_cholesky_)
+The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Optional, Sequence
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+from safetensors import safe_open
+
+FORMAT_VERSION = 1
+META_KEY = "gmmdet"
+
+
+def _known_classes(head: str, dim: int) -> int:
+    if head == "softmax":
+        return dim - 1
+    if head == "sigmoid":
+        return dim
+    raise ValueError(f"head must be 'softmax' or 'sigmoid', got {head!r}")
+
+
+def save_sklearn(
+    path: str,
+    gmms: Sequence[Optional[object]],
+    head: str = "softmax",
+    class_names: Optional[Sequence[str]] = None,
+    threshold: Optional[float] = None,
+) -> None:
+    """Write one fitted ``GaussianMixture(covariance_type='full')`` per known class (None for a
+    class without a GMM, as the authors' code leaves them) to a gmmdet model file."""
+    fitted = [g for g in gmms if g is not None]
+    if not fitted:
+        raise ValueError("no class has a GMM")
+    dim = int(fitted[0].means_.shape[1])
+    n = _known_classes(head, dim)
+    if len(gmms) != n:
+        raise ValueError(f"a {head} head with logit dimension {dim} has {n} known classes, got {len(gmms)} GMMs")
+    if class_names is not None and len(class_names) != n:
+        raise ValueError(f"{len(class_names)} class names for {n} classes")
+    tensors = {}
+    classes = []
+    ks = set()
+    for i, g in enumerate(gmms):
+        info = {"has_gmm": g is not None}
+        if class_names is not None:
+            info["name"] = str(class_names[i])
+        classes.append(info)
+        if g is None:
+            continue
+        if getattr(g, "covariance_type", None) != "full":
+            raise ValueError(f"class {i}: only covariance_type='full' is supported")
+        p = np.asarray(g.precisions_cholesky_, dtype=np.float64)
+        if p.shape[1:] != (dim, dim):
+            raise ValueError(f"class {i}: logit dimension {p.shape[1]} != {dim}")
+        below = np.abs(np.tril(p, -1)).max(initial=0.0)
+        if below > 1e-12 * np.abs(p).max():
+            raise ValueError(f"class {i}: precisions_cholesky_ is not upper triangular")
+        k = p.shape[0]
+        ks.add(k)
+        tensors[f"class_{i}.weights"] = np.ascontiguousarray(g.weights_, dtype=np.float64)
+        tensors[f"class_{i}.means"] = np.ascontiguousarray(g.means_, dtype=np.float64)
+        tensors[f"class_{i}.precisions_cholesky"] = np.ascontiguousarray(np.triu(p))
+    import sklearn
+
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "head": head,
+        "dim": dim,
+        "num_classes": n,
+        "classes": classes,
+        "components": ks.pop() if len(ks) == 1 else None,
+        "threshold": None if threshold is None else float(threshold),
+        "producer": f"scikit-learn {sklearn.__version__}",
+    }
+    save_file(tensors, path, metadata={META_KEY: json.dumps(meta)})
+
+
+def load(path: str) -> dict:
+    """Read a model file: ``{"meta": dict, "gmms": [None | {"weights", "means", "precisions_cholesky"}]}``."""
+    with safe_open(path, framework="numpy") as f:
+        raw = (f.metadata() or {}).get(META_KEY)
+    if raw is None:
+        raise ValueError(f"{path}: not a gmmdet model file")
+    meta = json.loads(raw)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format version {meta.get('format_version')} != {FORMAT_VERSION}")
+    t = load_file(path)
+    gmms = []
+    for i, c in enumerate(meta["classes"]):
+        if not c["has_gmm"]:
+            gmms.append(None)
+            continue
+        gmms.append({key: t[f"class_{i}.{key}"] for key in ("weights", "means", "precisions_cholesky")})
+    return {"meta": meta, "gmms": gmms}
+
+
+def score_samples(model: dict, x: np.ndarray) -> np.ndarray:
+    """Per-class log-likelihoods ``[n, num_classes]`` in float64 (-inf where a class has no GMM),
+    computed like scikit-learn's ``score_samples``."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.full((x.shape[0], len(model["gmms"])), -np.inf)
+    d = x.shape[1]
+    for i, g in enumerate(model["gmms"]):
+        if g is None:
+            continue
+        p = g["precisions_cholesky"]
+        y = np.einsum("nd,kde->nke", x, p) - np.einsum("kd,kde->ke", g["means"], p)[None]
+        log_det = np.log(np.diagonal(p, axis1=1, axis2=2)).sum(axis=1)
+        comp = -0.5 * (d * np.log(2 * np.pi) + (y**2).sum(axis=2)) + log_det + np.log(g["weights"])
+        m = comp.max(axis=1, keepdims=True)
+        out[:, i] = (m + np.log(np.exp(comp - m).sum(axis=1, keepdims=True)))[:, 0]
+    return out
