@@ -133,7 +133,10 @@ impl Model {
     /// Checks that `meta` and `gmms` agree; the only way to build a model.
     pub fn new(meta: ModelMeta, gmms: Vec<Option<Gmm>>) -> Result<Self, String> {
         if meta.format_version != FORMAT_VERSION {
-            return Err(format!("format_version {} != {FORMAT_VERSION}", meta.format_version));
+            return Err(format!(
+                "format_version {} != {FORMAT_VERSION}",
+                meta.format_version
+            ));
         }
         if meta.dim == 0 || meta.head.known_classes(meta.dim) != meta.num_classes {
             return Err(format!(
@@ -151,14 +154,26 @@ impl Model {
         }
         for (i, (info, g)) in meta.classes.iter().zip(&gmms).enumerate() {
             if info.has_gmm != g.is_some() {
-                return Err(format!("class {i}: has_gmm is {} but the GMM is {}", info.has_gmm, if g.is_some() { "present" } else { "absent" }));
+                return Err(format!(
+                    "class {i}: has_gmm is {} but the GMM is {}",
+                    info.has_gmm,
+                    if g.is_some() { "present" } else { "absent" }
+                ));
             }
             if let Some(g) = g {
                 if g.dim() != meta.dim {
-                    return Err(format!("class {i}: GMM dimension {} != {}", g.dim(), meta.dim));
+                    return Err(format!(
+                        "class {i}: GMM dimension {} != {}",
+                        g.dim(),
+                        meta.dim
+                    ));
                 }
                 if meta.components.is_some_and(|k| k != g.n_components()) {
-                    return Err(format!("class {i}: {} components, metadata says {:?}", g.n_components(), meta.components));
+                    return Err(format!(
+                        "class {i}: {} components, metadata says {:?}",
+                        g.n_components(),
+                        meta.components
+                    ));
                 }
             }
         }
@@ -200,7 +215,9 @@ impl Model {
     /// Reference per-class log-likelihoods (f64); `-inf` for a class without a GMM.
     pub fn log_likelihoods(&self, x: &[f64], out: &mut [f64]) {
         for (o, g) in out.iter_mut().zip(&self.gmms) {
-            *o = g.as_ref().map_or(f64::NEG_INFINITY, |g| g.log_likelihood(x));
+            *o = g
+                .as_ref()
+                .map_or(f64::NEG_INFINITY, |g| g.log_likelihood(x));
         }
     }
 
@@ -227,7 +244,11 @@ impl Model {
                 let k = g.n_components();
                 buffers.push((format!("class_{i}.weights"), vec![k], bytes_of(g.weights())));
                 buffers.push((format!("class_{i}.means"), vec![k, d], bytes_of(g.means())));
-                buffers.push((format!("class_{i}.precisions_cholesky"), vec![k, d, d], bytes_of(g.precisions_cholesky())));
+                buffers.push((
+                    format!("class_{i}.precisions_cholesky"),
+                    vec![k, d, d],
+                    bytes_of(g.precisions_cholesky()),
+                ));
             }
         }
         let views = buffers.iter().map(|(name, shape, data)| {
@@ -275,22 +296,32 @@ impl Model {
             .metadata()
             .as_ref()
             .and_then(|m| m.get(META_KEY))
-            .ok_or_else(|| invalid(format!("no \"{META_KEY}\" metadata: a safetensors file, but not a gmmdet model")))?;
+            .ok_or_else(|| {
+                invalid(format!(
+                    "no \"{META_KEY}\" metadata: a safetensors file, but not a gmmdet model"
+                ))
+            })?;
         // Read the version alone first, so a newer file gets a version error, not a field error.
         #[derive(Deserialize)]
         struct Version {
             format_version: u32,
         }
-        let v: Version = serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
+        let v: Version =
+            serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
         if v.format_version != FORMAT_VERSION {
             return Err(ModelError::Version {
                 file: file.to_owned(),
                 found: v.format_version,
             });
         }
-        let meta: ModelMeta = serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
+        let meta: ModelMeta =
+            serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
         if meta.classes.len() != meta.num_classes {
-            return Err(invalid(format!("{} class entries for {} classes", meta.classes.len(), meta.num_classes)));
+            return Err(invalid(format!(
+                "{} class entries for {} classes",
+                meta.classes.len(),
+                meta.num_classes
+            )));
         }
         let d = meta.dim;
         let mut expected_names = Vec::new();
@@ -302,13 +333,21 @@ impl Model {
             }
             let read = |suffix: &str, rank: usize| -> Result<(Vec<usize>, Vec<f64>), ModelError> {
                 let name = format!("class_{i}.{suffix}");
-                let t = tensors
-                    .tensor(&name)
-                    .map_err(|_| invalid(format!("class {i} has a GMM but no tensor \"{name}\"")))?;
+                let t = tensors.tensor(&name).map_err(|_| {
+                    invalid(format!("class {i} has a GMM but no tensor \"{name}\""))
+                })?;
                 if t.dtype() != Dtype::F64 || t.shape().len() != rank {
-                    return Err(invalid(format!("tensor \"{name}\": expected f64 of rank {rank}, got {:?} {:?}", t.dtype(), t.shape())));
+                    return Err(invalid(format!(
+                        "tensor \"{name}\": expected f64 of rank {rank}, got {:?} {:?}",
+                        t.dtype(),
+                        t.shape()
+                    )));
                 }
-                let values = t.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect();
+                let values = t
+                    .data()
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect();
                 Ok((t.shape().to_vec(), values))
             };
             let (ws, w) = read("weights", 1)?;
@@ -316,13 +355,21 @@ impl Model {
             let (ps, p) = read("precisions_cholesky", 3)?;
             let k = ws[0];
             if ms != [k, d] || ps != [k, d, d] {
-                return Err(invalid(format!("class {i}: shapes {ws:?} {ms:?} {ps:?} do not fit k = {k}, D = {d}")));
+                return Err(invalid(format!(
+                    "class {i}: shapes {ws:?} {ms:?} {ps:?} do not fit k = {k}, D = {d}"
+                )));
             }
             let g = Gmm::new(d, w, m, p).map_err(|e| invalid(format!("class {i}: {e}")))?;
             gmms.push(Some(g));
-            expected_names.extend(["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")));
+            expected_names.extend(
+                ["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")),
+            );
         }
-        if let Some(extra) = tensors.names().into_iter().find(|n| !expected_names.iter().any(|e| e == n)) {
+        if let Some(extra) = tensors
+            .names()
+            .into_iter()
+            .find(|n| !expected_names.iter().any(|e| e == n))
+        {
             return Err(invalid(format!("unexpected tensor \"{extra}\"")));
         }
         Model::new(meta, gmms).map_err(invalid)
@@ -350,7 +397,11 @@ mod tests {
             has_gmm: has,
             n_correct: Some(10),
             n_fit: Some(if has { 8 } else { 0 }),
-            fit_set: Some(if has { FitSetRule::Thresholds } else { FitSetRule::TooFew }),
+            fit_set: Some(if has {
+                FitSetRule::Thresholds
+            } else {
+                FitSetRule::TooFew
+            }),
         };
         let meta = ModelMeta {
             format_version: FORMAT_VERSION,
@@ -381,7 +432,10 @@ mod tests {
     fn every_truncation_is_refused_without_panic() {
         let bytes = tiny_model().to_bytes();
         for len in 0..bytes.len() {
-            assert!(Model::from_bytes(&bytes[..len], Path::new("m")).is_err(), "length {len}");
+            assert!(
+                Model::from_bytes(&bytes[..len], Path::new("m")).is_err(),
+                "length {len}"
+            );
         }
     }
 
@@ -402,7 +456,9 @@ mod tests {
         let (_, meta) = SafeTensors::read_metadata(&b).unwrap();
         let off = meta.tensors()["class_0.weights"].data_offsets.0;
         b[8 + header_len + off..8 + header_len + off + 8].copy_from_slice(&f64::NAN.to_le_bytes());
-        let e = Model::from_bytes(&b, Path::new("m.safetensors")).unwrap_err().to_string();
+        let e = Model::from_bytes(&b, Path::new("m.safetensors"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("class 0") && e.contains("weights"), "{e}");
     }
 
@@ -411,7 +467,9 @@ mod tests {
         let data = vec![0u8; 8];
         let view = safetensors::tensor::TensorView::new(Dtype::F64, vec![1], &data).unwrap();
         let foreign = safetensors::serialize([("x", view.clone())], None).unwrap();
-        let e = Model::from_bytes(&foreign, Path::new("f")).unwrap_err().to_string();
+        let e = Model::from_bytes(&foreign, Path::new("f"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a gmmdet model"), "{e}");
         let mut meta = serde_json::to_value(tiny_model().meta()).unwrap();
         meta["format_version"] = 99.into();

@@ -21,8 +21,14 @@ pub struct Verdict {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ScoreError {
     #[error("{logits} logit values are not {rows} rows of dimension {dim}")]
-    Shape { logits: usize, rows: usize, dim: usize },
-    #[error("per-class buffer holds {got} values, {rows} rows x {classes} classes need {expected}")]
+    Shape {
+        logits: usize,
+        rows: usize,
+        dim: usize,
+    },
+    #[error(
+        "per-class buffer holds {got} values, {rows} rows x {classes} classes need {expected}"
+    )]
     PerClass {
         got: usize,
         rows: usize,
@@ -61,7 +67,12 @@ impl Scorer {
 
     /// Scores `out.len()` detections whose logits are `logits` (row-major, `dim` per row), and
     /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing.
-    pub fn score(&self, logits: &[f32], out: &mut [Verdict], mut per_class: Option<&mut [f32]>) -> Result<(), ScoreError> {
+    pub fn score(
+        &self,
+        logits: &[f32],
+        out: &mut [Verdict],
+        mut per_class: Option<&mut [f32]>,
+    ) -> Result<(), ScoreError> {
         let (d, c, n) = (self.dim(), self.num_classes(), out.len());
         if logits.len() != n * d {
             return Err(ScoreError::Shape {
@@ -81,7 +92,9 @@ impl Scorer {
             }
         }
         for (i, (x, v)) in logits.chunks_exact(d).zip(out.iter_mut()).enumerate() {
-            let row_pc = per_class.as_deref_mut().map(|pc| &mut pc[i * c..(i + 1) * c]);
+            let row_pc = per_class
+                .as_deref_mut()
+                .map(|pc| &mut pc[i * c..(i + 1) * c]);
             let (ll, best) = self.kernel.score_row(x, row_pc);
             // Masked, not branched on: the kernel did the same work for a NaN row.
             let valid = x.iter().fold(true, |ok, v| ok & v.is_finite());
@@ -114,12 +127,18 @@ mod tests {
                 }
                 let raw: Vec<f64> = (0..k).map(|_| rng.random_range(0.2..1.0)).collect();
                 let s: f64 = raw.iter().sum();
-                let means = (0..k * d).map(|i| if i % d == c { 5.0 } else { -5.0 } + rng.random_range(-1.0..1.0)).collect();
+                let means = (0..k * d)
+                    .map(|i| if i % d == c { 5.0 } else { -5.0 } + rng.random_range(-1.0..1.0))
+                    .collect();
                 let mut prec = vec![0.0; k * d * d];
                 for comp in 0..k {
                     for i in 0..d {
                         for j in i..d {
-                            prec[comp * d * d + i * d + j] = if i == j { rng.random_range(0.5..3.0) } else { rng.random_range(-0.3..0.3) };
+                            prec[comp * d * d + i * d + j] = if i == j {
+                                rng.random_range(0.5..3.0)
+                            } else {
+                                rng.random_range(-0.3..0.3)
+                            };
                         }
                     }
                 }
@@ -133,7 +152,13 @@ mod tests {
             num_classes: classes,
             classes: gmms
                 .iter()
-                .map(|g| ClassInfo { name: None, has_gmm: g.is_some(), n_correct: None, n_fit: None, fit_set: None })
+                .map(|g| ClassInfo {
+                    name: None,
+                    has_gmm: g.is_some(),
+                    n_correct: None,
+                    n_fit: None,
+                    fit_set: None,
+                })
                 .collect(),
             components: Some(k),
             fit: None,
@@ -156,7 +181,8 @@ mod tests {
                 .map(|i| {
                     let (r, j) = (i / d, i % d);
                     let spread = if r % 2 == 0 { 1.0 } else { 50.0 };
-                    (if j == r % classes { 5.0 } else { -5.0 }) + spread * rng.random_range(-1.0..1.0)
+                    (if j == r % classes { 5.0 } else { -5.0 })
+                        + spread * rng.random_range(-1.0..1.0)
                 })
                 .collect();
             let x32: Vec<f32> = rows.iter().map(|&v| v as f32).collect();
@@ -170,14 +196,21 @@ mod tests {
                 let xr: Vec<f64> = x32[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
                 let (ll, best) = model.max_log_likelihood(&xr);
                 let tol = 1e-3 + 1e-5 * ll.abs();
-                assert!((out[r].max_log_likelihood as f64 - ll).abs() <= tol, "d={d} k={k} row {r}: {} vs {ll}", out[r].max_log_likelihood);
+                assert!(
+                    (out[r].max_log_likelihood as f64 - ll).abs() <= tol,
+                    "d={d} k={k} row {r}: {} vs {ll}",
+                    out[r].max_log_likelihood
+                );
                 model.log_likelihoods(&xr, &mut refs);
                 for c in 0..classes {
                     let (got, want) = (pc[r * classes + c] as f64, refs[c]);
                     if want == f64::NEG_INFINITY {
                         assert_eq!(got, want);
                     } else {
-                        assert!((got - want).abs() <= 1e-3 + 1e-5 * want.abs(), "class {c}: {got} vs {want}");
+                        assert!(
+                            (got - want).abs() <= 1e-3 + 1e-5 * want.abs(),
+                            "class {c}: {got} vs {want}"
+                        );
                     }
                 }
                 // The argmax may differ only where two classes are within the bound.
@@ -195,7 +228,24 @@ mod tests {
     fn non_finite_rows_are_invalid_and_rejected_others_untouched() {
         let model = random_model(4, 2, 3, 9);
         let scorer = Scorer::new(&model).unwrap();
-        let rows = [5.0, -5.0, -5.0, -5.0, f32::NAN, 0.0, 0.0, 0.0, 1.0, f32::INFINITY, 0.0, 0.0, -5.0, 5.0, -5.0, -5.0];
+        let rows = [
+            5.0,
+            -5.0,
+            -5.0,
+            -5.0,
+            f32::NAN,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            f32::INFINITY,
+            0.0,
+            0.0,
+            -5.0,
+            5.0,
+            -5.0,
+            -5.0,
+        ];
         let mut out = vec![Verdict::default(); 4];
         scorer.score(&rows, &mut out, None).unwrap();
         assert!(out[0].valid && out[3].valid && !out[1].valid && !out[2].valid);
@@ -209,7 +259,13 @@ mod tests {
     fn buffer_shapes_are_checked() {
         let scorer = Scorer::new(&random_model(4, 2, 3, 9)).unwrap();
         let mut out = vec![Verdict::default(); 2];
-        assert!(matches!(scorer.score(&[0.0; 7], &mut out, None), Err(ScoreError::Shape { .. })));
-        assert!(matches!(scorer.score(&[0.0; 8], &mut out, Some(&mut [0.0; 5])), Err(ScoreError::PerClass { .. })));
+        assert!(matches!(
+            scorer.score(&[0.0; 7], &mut out, None),
+            Err(ScoreError::Shape { .. })
+        ));
+        assert!(matches!(
+            scorer.score(&[0.0; 8], &mut out, Some(&mut [0.0; 5])),
+            Err(ScoreError::PerClass { .. })
+        ));
     }
 }

@@ -47,7 +47,16 @@ fn scoring_a_frame_allocates_nothing() {
         head: Head::Softmax,
         dim: d,
         num_classes: 3,
-        classes: vec![ClassInfo { name: None, has_gmm: true, n_correct: None, n_fit: None, fit_set: None }; 3],
+        classes: vec![
+            ClassInfo {
+                name: None,
+                has_gmm: true,
+                n_correct: None,
+                n_fit: None,
+                fit_set: None
+            };
+            3
+        ],
         components: Some(3),
         fit: None,
         selection: vec![],
@@ -58,10 +67,14 @@ fn scoring_a_frame_allocates_nothing() {
     let logits: Vec<f32> = (0..100 * d).map(|i| (i % 11) as f32 - 5.0).collect();
     let mut out = vec![Verdict::default(); 100];
     let mut per_class = vec![0f32; 300];
-    scorer.score(&logits, &mut out, Some(&mut per_class)).unwrap(); // warm-up
+    scorer
+        .score(&logits, &mut out, Some(&mut per_class))
+        .unwrap(); // warm-up
     let before = ALLOCATIONS.load(Ordering::SeqCst);
     for _ in 0..100 {
-        scorer.score(&logits, &mut out, Some(&mut per_class)).unwrap();
+        scorer
+            .score(&logits, &mut out, Some(&mut per_class))
+            .unwrap();
         scorer.score(&logits, &mut out, None).unwrap();
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);

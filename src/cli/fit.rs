@@ -74,7 +74,11 @@ struct Components(Vec<usize>);
 
 /// "5", "3..15" (inclusive) or "3,5,8".
 fn parse_components(s: &str) -> Result<Components, String> {
-    let num = |t: &str| t.trim().parse::<usize>().map_err(|_| format!("\"{t}\" is not a whole number"));
+    let num = |t: &str| {
+        t.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("\"{t}\" is not a whole number"))
+    };
     let ks: Vec<usize> = if let Some((a, b)) = s.split_once("..") {
         let (a, b) = (num(a)?, num(b.trim_start_matches('='))?);
         if a > b {
@@ -104,6 +108,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             seed: a.seed,
         },
     };
+    let out_dir = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    anyhow::ensure!(
+        out_dir.is_dir(),
+        "--out {}: directory {} does not exist",
+        a.out.display(),
+        out_dir.display()
+    );
     let train = Detections::load(&a.train).context("reading the training set")?;
     let classes = settings.head.known_classes(train.dim);
     tracing::info!(rows = train.len(), dim = train.dim, classes, "training set");
@@ -111,14 +126,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let tick = || bar.inc(1);
     let mut model = match (&a.val, ks.len()) {
         (None, 1) => fit::fit_model(&train, ks[0], &settings, &tick)?,
-        (None, _) => bail!("choosing among {} component counts needs --val (or give one, e.g. --components 5)", ks.len()),
+        (None, _) => bail!(
+            "choosing among {} component counts needs --val (or give one, e.g. --components 5)",
+            ks.len()
+        ),
         (Some(val_path), _) => {
             let val = Detections::load(val_path).context("reading the validation set")?;
             let sel = fit::select(&train, &val, &ks, &settings, &tick)?;
             bar.finish_and_clear();
             println!("{:>4}  {:>10}", "k", "val AUROC");
             for row in &sel.table {
-                let mark = if row.k == sel.best_k { "  <- chosen" } else { "" };
+                let mark = if row.k == sel.best_k {
+                    "  <- chosen"
+                } else {
+                    ""
+                };
                 println!("{:>4}  {:>10.4}{mark}", row.k, row.val_auroc);
             }
             sel.model
@@ -130,7 +152,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     for (i, c) in model.meta().classes.iter().enumerate() {
         if !c.has_gmm {
-            tracing::warn!(class = i, correct = c.n_correct, "class has too few correct detections: no GMM, left out of the max");
+            tracing::warn!(
+                class = i,
+                correct = c.n_correct,
+                "class has too few correct detections: no GMM, left out of the max"
+            );
         }
     }
     model.save(&a.out)?;
@@ -146,7 +172,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
 fn with_names(model: Model, names: Vec<String>) -> anyhow::Result<Model> {
     if names.len() != model.num_classes() {
-        bail!("--class-names has {} names for {} known classes", names.len(), model.num_classes());
+        bail!(
+            "--class-names has {} names for {} known classes",
+            names.len(),
+            model.num_classes()
+        );
     }
     let mut meta = model.meta().clone();
     for (c, n) in meta.classes.iter_mut().zip(names) {

@@ -21,8 +21,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     println!("model      {}", a.model.display());
-    println!("producer   {} (format version {})", m.producer, m.format_version);
-    println!("head       {:?}, logit dimension D = {}, {} known classes", m.head, m.dim, m.num_classes);
+    println!(
+        "producer   {} (format version {})",
+        m.producer, m.format_version
+    );
+    println!(
+        "head       {:?}, logit dimension D = {}, {} known classes",
+        m.head, m.dim, m.num_classes
+    );
     let with = model.gmms().iter().filter(|g| g.is_some()).count();
     match m.components {
         Some(k) => println!("GMMs       {with} classes, k = {k} full-covariance components each"),
@@ -41,21 +47,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if !m.selection.is_empty() {
         println!("selection  k: validation AUROC (type 0 vs 1)");
         for r in &m.selection {
-            let mark = if Some(r.k) == m.components { "  <- chosen" } else { "" };
+            let mark = if Some(r.k) == m.components {
+                "  <- chosen"
+            } else {
+                ""
+            };
             println!("           {:>3}: {:.4}{mark}", r.k, r.val_auroc);
         }
     }
-    println!("\n{:>5}  {:<16} {:>4} {:>9} {:>7}  {:<12} weights", "class", "name", "k", "correct", "fit on", "fit set");
+    println!(
+        "\n{:>5}  {:<16} {:>4} {:>9} {:>7}  {:<12} weights",
+        "class", "name", "k", "correct", "fit on", "fit set"
+    );
     let opt = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
     for (i, (c, g)) in m.classes.iter().zip(model.gmms()).enumerate() {
         let weights = g.as_ref().map_or("no GMM".to_string(), |g| {
-            g.weights().iter().map(|w| format!("{w:.3}")).collect::<Vec<_>>().join(" ")
+            g.weights()
+                .iter()
+                .map(|w| format!("{w:.3}"))
+                .collect::<Vec<_>>()
+                .join(" ")
         });
         let rule = c.fit_set.map_or("-".to_string(), |r| format!("{r:?}"));
         println!(
             "{i:>5}  {:<16} {:>4} {:>9} {:>7}  {rule:<12} {weights}",
             c.name.as_deref().unwrap_or("-"),
-            g.as_ref().map_or("-".to_string(), |g| g.n_components().to_string()),
+            g.as_ref()
+                .map_or("-".to_string(), |g| g.n_components().to_string()),
             opt(c.n_correct),
             opt(c.n_fit),
         );

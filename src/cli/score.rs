@@ -39,6 +39,9 @@ fn finite(v: f32) -> Option<f64> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    // Open the output first: a bad path fails before any work.
+    let file =
+        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let model = Model::load(&a.model)?;
     let scorer = Scorer::new(&model)?;
     let input = Detections::load(&a.input).context("reading the detections to score")?;
@@ -60,19 +63,31 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         tracing::warn!(invalid, "rows with non-finite logits are reported invalid");
     }
     let out = Output {
-        max_log_likelihood: verdicts.iter().map(|v| finite(v.max_log_likelihood)).collect(),
-        best_class: verdicts.iter().map(|v| v.valid.then_some(v.best_class)).collect(),
+        max_log_likelihood: verdicts
+            .iter()
+            .map(|v| finite(v.max_log_likelihood))
+            .collect(),
+        best_class: verdicts
+            .iter()
+            .map(|v| v.valid.then_some(v.best_class))
+            .collect(),
         valid: verdicts.iter().map(|v| v.valid).collect(),
-        accept: scorer.has_threshold().then(|| verdicts.iter().map(|v| v.accept).collect()),
+        accept: scorer
+            .has_threshold()
+            .then(|| verdicts.iter().map(|v| v.accept).collect()),
         per_class: pc.map(|pc| {
             pc.chunks_exact(classes)
                 .zip(&verdicts)
-                .map(|(row, v)| row.iter().map(|&x| if v.valid { finite(x) } else { None }).collect())
+                .map(|(row, v)| {
+                    row.iter()
+                        .map(|&x| if v.valid { finite(x) } else { None })
+                        .collect()
+                })
                 .collect()
         }),
     };
-    let file = std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    serde_json::to_writer(std::io::BufWriter::new(file), &out).with_context(|| format!("writing {}", a.out.display()))?;
+    serde_json::to_writer(std::io::BufWriter::new(file), &out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
     let accepted = verdicts.iter().filter(|v| v.accept).count();
     match scorer.has_threshold() {
         true => println!("scored {n} detections ({invalid} invalid): {accepted} accepted, {} rejected", n - accepted),

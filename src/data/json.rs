@@ -24,18 +24,25 @@ pub(super) fn read(path: &Path) -> Result<Columns, DataError> {
         file: path.to_owned(),
         source,
     })?;
-    let raw: RawFile = serde_json::from_slice(&non_finite_to_null(&bytes)).map_err(|e| DataError::Json {
-        file: path.to_owned(),
-        message: e.to_string(),
-    })?;
+    let raw: RawFile =
+        serde_json::from_slice(&non_finite_to_null(&bytes)).map_err(|e| DataError::Json {
+            file: path.to_owned(),
+            message: e.to_string(),
+        })?;
     let logits = raw.logits.ok_or_else(|| DataError::MissingKey {
         file: path.to_owned(),
         key: "logits",
     })?;
-    let column = |v: Option<Vec<Option<f64>>>| v.map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect());
+    let column = |v: Option<Vec<Option<f64>>>| {
+        v.map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+    };
     Ok(Columns {
         row_lens: logits.iter().map(Vec::len).collect(),
-        logits: logits.into_iter().flatten().map(|x| x.unwrap_or(f64::NAN)).collect(),
+        logits: logits
+            .into_iter()
+            .flatten()
+            .map(|x| x.unwrap_or(f64::NAN))
+            .collect(),
         labels: column(raw.labels),
         types: column(raw.types),
         scores: column(raw.scores),

@@ -94,9 +94,14 @@ impl fmt::Display for Problem {
             }
             Problem::NotFinite => write!(f, "value is NaN, infinite or null"),
             Problem::NotInteger(v) => write!(f, "{v} is not a non-negative integer"),
-            Problem::UnknownType(t) => write!(f, "unknown detection type {t} (expected 0, 1, 2 or 3)"),
+            Problem::UnknownType(t) => {
+                write!(f, "unknown detection type {t} (expected 0, 1, 2 or 3)")
+            }
             Problem::LabelOutOfRange { label, classes } => {
-                write!(f, "label {label} is out of range for {classes} known classes")
+                write!(
+                    f,
+                    "label {label} is out of range for {classes} known classes"
+                )
             }
         }
     }
@@ -180,7 +185,14 @@ impl Detections {
                 return Err(row_err("logits", row, Problem::EmptyRow));
             }
             if len != dim {
-                return Err(row_err("logits", row, Problem::Ragged { got: len, expected: dim }));
+                return Err(row_err(
+                    "logits",
+                    row,
+                    Problem::Ragged {
+                        got: len,
+                        expected: dim,
+                    },
+                ));
             }
         }
         for (key, col) in [
@@ -213,7 +225,12 @@ impl Detections {
                 .collect()
         };
         let labels = match c.labels {
-            Some(v) => Some(integers("labels", v)?.into_iter().map(|l| l as usize).collect()),
+            Some(v) => Some(
+                integers("labels", v)?
+                    .into_iter()
+                    .map(|l| l as usize)
+                    .collect(),
+            ),
             None => None,
         };
         let types = match c.types {
@@ -222,7 +239,8 @@ impl Detections {
                     .into_iter()
                     .enumerate()
                     .map(|(row, t)| {
-                        DetectionType::from_code(t).ok_or_else(|| row_err("type", row, Problem::UnknownType(t)))
+                        DetectionType::from_code(t)
+                            .ok_or_else(|| row_err("type", row, Problem::UnknownType(t)))
                     })
                     .collect::<Result<_, _>>()?,
             ),
@@ -256,7 +274,12 @@ impl Detections {
         }
     }
 
-    fn first_non_finite(&self, key: &'static str, values: &[f64], width: usize) -> Result<(), DataError> {
+    fn first_non_finite(
+        &self,
+        key: &'static str,
+        values: &[f64],
+        width: usize,
+    ) -> Result<(), DataError> {
         match values.iter().position(|v| !v.is_finite()) {
             Some(i) => Err(DataError::Row {
                 file: self.file.clone(),
@@ -287,7 +310,10 @@ impl Detections {
 
     /// Labels, each below `classes`.
     pub fn require_labels(&self, classes: usize) -> Result<&[usize], DataError> {
-        let labels = self.labels.as_deref().ok_or_else(|| self.missing("labels"))?;
+        let labels = self
+            .labels
+            .as_deref()
+            .ok_or_else(|| self.missing("labels"))?;
         if let Some(row) = labels.iter().position(|&l| l >= classes) {
             return Err(DataError::Row {
                 file: self.file.clone(),
@@ -313,16 +339,29 @@ mod tests {
 
     #[test]
     fn detects_ragged_empty_and_length_mismatch() {
-        let e = Detections::from_rows("t.json", &[vec![1.0, 2.0], vec![1.0]], None, None, None, None)
-            .unwrap_err();
-        assert_eq!(e.to_string(), "t.json: key \"logits\", row 1: 1 values, but row 0 has 2 (ragged logits)");
+        let e = Detections::from_rows(
+            "t.json",
+            &[vec![1.0, 2.0], vec![1.0]],
+            None,
+            None,
+            None,
+            None,
+        )
+        .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "t.json: key \"logits\", row 1: 1 values, but row 0 has 2 (ragged logits)"
+        );
         let e = Detections::from_rows("t.json", &[vec![]], None, None, None, None).unwrap_err();
         assert!(e.to_string().contains("row 0: empty logit row"));
         let e = Detections::from_rows("t.json", &[], None, None, None, None).unwrap_err();
         assert!(matches!(e, DataError::Empty { .. }));
         let e = Detections::from_rows("t.json", &[vec![1.0]], Some(vec![0, 1]), None, None, None)
             .unwrap_err();
-        assert_eq!(e.to_string(), "t.json: key \"labels\" has 2 rows but \"logits\" has 1");
+        assert_eq!(
+            e.to_string(),
+            "t.json: key \"labels\" has 2 rows but \"logits\" has 1"
+        );
     }
 
     #[test]
@@ -336,11 +375,26 @@ mod tests {
             None,
         )
         .unwrap();
-        assert!(d.require_finite_logits().unwrap_err().to_string().contains("row 1: value is NaN"));
-        assert!(d.require_column("scores").unwrap_err().to_string().contains("\"scores\", row 2"));
-        assert!(d.require_column("ious").unwrap_err().to_string().contains("missing key \"ious\""));
+        assert!(d
+            .require_finite_logits()
+            .unwrap_err()
+            .to_string()
+            .contains("row 1: value is NaN"));
+        assert!(d
+            .require_column("scores")
+            .unwrap_err()
+            .to_string()
+            .contains("\"scores\", row 2"));
+        assert!(d
+            .require_column("ious")
+            .unwrap_err()
+            .to_string()
+            .contains("missing key \"ious\""));
         let e = d.require_labels(2).unwrap_err().to_string();
-        assert!(e.contains("\"labels\", row 1: label 3 is out of range for 2"), "{e}");
+        assert!(
+            e.contains("\"labels\", row 1: label 3 is out of range for 2"),
+            "{e}"
+        );
         assert!(d.require_types().is_err());
     }
 }

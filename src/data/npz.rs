@@ -18,7 +18,7 @@ pub(super) fn read(path: &Path) -> Result<Columns, DataError> {
         file: path.to_owned(),
         source,
     })?;
-    let mut column = |key: &'static str| -> Result<Option<(Vec<u64>, Vec<f64>)>, DataError> {
+    let mut column = |key: &'static str| -> Result<Option<Array>, DataError> {
         match archive.by_name(key) {
             Ok(None) => Ok(None),
             Ok(Some(npy)) => {
@@ -38,7 +38,10 @@ pub(super) fn read(path: &Path) -> Result<Columns, DataError> {
         key: "logits",
     })?;
     if shape.len() != 2 {
-        return Err(err("logits", format!("expected a 2-D array, got shape {shape:?}")));
+        return Err(err(
+            "logits",
+            format!("expected a 2-D array, got shape {shape:?}"),
+        ));
     }
     let (n, d) = (shape[0] as usize, shape[1] as usize);
     let mut one_d = |key: &'static str| -> Result<Option<Vec<f64>>, DataError> {
@@ -58,6 +61,9 @@ pub(super) fn read(path: &Path) -> Result<Columns, DataError> {
     })
 }
 
+/// Shape and row-major values of one array.
+type Array = (Vec<u64>, Vec<f64>);
+
 /// Reads any plain numeric dtype as f64 (integers up to 2^53 are exact).
 fn as_f64<R: std::io::Read>(npy: NpyFile<R>) -> Result<Vec<f64>, String> {
     let dtype = npy.dtype();
@@ -67,16 +73,66 @@ fn as_f64<R: std::io::Read>(npy: NpyFile<R>) -> Result<Vec<f64>, String> {
     let io = |e: std::io::Error| e.to_string();
     Ok(match (ts.type_char(), ts.size_field()) {
         (TypeChar::Float, 8) => npy.into_vec::<f64>().map_err(io)?,
-        (TypeChar::Float, 4) => npy.into_vec::<f32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Int, 8) => npy.into_vec::<i64>().map_err(io)?.into_iter().map(|v| v as f64).collect(),
-        (TypeChar::Int, 4) => npy.into_vec::<i32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Int, 2) => npy.into_vec::<i16>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Int, 1) => npy.into_vec::<i8>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Uint, 8) => npy.into_vec::<u64>().map_err(io)?.into_iter().map(|v| v as f64).collect(),
-        (TypeChar::Uint, 4) => npy.into_vec::<u32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Uint, 2) => npy.into_vec::<u16>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Uint, 1) => npy.into_vec::<u8>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (TypeChar::Bool, 1) => npy.into_vec::<bool>().map_err(io)?.into_iter().map(|b| b as u8 as f64).collect(),
+        (TypeChar::Float, 4) => npy
+            .into_vec::<f32>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Int, 8) => npy
+            .into_vec::<i64>()
+            .map_err(io)?
+            .into_iter()
+            .map(|v| v as f64)
+            .collect(),
+        (TypeChar::Int, 4) => npy
+            .into_vec::<i32>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Int, 2) => npy
+            .into_vec::<i16>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Int, 1) => npy
+            .into_vec::<i8>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Uint, 8) => npy
+            .into_vec::<u64>()
+            .map_err(io)?
+            .into_iter()
+            .map(|v| v as f64)
+            .collect(),
+        (TypeChar::Uint, 4) => npy
+            .into_vec::<u32>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Uint, 2) => npy
+            .into_vec::<u16>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Uint, 1) => npy
+            .into_vec::<u8>()
+            .map_err(io)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Bool, 1) => npy
+            .into_vec::<bool>()
+            .map_err(io)?
+            .into_iter()
+            .map(|b| b as u8 as f64)
+            .collect(),
         _ => return Err(format!("unsupported dtype {}", dtype.descr())),
     })
 }

@@ -93,7 +93,13 @@ mod tests {
         let mut s = 0.0;
         for p in pos {
             for n in neg {
-                s += if p > n { 1.0 } else if p == n { 0.5 } else { 0.0 };
+                s += if p > n {
+                    1.0
+                } else if p == n {
+                    0.5
+                } else {
+                    0.0
+                };
             }
         }
         s / (pos.len() * neg.len()) as f64
@@ -124,6 +130,9 @@ mod tests {
     #[test]
     fn needs_both_classes_and_finite_scores() {
         assert!(matches!(auroc(&[1.0], &[]), Err(RocError::OneClass { .. })));
-        assert!(matches!(auroc(&[f64::NAN], &[1.0]), Err(RocError::NotFinite(_))));
+        assert!(matches!(
+            auroc(&[f64::NAN], &[1.0]),
+            Err(RocError::NotFinite(_))
+        ));
     }
 }

@@ -66,15 +66,37 @@ mod tests {
         let ious = vec![0.9, 0.6, 0.95, 0.59, 0.9, 0.5, 0.9, 0.9, 0.9];
         let scores = vec![0.9, 0.7, 0.8, 0.99, 0.9, 0.9, 0.69, 0.9, 0.9];
         let rows: Vec<Vec<f64>> = (0..9).map(|i| vec![i as f64, 0.0, 1.0]).collect();
-        let d = Detections::from_rows("t", &rows, Some(labels), None, Some(scores), Some(ious)).unwrap();
+        let d = Detections::from_rows("t", &rows, Some(labels), None, Some(scores), Some(ious))
+            .unwrap();
         let s = FitSettings {
             head: Head::Sigmoid,
             ..Default::default()
         };
         let t = Training::check(&d, s.head).unwrap();
         let sets = fit_sets(&t, 1, &s);
-        assert_eq!(sets[0], ClassFitSet { n_correct: 4, rows: vec![0, 1, 2], rule: FitSetRule::Thresholds });
-        assert_eq!(sets[1], ClassFitSet { n_correct: 3, rows: vec![4, 5, 6], rule: FitSetRule::AllCorrect });
-        assert_eq!(sets[2], ClassFitSet { n_correct: 2, rows: vec![], rule: FitSetRule::TooFew });
+        assert_eq!(
+            sets[0],
+            ClassFitSet {
+                n_correct: 4,
+                rows: vec![0, 1, 2],
+                rule: FitSetRule::Thresholds
+            }
+        );
+        assert_eq!(
+            sets[1],
+            ClassFitSet {
+                n_correct: 3,
+                rows: vec![4, 5, 6],
+                rule: FitSetRule::AllCorrect
+            }
+        );
+        assert_eq!(
+            sets[2],
+            ClassFitSet {
+                n_correct: 2,
+                rows: vec![],
+                rule: FitSetRule::TooFew
+            }
+        );
     }
 }

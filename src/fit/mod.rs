@@ -94,37 +94,57 @@ impl<'a> Training<'a> {
     }
 }
 
+/// The fit sets and class GMMs at one k (`None` where a class gets no GMM).
+pub(crate) struct FittedK {
+    pub sets: Vec<ClassFitSet>,
+    pub gmms: Vec<Option<Gmm>>,
+}
+
 /// Fits one class GMM per fit set for each k in `ks`, in parallel over (k, class).
-/// Result `[ki][class]`, `None` where the class gets no GMM at that k.
 pub(crate) fn fit_all(
     train: &Training,
     ks: &[usize],
     s: &FitSettings,
     progress: Progress,
-) -> Result<Vec<(Vec<ClassFitSet>, Vec<Option<Gmm>>)>, PipelineError> {
+) -> Result<Vec<FittedK>, PipelineError> {
     let sets: Vec<Vec<ClassFitSet>> = ks.iter().map(|&k| fit_sets(train, k, s)).collect();
     let jobs: Vec<(usize, usize)> = (0..ks.len())
         .flat_map(|ki| (0..train.classes).map(move |c| (ki, c)))
         .filter(|&(ki, c)| !sets[ki][c].rows.is_empty())
         .collect();
-    let fitted: Vec<Result<((usize, usize), Gmm), PipelineError>> = jobs
+    let fitted: Vec<Result<(usize, usize, Gmm), PipelineError>> = jobs
         .par_iter()
         .map(|&(ki, c)| {
             let k = ks[ki];
-            let points: Vec<f64> = sets[ki][c].rows.iter().flat_map(|&r| train.set.row(r)).copied().collect();
-            let r = gmm::fit(&points, train.set.dim, k, &s.em).map_err(|source| PipelineError::Class { class: c, k, source });
+            let points: Vec<f64> = sets[ki][c]
+                .rows
+                .iter()
+                .flat_map(|&r| train.set.row(r))
+                .copied()
+                .collect();
+            let r =
+                gmm::fit(&points, train.set.dim, k, &s.em).map_err(|source| PipelineError::Class {
+                    class: c,
+                    k,
+                    source,
+                });
             progress();
-            r.map(|r| ((ki, c), r.gmm))
+            r.map(|r| (ki, c, r.gmm))
         })
         .collect();
-    let mut out: Vec<(Vec<ClassFitSet>, Vec<Option<Gmm>>)> =
-        sets.into_iter().map(|s| (s, vec![None; train.classes])).collect();
+    let mut out: Vec<FittedK> = sets
+        .into_iter()
+        .map(|sets| FittedK {
+            sets,
+            gmms: vec![None; train.classes],
+        })
+        .collect();
     for r in fitted {
-        let ((ki, c), g) = r?;
-        out[ki].1[c] = Some(g);
+        let (ki, c, g) = r?;
+        out[ki].gmms[c] = Some(g);
     }
-    for (ki, (_, gmms)) in out.iter().enumerate() {
-        if gmms.iter().all(Option::is_none) {
+    for (ki, f) in out.iter().enumerate() {
+        if f.gmms.iter().all(Option::is_none) {
             return Err(PipelineError::NoGmm { need: ks[ki] + 2 });
         }
     }
@@ -132,18 +152,22 @@ pub(crate) fn fit_all(
 }
 
 /// Fits every class at one `k`.
-pub fn fit_model(train: &Detections, k: usize, s: &FitSettings, progress: Progress) -> Result<Model, PipelineError> {
+pub fn fit_model(
+    train: &Detections,
+    k: usize,
+    s: &FitSettings,
+    progress: Progress,
+) -> Result<Model, PipelineError> {
     let t = Training::check(train, s.head)?;
-    let (sets, gmms) = fit_all(&t, &[k], s, progress)?.pop().expect("one k");
-    Ok(build_model(&t, k, &[k], sets, gmms, s, Vec::new()))
+    let f = fit_all(&t, &[k], s, progress)?.pop().expect("one k");
+    Ok(build_model(&t, k, &[k], f, s, Vec::new()))
 }
 
 pub(crate) fn build_model(
     t: &Training,
     k: usize,
     tried: &[usize],
-    sets: Vec<ClassFitSet>,
-    gmms: Vec<Option<Gmm>>,
+    FittedK { sets, gmms }: FittedK,
     s: &FitSettings,
     selection: Vec<crate::model::SelectionRow>,
 ) -> Model {

@@ -19,9 +19,23 @@ pub struct Selection {
 /// Validation AUROC of a model: type 0 positives, type 1 negatives, reference f64 scores.
 pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, PipelineError> {
     let types = val.require_types()?;
-    let scores: Vec<f64> = (0..val.len()).into_par_iter().map(|i| model.max_log_likelihood(val.row(i)).0).collect();
-    let pick = |t| scores.iter().zip(types).filter(|(_, &ty)| ty == t).map(|(s, _)| *s).collect::<Vec<_>>();
-    auroc(&pick(DetectionType::Correct), &pick(DetectionType::Misclassified)).map_err(|e| PipelineError::Validation {
+    let scores: Vec<f64> = (0..val.len())
+        .into_par_iter()
+        .map(|i| model.max_log_likelihood(val.row(i)).0)
+        .collect();
+    let pick = |t| {
+        scores
+            .iter()
+            .zip(types)
+            .filter(|(_, &ty)| ty == t)
+            .map(|(s, _)| *s)
+            .collect::<Vec<_>>()
+    };
+    auroc(
+        &pick(DetectionType::Correct),
+        &pick(DetectionType::Misclassified),
+    )
+    .map_err(|e| PipelineError::Validation {
         file: val.file.clone(),
         message: format!("type 0 against type 1: {e}"),
     })
@@ -50,8 +64,8 @@ pub fn select(
     val.require_types()?;
     let mut best: Option<(f64, usize, Model)> = None;
     let mut table = Vec::with_capacity(ks.len());
-    for (&k, (sets, gmms)) in ks.iter().zip(fit_all(&t, ks, s, progress)?) {
-        let model = build_model(&t, k, ks, sets, gmms, s, Vec::new());
+    for (&k, fitted) in ks.iter().zip(fit_all(&t, ks, s, progress)?) {
+        let model = build_model(&t, k, ks, fitted, s, Vec::new());
         let val_auroc = validation_auroc(&model, val)?;
         table.push(SelectionRow { k, val_auroc });
         if best.as_ref().is_none_or(|b| val_auroc > b.0) {
@@ -62,5 +76,9 @@ pub fn select(
     let mut meta = model.meta().clone();
     meta.selection = table.clone();
     let model = Model::new(meta, model.gmms().to_vec()).expect("only the table changed");
-    Ok(Selection { table, best_k, model })
+    Ok(Selection {
+        table,
+        best_k,
+        model,
+    })
 }

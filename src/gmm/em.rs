@@ -57,7 +57,7 @@ pub struct FitReport {
 /// Parameters in the shape EM works on.
 struct Params {
     weights: Vec<f64>,
-    means: DMatrix<f64>,               // k x d
+    means: DMatrix<f64>,                // k x d
     precisions_chol: Vec<DMatrix<f64>>, // k of d x d, upper triangular
 }
 
@@ -65,7 +65,9 @@ struct Params {
 pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitReport, FitError> {
     let n = points.len() / dim.max(1);
     if dim == 0 || k == 0 || s.n_init == 0 || s.max_iter == 0 {
-        return Err(FitError::Settings("dim, k, n_init and max_iter must be >= 1"));
+        return Err(FitError::Settings(
+            "dim, k, n_init and max_iter must be >= 1",
+        ));
     }
     if !(s.tol >= 0.0 && s.reg_covar >= 0.0) {
         return Err(FitError::Settings("tol and reg_covar must be >= 0"));
@@ -98,7 +100,10 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
                 break;
             }
         }
-        if best.as_ref().is_none_or(|b| lower_bound > b.1 || b.1 == f64::NEG_INFINITY) {
+        if best
+            .as_ref()
+            .is_none_or(|b| lower_bound > b.1 || b.1 == f64::NEG_INFINITY)
+        {
             best = Some((params, lower_bound, n_iter, converged));
         }
     }
@@ -169,7 +174,7 @@ fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Param
     let weights = nk.iter().map(|v| v / total).collect();
     let mut precisions_chol = Vec::with_capacity(k);
     let mut diff = DMatrix::zeros(n, d);
-    for c in 0..k {
+    for (c, &nk_c) in nk.iter().enumerate() {
         diff.copy_from(x);
         for mut row in diff.row_iter_mut() {
             row -= means.row(c);
@@ -178,11 +183,12 @@ fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Param
         for (mut row, r) in weighted.row_iter_mut().zip(resp.column(c).iter()) {
             row *= *r;
         }
-        let mut cov = weighted.tr_mul(&diff) / nk[c];
+        let mut cov = weighted.tr_mul(&diff) / nk_c;
         for i in 0..d {
             cov[(i, i)] += reg_covar;
         }
-        precisions_chol.push(precision_cholesky(cov).ok_or(FitError::IllConditioned { component: c })?);
+        precisions_chol
+            .push(precision_cholesky(cov).ok_or(FitError::IllConditioned { component: c })?);
     }
     Ok(Params {
         weights,
@@ -235,7 +241,11 @@ mod tests {
         };
         let mut pts = Vec::new();
         for i in 0..n {
-            let (cx, cy, s) = if i % 4 == 0 { (8.0, 8.0, 0.5) } else { (0.0, 0.0, 1.0) };
+            let (cx, cy, s) = if i % 4 == 0 {
+                (8.0, 8.0, 0.5)
+            } else {
+                (0.0, 0.0, 1.0)
+            };
             pts.push(cx + s * gauss());
             pts.push(cy + s * gauss());
         }
@@ -249,11 +259,18 @@ mod tests {
         assert!(r.converged);
         let g = &r.gmm;
         let small = if g.mean(0)[0] > 4.0 { 0 } else { 1 };
-        assert!((g.weights()[small] - 0.25).abs() < 0.02, "{:?}", g.weights());
+        assert!(
+            (g.weights()[small] - 0.25).abs() < 0.02,
+            "{:?}",
+            g.weights()
+        );
         assert!((g.mean(small)[0] - 8.0).abs() < 0.1 && (g.mean(1 - small)[1]).abs() < 0.1);
         // Precision-Cholesky diagonal of an isotropic sigma is 1/sigma.
         let p = g.precision_cholesky(small);
-        assert!((p[0] - 2.0).abs() < 0.15 && (p[3] - 2.0).abs() < 0.15, "{p:?}");
+        assert!(
+            (p[0] - 2.0).abs() < 0.15 && (p[3] - 2.0).abs() < 0.15,
+            "{p:?}"
+        );
         // The lower bound is the mean log-likelihood before the final M-step: close to the final one.
         assert!((r.lower_bound - g.mean_log_likelihood(&pts)).abs() < 1e-3);
     }
@@ -307,7 +324,10 @@ mod tests {
             reg_covar: 0.0,
             ..Default::default()
         };
-        assert!(matches!(fit(&pts, 2, 2, &s), Err(FitError::IllConditioned { .. })));
+        assert!(matches!(
+            fit(&pts, 2, 2, &s),
+            Err(FitError::IllConditioned { .. })
+        ));
         // The default regularisation makes the same data fittable.
         assert!(fit(&pts, 2, 2, &EmSettings::default()).is_ok());
     }

@@ -106,7 +106,10 @@ fn assign(points: &[f64], dim: usize, centres: &[f64], labels: &mut [usize]) -> 
             .chunks_exact(dim)
             .map(|c| sq_dist(x, c))
             .enumerate()
-            .fold((0, f64::INFINITY), |b, (j, d)| if d < b.1 { (j, d) } else { b })
+            .fold(
+                (0, f64::INFINITY),
+                |b, (j, d)| if d < b.1 { (j, d) } else { b },
+            )
             .0;
         changed |= *l != best;
         *l = best;
@@ -205,7 +208,15 @@ mod tests {
         // Greedy seeding on well-separated blobs lands one centre in each blob.
         let mut blobs_hit: Vec<usize> = a
             .chunks(2)
-            .map(|c| if c[0] > 5.0 { 1 } else if c[1] > 5.0 { 2 } else { 0 })
+            .map(|c| {
+                if c[0] > 5.0 {
+                    1
+                } else if c[1] > 5.0 {
+                    2
+                } else {
+                    0
+                }
+            })
             .collect();
         blobs_hit.sort();
         assert_eq!(blobs_hit, vec![0, 1, 2]);

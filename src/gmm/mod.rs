@@ -56,7 +56,11 @@ impl Gmm {
         }
         for (what, got, expected) in [
             ("means", means.len(), k * dim),
-            ("precisions_cholesky", precisions_cholesky.len(), k * dim * dim),
+            (
+                "precisions_cholesky",
+                precisions_cholesky.len(),
+                k * dim * dim,
+            ),
         ] {
             if got != expected {
                 return Err(GmmError::Shape {
@@ -81,9 +85,8 @@ impl Gmm {
         }
         for c in 0..k {
             let p = &precisions_cholesky[c * dim * dim..(c + 1) * dim * dim];
-            let ok = (0..dim).all(|i| {
-                p[i * dim + i] > 0.0 && (0..i).all(|j| p[i * dim + j] == 0.0)
-            });
+            let ok =
+                (0..dim).all(|i| p[i * dim + i] > 0.0 && (0..i).all(|j| p[i * dim + j] == 0.0));
             if !ok {
                 return Err(GmmError::NotTriangular { component: c });
             }

@@ -52,6 +52,9 @@ mod tests {
         // np.random.RandomState(0).choice(10, p=np.ones(10) / 10) == 5
         assert_eq!(NumpyRandomState::new(0).choice_uniform(10), 5);
         // np.random.RandomState(42).random_sample()
-        assert_eq!(NumpyRandomState::new(42).random_sample(), 0.3745401188473625);
+        assert_eq!(
+            NumpyRandomState::new(42).random_sample(),
+            0.3745401188473625
+        );
     }
 }

@@ -1,4 +1,5 @@
 //! Shared by the integration tests: where the generated fixtures are.
+#![allow(dead_code)] // each test crate uses a part
 
 use std::path::PathBuf;
 
@@ -7,7 +8,9 @@ use std::path::PathBuf;
 pub fn sklearn_fixtures() -> PathBuf {
     let dir = std::env::var_os("GMMDET_FIXTURES")
         .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/sklearn"));
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/sklearn")
+        });
     assert!(
         dir.join("expected.json").exists(),
         "no fixtures in {}: run scripts/test, or .venv/bin/python tests/fixtures/gen_sklearn.py {}",
@@ -23,5 +26,9 @@ pub fn expected() -> serde_json::Value {
 }
 
 pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap_or(f64::NEG_INFINITY)).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap_or(f64::NEG_INFINITY))
+        .collect()
 }

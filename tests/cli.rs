@@ -1,0 +1,436 @@
+//! The `gmmdet` binary as a user meets it: fit, score, inspect, and every bad-input error.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::sklearn_fixtures;
+use gmmdet::data::Detections;
+use gmmdet::{Model, Scorer, Verdict};
+use serde_json::Value;
+
+struct Run {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+fn gmmdet(args: &[&str]) -> Run {
+    let out = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(args)
+        .output()
+        .unwrap();
+    Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn fixture(name: &str) -> PathBuf {
+    sklearn_fixtures().join(name)
+}
+
+/// Asserts a failed run whose stderr is exactly one `error:` line containing every `needle`.
+fn assert_error(r: &Run, needles: &[&str]) {
+    assert_eq!(r.code, 1, "stderr: {}", r.stderr);
+    let lines: Vec<&str> = r.stderr.lines().collect();
+    assert_eq!(lines.len(), 1, "one line: {:?}", r.stderr);
+    assert!(lines[0].starts_with("error: "), "{}", lines[0]);
+    for n in needles {
+        assert!(lines[0].contains(n), "{:?} not in {}", n, lines[0]);
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn fit_select_score_inspect() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.safetensors");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&fixture("train.json")),
+        "--val",
+        s(&fixture("val.json")),
+        "--out",
+        s(&model),
+        "--components",
+        "3..5",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stdout.contains("val AUROC") && r.stdout.contains("<- chosen"),
+        "{}",
+        r.stdout
+    );
+    assert_eq!(
+        r.stdout.lines().filter(|l| l.contains("0.")).count(),
+        3,
+        "one table row per k: {}",
+        r.stdout
+    );
+
+    let r = gmmdet(&["inspect", s(&model)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    for want in [
+        "head       Softmax, logit dimension D = 7, 6 known classes",
+        "k = 3",
+        "TooFew",
+        "AllCorrect",
+        "no GMM",
+    ] {
+        assert!(r.stdout.contains(want), "{want:?} not in\n{}", r.stdout);
+    }
+    let meta: Value =
+        serde_json::from_str(&gmmdet(&["inspect", "--json", s(&model)]).stdout).unwrap();
+    assert_eq!(meta["selection"].as_array().unwrap().len(), 3);
+    assert_eq!(meta["classes"][5]["has_gmm"], false);
+
+    let out = dir.path().join("scores.json");
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&model),
+        "--input",
+        s(&fixture("test.json")),
+        "--out",
+        s(&out),
+        "--per-class",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!(got.get("accept").is_none(), "no threshold, no accept key");
+    // Equal to the library's Scorer on the same logits.
+    let m = Model::load(&model).unwrap();
+    let test = Detections::load(&fixture("test.json")).unwrap();
+    let x: Vec<f32> = test.logits.iter().map(|&v| v as f32).collect();
+    let mut v = vec![Verdict::default(); test.len()];
+    Scorer::new(&m).unwrap().score(&x, &mut v, None).unwrap();
+    let lls = got["max_log_likelihood"].as_array().unwrap();
+    assert_eq!(lls.len(), test.len());
+    for (i, want) in v.iter().enumerate() {
+        assert_eq!(lls[i].as_f64().unwrap(), want.max_log_likelihood as f64);
+        assert_eq!(
+            got["best_class"][i].as_u64().unwrap(),
+            want.best_class as u64
+        );
+        assert_eq!(got["per_class"][i].as_array().unwrap().len(), 6);
+        assert!(got["per_class"][i][5].is_null(), "class 5 has no GMM");
+    }
+}
+
+#[test]
+fn fitting_is_deterministic_and_seeded() {
+    let dir = tempfile::tempdir().unwrap();
+    let fit = |name: &str, seed: &str| {
+        let p = dir.path().join(name);
+        let r = gmmdet(&[
+            "fit",
+            "--train",
+            s(&fixture("train.npz")),
+            "--out",
+            s(&p),
+            "--components",
+            "5",
+            "--seed",
+            seed,
+        ]);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        std::fs::read(p).unwrap()
+    };
+    assert_eq!(fit("a", "0"), fit("b", "0"));
+    assert_ne!(fit("a", "0"), fit("c", "1"));
+}
+
+#[test]
+fn nan_rows_are_invalid_and_the_rest_scored() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("o.json");
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--input",
+        s(&fixture("score_nan.json")),
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let valid: Vec<bool> = got["valid"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_bool().unwrap())
+        .collect();
+    assert_eq!(valid, [true, false, true, true, false, true]);
+    assert!(got["max_log_likelihood"][1].is_null() && got["best_class"][4].is_null());
+    assert!(got["max_log_likelihood"][0].as_f64().unwrap() < 0.0);
+}
+
+#[test]
+fn bad_training_inputs_name_file_key_and_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = d.join("m");
+    let fit = |train: &Path| {
+        gmmdet(&[
+            "fit",
+            "--train",
+            s(train),
+            "--out",
+            s(&out),
+            "--components",
+            "1",
+            "--head",
+            "sigmoid",
+        ])
+    };
+    let cases = [
+        (
+            "ragged.json",
+            r#"{"logits": [[1, 2], [1]], "labels": [0, 0], "scores": [1, 1], "ious": [1, 1]}"#,
+            vec!["ragged.json", "\"logits\"", "row 1", "ragged"],
+        ),
+        (
+            "empty_row.json",
+            r#"{"logits": [[]], "labels": [0], "scores": [1], "ious": [1]}"#,
+            vec!["\"logits\"", "row 0", "empty logit row"],
+        ),
+        (
+            "empty.json",
+            r#"{"logits": [], "labels": [], "scores": [], "ious": []}"#,
+            vec!["empty.json", "no rows"],
+        ),
+        (
+            "len.json",
+            r#"{"logits": [[1, 2]], "labels": [0, 1], "scores": [1], "ious": [1]}"#,
+            vec!["\"labels\" has 2 rows but \"logits\" has 1"],
+        ),
+        (
+            "nan.json",
+            r#"{"logits": [[1, 2], [NaN, 1]], "labels": [0, 0], "scores": [1, 1], "ious": [1, 1]}"#,
+            vec!["\"logits\", row 1", "NaN"],
+        ),
+        (
+            "inf_score.json",
+            r#"{"logits": [[1, 2]], "labels": [0], "scores": [Infinity], "ious": [1]}"#,
+            vec!["\"scores\", row 0"],
+        ),
+        (
+            "label.json",
+            r#"{"logits": [[1, 2], [2, 1]], "labels": [0, 2], "scores": [1, 1], "ious": [1, 1]}"#,
+            vec!["\"labels\", row 1", "label 2 is out of range for 2"],
+        ),
+        (
+            "frac.json",
+            r#"{"logits": [[1, 2]], "labels": [0.5], "scores": [1], "ious": [1]}"#,
+            vec!["\"labels\", row 0", "0.5 is not a non-negative integer"],
+        ),
+        (
+            "nolabels.json",
+            r#"{"logits": [[1, 2]], "scores": [1], "ious": [1]}"#,
+            vec!["missing key \"labels\""],
+        ),
+        (
+            "nologits.json",
+            r#"{"labels": [0]}"#,
+            vec!["missing key \"logits\""],
+        ),
+        (
+            "notjson.json",
+            "{ this is not json",
+            vec!["notjson.json", "not an associated-detections JSON object"],
+        ),
+        ("x.csv", "1,2", vec!["x.csv", "expected .json or .npz"]),
+    ];
+    for (name, text, needles) in cases {
+        let r = fit(&write(d, name, text));
+        assert_error(&r, &needles);
+    }
+    assert_error(
+        &fit(&d.join("absent.json")),
+        &["absent.json", "No such file"],
+    );
+    assert_error(&fit(&write(d, "bad.npz", "not a zip")), &["bad.npz"]);
+}
+
+#[test]
+fn bad_validation_and_settings_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = d.join("m");
+    let train = fixture("train.json");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&out),
+        "--components",
+        "3..4",
+    ]);
+    assert_error(&r, &["needs --val"]);
+    let val = write(
+        d,
+        "v.json",
+        r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [4]}"#,
+    );
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--val",
+        s(&val),
+        "--out",
+        s(&out),
+        "--components",
+        "3..4",
+    ]);
+    assert_error(
+        &r,
+        &["v.json", "\"type\", row 0", "unknown detection type 4"],
+    );
+    let val = write(d, "v2.json", r#"{"logits": [[1, 2, 3]], "type": [0]}"#);
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--val",
+        s(&val),
+        "--out",
+        s(&out),
+        "--components",
+        "3..4",
+    ]);
+    assert_error(&r, &["v2.json", "logit dimension 3", "has 7"]);
+    let val = write(
+        d,
+        "v3.json",
+        r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [0]}"#,
+    );
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--val",
+        s(&val),
+        "--out",
+        s(&out),
+        "--components",
+        "3..4",
+    ]);
+    assert_error(
+        &r,
+        &[
+            "v3.json",
+            "type 0 against type 1",
+            "at least one positive and one negative",
+        ],
+    );
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&out),
+        "--components",
+        "9..3",
+    ]);
+    assert_eq!(r.code, 2, "clap rejects the flag: {}", r.stderr);
+    assert!(r.stderr.contains("empty range"));
+}
+
+#[test]
+fn ill_conditioned_class_names_class_and_k_and_suggests_reg_covar() {
+    let dir = tempfile::tempdir().unwrap();
+    // Class 1's detections all lie on a line in 2-D: singular without regularisation.
+    let rows: Vec<String> = (0..30)
+        .map(|i| {
+            if i < 15 {
+                format!("[{}, {}]", i % 5, (i * 7) % 3)
+            } else {
+                format!("[{i}, {}]", 2 * i)
+            }
+        })
+        .collect();
+    let labels: Vec<&str> = (0..30).map(|i| if i < 15 { "0" } else { "1" }).collect();
+    let text = format!(
+        r#"{{"logits": [{}], "labels": [{}], "scores": [{}], "ious": [{}]}}"#,
+        rows.join(","),
+        labels.join(","),
+        vec!["0.9"; 30].join(","),
+        vec!["0.9"; 30].join(",")
+    );
+    let train = write(dir.path(), "t.json", &text);
+    let out = dir.path().join("m");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&out),
+        "--components",
+        "2",
+        "--head",
+        "sigmoid",
+        "--reg-covar",
+        "0",
+    ]);
+    assert_error(&r, &["class 1, k = 2", "--reg-covar"]);
+    assert!(!out.exists(), "no model written on failure");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&out),
+        "--components",
+        "2",
+        "--head",
+        "sigmoid",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+}
+
+#[test]
+fn corrupt_models_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = std::fs::read(fixture("sk_k5.safetensors")).unwrap();
+    let truncated = write(dir.path(), "t.safetensors", "");
+    std::fs::write(&truncated, &good[..good.len() / 2]).unwrap();
+    let out = dir.path().join("o.json");
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&truncated),
+        "--input",
+        s(&fixture("test.json")),
+        "--out",
+        s(&out),
+    ]);
+    assert_error(&r, &["t.safetensors", "truncated or corrupt"]);
+    let r = gmmdet(&["inspect", s(&fixture("train.json"))]);
+    assert_error(&r, &["train.json", "not a gmmdet model file"]);
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--input",
+        s(&fixture("score_nan.json")),
+        "--out",
+        "/nonexistent/dir/o.json",
+    ]);
+    assert_error(&r, &["creating /nonexistent/dir/o.json"]);
+}
