@@ -2,6 +2,7 @@ pub mod data;
 pub mod eval;
 pub mod fit;
 pub mod gmm;
+pub mod ipc;
 pub mod kernel;
 pub mod model;
 pub mod scorer;

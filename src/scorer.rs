@@ -5,17 +5,53 @@
 use crate::kernel::{Kernel, KernelError};
 use crate::model::Model;
 
-/// The verdict on one detection.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// Verdict flag: valid and not below the threshold (every valid detection when the model has none).
+pub const ACCEPT: u32 = 1 << 0;
+/// Verdict flag: a logit is NaN or infinite; the detection is rejected, its likelihood NaN.
+pub const INVALID_INPUT: u32 = 1 << 1;
+/// Verdict flag: the batch's logit dimension or head does not match the model; not scored.
+pub const DIM_MISMATCH: u32 = 1 << 2;
+/// Verdict flag: the class with the highest log-likelihood is not the detector's predicted
+/// class (REFERENCE.md: 75-97% of such detections were errors).
+pub const CLASS_DISAGREES: u32 = 1 << 3;
+
+/// The verdict on one detection, laid out as it travels (`ipc_schemas/SCHEMA.md`): the scorer
+/// writes these straight into shared memory.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Verdict {
-    /// `max_i log p(l; G_i)`; NaN when the detection is invalid.
+    /// `max_i log p(l; G_i)`; NaN when the detection was not scored.
     pub max_log_likelihood: f32,
     /// The known class attaining it.
     pub best_class: u32,
-    /// All logits finite.
-    pub valid: bool,
-    /// Valid and not below the threshold.
-    pub accept: bool,
+    /// The detector's predicted class, echoed (`u32::MAX` when unknown).
+    pub predicted_class: u32,
+    /// [`ACCEPT`], [`INVALID_INPUT`], [`DIM_MISMATCH`], [`CLASS_DISAGREES`].
+    pub flags: u32,
+}
+
+impl Verdict {
+    pub fn valid(&self) -> bool {
+        self.flags & (INVALID_INPUT | DIM_MISMATCH) == 0
+    }
+    pub fn accept(&self) -> bool {
+        self.flags & ACCEPT != 0
+    }
+    /// Records the detector's predicted class and flags a disagreement with the best class.
+    pub fn set_predicted(&mut self, class: u32) {
+        self.predicted_class = class;
+        let disagrees = self.valid() & (class != self.best_class);
+        self.flags |= CLASS_DISAGREES * disagrees as u32;
+    }
+    /// The verdict for a detection of a batch the model cannot score.
+    pub fn mismatch(predicted: u32) -> Self {
+        Self {
+            max_log_likelihood: f32::NAN,
+            best_class: u32::MAX,
+            predicted_class: predicted,
+            flags: DIM_MISMATCH,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -98,11 +134,12 @@ impl Scorer {
             let (ll, best) = self.kernel.score_row(x, row_pc);
             // Masked, not branched on: the kernel did the same work for a NaN row.
             let valid = x.iter().fold(true, |ok, v| ok & v.is_finite());
+            let accept = valid & (ll >= self.threshold);
             *v = Verdict {
                 max_log_likelihood: if valid { ll } else { f32::NAN },
                 best_class: best,
-                valid,
-                accept: valid & (ll >= self.threshold),
+                predicted_class: u32::MAX,
+                flags: ACCEPT * accept as u32 | INVALID_INPUT * !valid as u32,
             };
         }
         Ok(())
@@ -217,8 +254,8 @@ mod tests {
                 if out[r].best_class as usize != best {
                     assert!((refs[out[r].best_class as usize] - ll).abs() <= tol);
                 }
-                assert!(out[r].valid);
-                assert_eq!(out[r].accept, out[r].max_log_likelihood >= -60.0);
+                assert!(out[r].valid());
+                assert_eq!(out[r].accept(), out[r].max_log_likelihood >= -60.0);
                 let _ = x;
             }
         }
@@ -248,11 +285,30 @@ mod tests {
         ];
         let mut out = vec![Verdict::default(); 4];
         scorer.score(&rows, &mut out, None).unwrap();
-        assert!(out[0].valid && out[3].valid && !out[1].valid && !out[2].valid);
-        assert!(!out[1].accept && !out[2].accept && out[1].max_log_likelihood.is_nan());
+        assert!(out[0].valid() && out[3].valid() && !out[1].valid() && !out[2].valid());
+        assert!(!out[1].accept() && !out[2].accept() && out[1].max_log_likelihood.is_nan());
+        assert_eq!(out[1].flags, INVALID_INPUT);
         let mut single = vec![Verdict::default(); 1];
         scorer.score(&rows[12..], &mut single, None).unwrap();
         assert_eq!(single[0], out[3]);
+    }
+
+    #[test]
+    fn predicted_class_disagreement_is_flagged_for_valid_detections_only() {
+        let mut v = Verdict {
+            max_log_likelihood: -3.0,
+            best_class: 2,
+            predicted_class: u32::MAX,
+            flags: ACCEPT,
+        };
+        v.set_predicted(2);
+        assert_eq!(v.flags, ACCEPT);
+        v.set_predicted(1);
+        assert_eq!(v.flags, ACCEPT | CLASS_DISAGREES);
+        let mut m = Verdict::mismatch(4);
+        m.set_predicted(4);
+        assert_eq!(m.flags, DIM_MISMATCH);
+        assert!(!m.valid() && !m.accept());
     }
 
     #[test]

@@ -79,5 +79,5 @@ fn scoring_a_frame_allocates_nothing() {
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);
     assert_eq!(after - before, 0, "the scoring path allocated");
-    assert!(out.iter().all(|v| v.valid));
+    assert!(out.iter().all(|v| v.valid()));
 }

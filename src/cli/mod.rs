@@ -3,6 +3,7 @@
 mod fit;
 mod inspect;
 mod score;
+mod serve;
 
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -29,6 +30,8 @@ enum Command {
     Score(score::Args),
     /// Print a readable summary of a model file.
     Inspect(inspect::Args),
+    /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
+    Serve(serve::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -36,6 +39,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Serve(a) => serve::run(a),
     }
 }
 

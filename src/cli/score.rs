@@ -58,7 +58,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let classes = model.num_classes();
     let mut pc = a.per_class.then(|| vec![0f32; n * classes]);
     scorer.score(&logits, &mut verdicts, pc.as_deref_mut())?;
-    let invalid = verdicts.iter().filter(|v| !v.valid).count();
+    let invalid = verdicts.iter().filter(|v| !v.valid()).count();
     if invalid > 0 {
         tracing::warn!(invalid, "rows with non-finite logits are reported invalid");
     }
@@ -69,18 +69,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .collect(),
         best_class: verdicts
             .iter()
-            .map(|v| v.valid.then_some(v.best_class))
+            .map(|v| v.valid().then_some(v.best_class))
             .collect(),
-        valid: verdicts.iter().map(|v| v.valid).collect(),
+        valid: verdicts.iter().map(|v| v.valid()).collect(),
         accept: scorer
             .has_threshold()
-            .then(|| verdicts.iter().map(|v| v.accept).collect()),
+            .then(|| verdicts.iter().map(|v| v.accept()).collect()),
         per_class: pc.map(|pc| {
             pc.chunks_exact(classes)
                 .zip(&verdicts)
                 .map(|(row, v)| {
                     row.iter()
-                        .map(|&x| if v.valid { finite(x) } else { None })
+                        .map(|&x| if v.valid() { finite(x) } else { None })
                         .collect()
                 })
                 .collect()
@@ -88,7 +88,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     serde_json::to_writer(std::io::BufWriter::new(file), &out)
         .with_context(|| format!("writing {}", a.out.display()))?;
-    let accepted = verdicts.iter().filter(|v| v.accept).count();
+    let accepted = verdicts.iter().filter(|v| v.accept()).count();
     match scorer.has_threshold() {
         true => println!("scored {n} detections ({invalid} invalid): {accepted} accepted, {} rejected", n - accepted),
         false => println!("scored {n} detections ({invalid} invalid); the model has no threshold, so no accept/reject"),

@@ -41,6 +41,8 @@ pub enum FitError {
     Settings(&'static str),
     #[error("the covariance of component {component} is not positive definite (ill-conditioned data); increase --reg-covar or lower the number of components")]
     IllConditioned { component: usize },
+    #[error("EM produced invalid parameters ({0}); increase --reg-covar")]
+    Degenerate(super::GmmError),
 }
 
 /// A fitted mixture with how the fit went.
@@ -222,7 +224,7 @@ fn to_gmm(p: &Params, d: usize) -> Result<Gmm, FitError> {
     // Renormalise in f64 so the stored weights sum to 1 to rounding.
     let sum: f64 = p.weights.iter().sum();
     let weights = p.weights.iter().map(|w| w / sum).collect();
-    Gmm::new(d, weights, means, prec).map_err(|_| FitError::IllConditioned { component: 0 })
+    Gmm::new(d, weights, means, prec).map_err(FitError::Degenerate)
 }
 
 #[cfg(test)]

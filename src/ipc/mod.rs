@@ -1,0 +1,62 @@
+//! The transport: logit batches in and verdict batches out over iceoryx2 shared memory.
+//!
+//! For a service NAME there are two publish-subscribe services, `NAME/logits` and
+//! `NAME/verdicts`, each paired with an event service of the same name that publishers notify
+//! after sending, so readers can sleep in a WaitSet instead of polling.
+
+mod clients;
+pub mod qos;
+pub mod schema;
+mod serve;
+
+pub use clients::{DetectorPublisher, Frame, VerdictBatch, VerdictSubscriber};
+pub use qos::Qos;
+pub use serve::{ServeOptions, ServeTotals, Server, WaitMode};
+
+use iceoryx2::prelude::*;
+
+/// Transport failures, each with the iceoryx2 cause as text.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("iceoryx2: {what}: {cause}")]
+    Iceoryx { what: String, cause: String },
+    #[error("invalid service name {0:?}")]
+    ServiceName(String),
+    #[error("{0}")]
+    Frame(String),
+}
+
+pub(crate) fn iox<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
+    let what = what.into();
+    move |e| IpcError::Iceoryx {
+        what,
+        cause: format!("{e:?}"),
+    }
+}
+
+/// `NAME/logits` or `NAME/verdicts`.
+pub(crate) fn service_name(base: &str, leg: &str) -> Result<ServiceName, IpcError> {
+    let s = format!("{base}/{leg}");
+    ServiceName::new(&s).map_err(|_| IpcError::ServiceName(s))
+}
+
+pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    let name = NodeName::new(name).map_err(|_| IpcError::ServiceName(name.into()))?;
+    NodeBuilder::new()
+        .name(&name)
+        .create::<ipc::Service>()
+        .map_err(iox("creating a node"))
+}
+
+/// CLOCK_MONOTONIC in nanoseconds: the clock every timestamp in the schema uses (Python's
+/// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the vDSO, no syscall.
+pub fn monotonic_ns() -> u64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+/// Quiets iceoryx2's own logger unless IOX2_LOG_LEVEL says otherwise (it warns on every start
+/// when no config file exists).
+pub fn quiet_iceoryx_logs() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
