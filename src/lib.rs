@@ -6,6 +6,7 @@ pub mod ipc;
 pub mod kernel;
 pub mod model;
 pub mod scorer;
+pub mod synthetic;
 
 pub use model::Model;
 pub use scorer::{Scorer, Verdict};

@@ -173,3 +173,195 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
     let totals = serve.stop();
     assert!(totals.contains(&format!("batches {nframes} ")), "{totals}");
 }
+
+#[test]
+fn two_detectors_three_subscribers_each_verdict_names_its_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("multi");
+    let serve = ServeProcess::start(&model_path, &service, &["--wait", "spin"]);
+    let mut subs: Vec<VerdictSubscriber> = (0..3)
+        .map(|_| VerdictSubscriber::new(&service, Qos::default()).unwrap())
+        .collect();
+    let dets = [1u64, 2]
+        .map(|id| DetectorPublisher::new(&service, id, HEAD_SOFTMAX, 7, Qos::default()).unwrap());
+    assert!(wait_until(10.0, || dets.iter().all(|d| d.scorers() >= 1)
+        && subs.iter().all(|s| s.scorers() >= 1)));
+    let (x, _) = frames(5);
+    let d = 7;
+    let per_round = 2;
+    for round in 0..30u64 {
+        for (k, det) in dets.iter().enumerate() {
+            let o = frame_data(&x[(round as usize * 2 + k) * 5 * d..][..5 * d], d, 0);
+            publish(det, round, &o);
+        }
+        // Read each round so no queue overflows: this test is about matching, not loss.
+        for s in subs.iter_mut() {
+            let mut seen = Vec::new();
+            while seen.len() < per_round {
+                let b = next(s);
+                seen.push((
+                    b.header().detector_id,
+                    b.header().frame_id,
+                    b.verdicts().len(),
+                ));
+            }
+            seen.sort();
+            assert_eq!(seen, vec![(1, round, 5), (2, round, 5)]);
+        }
+    }
+    for s in &subs {
+        assert_eq!(s.lost(), 0);
+    }
+    assert!(serve.stop().contains("batches 60 "));
+}
+
+#[test]
+fn a_subscriber_that_stops_reading_loses_counted_batches_and_blocks_nobody() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("slow");
+    let serve = ServeProcess::start(&model_path, &service, &[]);
+    let mut fast = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    let mut slow = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 9, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    assert!(wait_until(10.0, || det.scorers() >= 1 && fast.scorers() >= 1));
+    let (x, _) = frames(4);
+    let o = frame_data(&x[..4 * 7], 7, 0);
+    publish(&det, 0, &o);
+    next(&mut fast);
+    let first = next(&mut slow).header().sequence; // baseline for the slow one
+    let total = 100u64;
+    for f in 1..=total {
+        publish(&det, f, &o);
+        assert_eq!(
+            next(&mut fast).header().frame_id,
+            f,
+            "the fast subscriber gets every batch"
+        );
+    }
+    let mut got = Vec::new();
+    while let Some(b) = slow.receive().unwrap() {
+        got.push(b.header().sequence);
+    }
+    let buffer = Qos::default().buffer as u64;
+    assert_eq!(got.len() as u64, buffer, "the newest batches are kept");
+    assert_eq!(*got.last().unwrap(), first + total);
+    assert_eq!(
+        slow.lost(),
+        total - buffer,
+        "and the rest are counted as lost"
+    );
+    assert_eq!(fast.lost(), 0);
+    serve.stop();
+}
+
+#[test]
+fn bad_input_is_flagged_and_the_stream_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("bad");
+    let serve = ServeProcess::start(&model_path, &service, &[]);
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    let good = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let wrong_dim = DetectorPublisher::new(&service, 2, HEAD_SOFTMAX, 5, Qos::default()).unwrap();
+    let wrong_head = DetectorPublisher::new(&service, 3, HEAD_SIGMOID, 7, Qos::default()).unwrap();
+    assert!(wait_until(10.0, || good.scorers() >= 1 && sub.scorers() >= 1));
+    let (x, _) = frames(3);
+    let ok = frame_data(&x[..3 * 7], 7, 0);
+
+    // Dimension mismatch, twice: every detection flagged, logged once for the detector.
+    for f in 0..2 {
+        let o = frame_data(&x[..3 * 5], 5, 0);
+        publish(&wrong_dim, f, &o);
+        let b = next(&mut sub);
+        assert_eq!(
+            b.header().batch_flags & BATCH_DIM_MISMATCH,
+            BATCH_DIM_MISMATCH
+        );
+        assert_eq!(b.verdicts().len(), 3);
+        for (v, l) in b.verdicts().iter().zip(&o.labels) {
+            assert_eq!(v.flags, DIM_MISMATCH);
+            assert!(v.max_log_likelihood.is_nan() && v.predicted_class == *l);
+        }
+        assert_eq!(b.header().num_rejected, 3);
+    }
+    publish(&wrong_head, 0, &ok);
+    assert_eq!(
+        next(&mut sub).header().batch_flags & BATCH_HEAD_MISMATCH,
+        BATCH_HEAD_MISMATCH
+    );
+
+    // NaN and infinite logits reject that detection only.
+    let mut nan = frame_data(&x[..3 * 7], 7, 0);
+    nan.logits[7 + 2] = f32::NAN;
+    nan.logits[14] = f32::INFINITY;
+    publish(&good, 0, &nan);
+    let b = next(&mut sub);
+    let v = b.verdicts();
+    assert_eq!(v[1].flags & INVALID_INPUT, INVALID_INPUT);
+    assert_eq!(v[2].flags & INVALID_INPUT, INVALID_INPUT);
+    assert!(v[0].valid() && v[0].max_log_likelihood.is_finite());
+    assert_eq!(b.header().num_invalid, 2);
+    drop(b);
+
+    // A header that claims more than the payload holds: flagged, nothing read past the end.
+    let lie = LogitBatchHeader {
+        schema_version: SCHEMA_VERSION,
+        head: HEAD_SOFTMAX,
+        detector_id: 1,
+        frame_id: 1,
+        capture_ns: 0,
+        publish_ns: 0,
+        num_detections: 1000,
+        logit_dim: 7,
+    };
+    good.publish_raw(lie, &[Word::default(); 13]).unwrap();
+    let b = next(&mut sub);
+    assert_eq!(
+        (b.header().batch_flags & BATCH_MALFORMED, b.verdicts().len()),
+        (BATCH_MALFORMED, 0)
+    );
+    drop(b);
+    good.publish_raw(
+        LogitBatchHeader {
+            num_detections: u32::MAX,
+            logit_dim: u32::MAX,
+            ..lie
+        },
+        &[],
+    )
+    .unwrap();
+    assert_eq!(
+        next(&mut sub).header().batch_flags & BATCH_MALFORMED,
+        BATCH_MALFORMED
+    );
+    good.publish_raw(
+        LogitBatchHeader {
+            schema_version: 99,
+            ..lie
+        },
+        &[],
+    )
+    .unwrap();
+    assert_eq!(
+        next(&mut sub).header().batch_flags & BATCH_VERSION_MISMATCH,
+        BATCH_VERSION_MISMATCH
+    );
+
+    // And a good batch is still scored normally.
+    publish(&good, 2, &ok);
+    let b = next(&mut sub);
+    assert_eq!(b.header().batch_flags, 0);
+    assert!(b.verdicts().iter().all(|v| v.valid()));
+    drop(b);
+    let stderr = serve.stderr();
+    let totals = serve.stop();
+    assert!(totals.contains("mismatched 3 malformed 3"), "{totals}");
+    assert_eq!(
+        stderr.matches("detector=2").count(),
+        1,
+        "logged once per detector: {stderr}"
+    );
+    assert_eq!(stderr.matches("detector=3").count(), 1);
+}

@@ -1,5 +1,7 @@
 //! Subcommands, one file each.
 
+mod demo;
+mod detector;
 mod fit;
 mod inspect;
 mod score;
@@ -32,6 +34,10 @@ enum Command {
     Inspect(inspect::Args),
     /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
     Serve(serve::Args),
+    /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
+    Demo(demo::Args),
+    /// Publish synthetic detector frames (for tests, benchmarks, and trying `serve`).
+    SyntheticDetector(detector::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,6 +46,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::SyntheticDetector(a) => detector::run(a),
     }
 }
 

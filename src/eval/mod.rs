@@ -2,4 +2,4 @@
 
 pub mod roc;
 
-pub use roc::{auroc, roc_curve, Roc, RocError};
+pub use roc::{auroc, roc_curve, threshold_for_tpr, Roc, RocError};

@@ -136,3 +136,31 @@ mod tests {
         ));
     }
 }
+
+/// The highest threshold that accepts at least a fraction `tpr` of `positives` (score >= t).
+pub fn threshold_for_tpr(positives: &[f64], tpr: f64) -> Option<f64> {
+    if positives.is_empty()
+        || !(0.0..=1.0).contains(&tpr)
+        || positives.iter().any(|v| !v.is_finite())
+    {
+        return None;
+    }
+    let mut s = positives.to_vec();
+    s.sort_by(|a, b| b.total_cmp(a));
+    let k = ((tpr * s.len() as f64).ceil() as usize).clamp(1, s.len());
+    Some(s[k - 1])
+}
+
+#[cfg(test)]
+mod threshold_tests {
+    use super::threshold_for_tpr;
+
+    #[test]
+    fn accepts_at_least_the_fraction() {
+        let s = [5.0, 1.0, 3.0, 2.0, 4.0];
+        assert_eq!(threshold_for_tpr(&s, 0.6), Some(3.0)); // 3 of 5 are >= 3
+        assert_eq!(threshold_for_tpr(&s, 1.0), Some(1.0));
+        assert_eq!(threshold_for_tpr(&s, 0.0), Some(5.0));
+        assert_eq!(threshold_for_tpr(&[], 0.5), None);
+    }
+}

@@ -69,6 +69,11 @@ impl DetectorPublisher {
         })
     }
 
+    /// Sleeps up to `d`; false once SIGINT or SIGTERM arrived (iceoryx2 catches them).
+    pub fn wait(&self, d: Duration) -> bool {
+        self._node.wait(d).is_ok()
+    }
+
     /// Scorers currently subscribed (a test or a detector may wait for one before publishing).
     pub fn scorers(&self) -> usize {
         self._services.0.dynamic_config().number_of_subscribers()

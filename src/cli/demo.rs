@@ -1,0 +1,324 @@
+//! `gmmdet demo`: the whole loop on one machine. A synthetic detector publishes frames of known,
+//! misclassified and open-set detections; a `gmmdet serve` child process scores them; two verdict
+//! subscribers (a "planner" and a "monitor") consume every verdict.
+
+use std::io::{BufRead, IsTerminal, Write};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use gmmdet::data::DetectionType;
+use gmmdet::eval::threshold_for_tpr;
+use gmmdet::fit::{fit_model, FitSettings};
+use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::synthetic::World;
+use hdrhistogram::Histogram;
+
+use super::serve::WaitArg;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Frames to publish before the summary (Ctrl-C stops earlier).
+    #[arg(long, default_value_t = 3000)]
+    pub frames: u64,
+    /// Frames per second the detector publishes.
+    #[arg(long, default_value_t = 300.0)]
+    pub rate: f64,
+    /// Detections per frame.
+    #[arg(long, default_value_t = 20)]
+    pub detections: usize,
+    /// Known classes of the synthetic detector (D = classes + 1).
+    #[arg(long, default_value_t = 15)]
+    pub classes: usize,
+    /// Components per class GMM.
+    #[arg(long, default_value_t = 5)]
+    pub components: usize,
+    /// How the scorer waits.
+    #[arg(long, value_enum, default_value_t = WaitArg::Event)]
+    pub wait: WaitArg,
+    /// Seed of the synthetic world.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}
+
+/// What a subscriber thread has seen so far.
+#[derive(Default)]
+struct Seen {
+    batches: AtomicU64,
+    accepted: AtomicU64,
+    rejected: AtomicU64,
+    open_set: AtomicU64,
+    open_set_caught: AtomicU64,
+    correct: AtomicU64,
+    correct_rejected: AtomicU64,
+    lost: AtomicU64,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    gmmdet::ipc::quiet_iceoryx_logs();
+    anyhow::ensure!(
+        a.classes >= 2 && a.detections >= 1 && a.frames >= 1 && a.rate > 0.0,
+        "need --classes >= 2, --detections >= 1, --frames >= 1, --rate > 0"
+    );
+    let dir = tempfile::tempdir().context("creating a temporary directory")?;
+
+    // 1. Fit a model on the synthetic detector's training detections; threshold at 95% TPR.
+    let t0 = Instant::now();
+    let mut world = World::new(a.classes, a.seed);
+    let train = world.training_set(400);
+    let mut model = fit_model(&train, a.components, &FitSettings::default(), &|| {})?;
+    let val = world.evaluation_set("synthetic-val", [100, 0, 0, 0]);
+    let correct: Vec<f64> = (0..val.len())
+        .map(|i| model.max_log_likelihood(val.row(i)).0)
+        .collect();
+    let threshold = threshold_for_tpr(&correct, 0.95).expect("validation scores are finite");
+    model
+        .set_threshold(Some(threshold))
+        .map_err(anyhow::Error::msg)?;
+    let model_path = dir.path().join("demo.safetensors");
+    model.save(&model_path)?;
+    println!(
+        "model: {} classes, D = {}, k = {}, fitted on {} detections in {:.2} s; threshold {threshold:.2} (95% of correct detections accepted)",
+        a.classes,
+        world.dim(),
+        a.components,
+        train.len(),
+        t0.elapsed().as_secs_f64()
+    );
+
+    // 2. The scorer, as its own process.
+    let service = format!("gmmdet-demo-{}", std::process::id());
+    let wait = match a.wait {
+        WaitArg::Event => "event",
+        WaitArg::Spin => "spin",
+    };
+    let exe = std::env::current_exe().context("locating the gmmdet binary")?;
+    let mut serve = Command::new(exe)
+        .args([
+            "serve",
+            "--model",
+            model_path.to_str().expect("utf-8 temp path"),
+            "--service",
+            &service,
+            "--wait",
+            wait,
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("starting gmmdet serve")?;
+    let mut serve_out = std::io::BufReader::new(serve.stdout.take().expect("piped"));
+    let mut line = String::new();
+    serve_out.read_line(&mut line)?;
+    if !line.starts_with("ready") {
+        let _ = serve.kill();
+        bail!("gmmdet serve did not start: {line}");
+    }
+    println!(
+        "scorer: gmmdet serve --wait {wait} (pid {}) on {service}",
+        serve.id()
+    );
+
+    // 3. The frames, generated up front so the publish loop only publishes.
+    let frames: Vec<_> = (0..a.frames).map(|_| world.frame(a.detections)).collect();
+    let truth: Arc<Vec<Vec<DetectionType>>> = Arc::new(
+        frames
+            .iter()
+            .map(|f| f.iter().map(|d| d.truth).collect())
+            .collect(),
+    );
+
+    // 4. Two subscribers, each its own iceoryx2 node in its own thread.
+    let stop = Arc::new(AtomicBool::new(false));
+    let rtt = Arc::new(Mutex::new(
+        Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds"),
+    ));
+    let subs: Vec<Arc<Seen>> = (0..2).map(|_| Arc::new(Seen::default())).collect();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let handles: Vec<_> = subs
+        .iter()
+        .enumerate()
+        .map(|(i, seen)| {
+            let (seen, stop, truth, rtt, service, ready) = (
+                seen.clone(),
+                stop.clone(),
+                truth.clone(),
+                rtt.clone(),
+                service.clone(),
+                ready_tx.clone(),
+            );
+            std::thread::spawn(move || -> anyhow::Result<()> {
+                let mut sub = VerdictSubscriber::new(&service, Qos::default())?;
+                ready.send(()).expect("main thread waits");
+                while !stop.load(Relaxed) {
+                    let Some(batch) = sub.wait(Duration::from_millis(50))? else {
+                        continue;
+                    };
+                    let now = monotonic_ns();
+                    let h = *batch.header();
+                    if i == 0 {
+                        rtt.lock()
+                            .expect("no panics hold it")
+                            .saturating_record(now.saturating_sub(h.capture_ns).max(1));
+                    }
+                    let kinds = &truth[h.frame_id as usize];
+                    for (v, t) in batch.verdicts().iter().zip(kinds) {
+                        let acc = v.accept();
+                        (if acc { &seen.accepted } else { &seen.rejected }).fetch_add(1, Relaxed);
+                        match t {
+                            DetectionType::OpenSet => {
+                                seen.open_set.fetch_add(1, Relaxed);
+                                seen.open_set_caught.fetch_add(!acc as u64, Relaxed);
+                            }
+                            DetectionType::Correct => {
+                                seen.correct.fetch_add(1, Relaxed);
+                                seen.correct_rejected.fetch_add(!acc as u64, Relaxed);
+                            }
+                            _ => {}
+                        }
+                    }
+                    seen.batches.fetch_add(1, Relaxed);
+                    seen.lost.store(sub.lost(), Relaxed);
+                }
+                Ok(())
+            })
+        })
+        .collect();
+    for _ in 0..2 {
+        ready_rx
+            .recv_timeout(Duration::from_secs(10))
+            .context("a verdict subscriber did not start")?;
+    }
+
+    // 5. The detector.
+    let det = DetectorPublisher::new(
+        &service,
+        1,
+        HEAD_SOFTMAX,
+        world.dim() as u32,
+        Qos::default(),
+    )?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while det.scorers() == 0 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let period = Duration::from_secs_f64(1.0 / a.rate);
+    let boxes: Vec<[f32; 4]> = (0..a.detections)
+        .map(|i| [i as f32 * 10.0, 0.0, i as f32 * 10.0 + 8.0, 8.0])
+        .collect();
+    let live = std::io::stderr().is_terminal();
+    let start = Instant::now();
+    let (mut next, mut last_line, mut published) = (start, start, 0u64);
+    let mut interrupted = false;
+    for (id, f) in frames.iter().enumerate() {
+        let scores: Vec<f32> = f.iter().map(|d| d.score).collect();
+        let labels: Vec<u32> = f.iter().map(|d| d.label).collect();
+        let logits: Vec<f32> = f.iter().flat_map(|d| d.logits.iter().copied()).collect();
+        det.publish(&Frame {
+            frame_id: id as u64,
+            capture_ns: monotonic_ns(),
+            boxes: &boxes[..f.len()],
+            scores: &scores,
+            labels: &labels,
+            logits: &logits,
+        })?;
+        published += 1;
+        if last_line.elapsed() >= Duration::from_secs(1) {
+            last_line = Instant::now();
+            let line = status(published, start, &rtt, &subs[1]);
+            if live {
+                eprint!("\r{line}   ");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+        next += period;
+        if !det.wait(next.saturating_duration_since(Instant::now())) {
+            interrupted = true;
+            break;
+        }
+    }
+    // 6. Let the last verdicts arrive, then stop everything and report.
+    let drained = Instant::now() + Duration::from_secs(5);
+    while subs.iter().any(|s| s.batches.load(Relaxed) < published) && Instant::now() < drained {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    stop.store(true, Relaxed);
+    for h in handles {
+        h.join().expect("subscriber thread")?;
+    }
+    if live {
+        eprintln!();
+    }
+    let _ = rustix::process::kill_process(
+        rustix::process::Pid::from_child(&serve),
+        rustix::process::Signal::TERM,
+    );
+    let status_code = serve.wait()?;
+    let mut serve_totals = String::new();
+    for l in serve_out.lines().map_while(Result::ok) {
+        serve_totals = l;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let m = &subs[1];
+    println!("{}", status(published, start, &rtt, m));
+    let h = rtt.lock().expect("threads joined");
+    let q = |p: f64| h.value_at_quantile(p) as f64 / 1000.0;
+    println!(
+        "summary: {published} frames in {elapsed:.2} s ({:.0} frames/s), {} detections each",
+        published as f64 / elapsed,
+        a.detections
+    );
+    println!("  round trip detector -> scorer -> subscriber: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", q(0.5), q(0.99), q(0.999), h.max() as f64 / 1000.0);
+    println!(
+        "  open-set errors caught: {} of {} ({:.1}%); correct detections rejected: {} of {} ({:.1}%)",
+        m.open_set_caught.load(Relaxed),
+        m.open_set.load(Relaxed),
+        pct(m.open_set_caught.load(Relaxed), m.open_set.load(Relaxed)),
+        m.correct_rejected.load(Relaxed),
+        m.correct.load(Relaxed),
+        pct(m.correct_rejected.load(Relaxed), m.correct.load(Relaxed))
+    );
+    for (name, s) in ["planner", "monitor"].iter().zip(&subs) {
+        println!(
+            "  {name}: {} verdict batches, {} lost",
+            s.batches.load(Relaxed),
+            s.lost.load(Relaxed)
+        );
+    }
+    println!("  scorer {serve_totals}");
+    if !status_code.success() {
+        bail!("gmmdet serve exited with {status_code}");
+    }
+    let complete = subs
+        .iter()
+        .all(|s| s.batches.load(Relaxed) == published && s.lost.load(Relaxed) == 0);
+    if !complete {
+        bail!("not every frame got its verdicts at both subscribers");
+    }
+    if interrupted {
+        println!("interrupted after {published} frames; every published frame got its verdicts");
+    }
+    std::io::stdout().flush()?;
+    Ok(())
+}
+
+fn pct(a: u64, b: u64) -> f64 {
+    100.0 * a as f64 / b.max(1) as f64
+}
+
+fn status(published: u64, start: Instant, rtt: &Mutex<Histogram<u64>>, m: &Seen) -> String {
+    let h = rtt.lock().expect("no panics hold it");
+    format!(
+        "frames {published} ({:.0}/s) | rtt p50 {:.1} us p99 {:.1} us | accepted {} rejected {} | open-set caught {}/{}",
+        published as f64 / start.elapsed().as_secs_f64().max(1e-9),
+        h.value_at_quantile(0.5) as f64 / 1000.0,
+        h.value_at_quantile(0.99) as f64 / 1000.0,
+        m.accepted.load(Relaxed),
+        m.rejected.load(Relaxed),
+        m.open_set_caught.load(Relaxed),
+        m.open_set.load(Relaxed)
+    )
+}

@@ -1,0 +1,79 @@
+//! `gmmdet synthetic-detector`: a detector process publishing synthetic frames.
+
+use std::time::{Duration, Instant};
+
+use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame};
+use gmmdet::synthetic::World;
+
+use super::serve::QosArgs;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Service name (NAME/logits).
+    #[arg(long, default_value = "gmmdet")]
+    pub service: String,
+    /// Known classes of the synthetic world (logit dimension = classes + 1, softmax head).
+    #[arg(long, default_value_t = 15)]
+    pub classes: usize,
+    /// Detections per frame.
+    #[arg(long, default_value_t = 20)]
+    pub detections: usize,
+    /// Frames to publish (0: until Ctrl-C).
+    #[arg(long, default_value_t = 0)]
+    pub frames: u64,
+    /// Frames per second.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// Detector id written into every batch.
+    #[arg(long, default_value_t = 1)]
+    pub detector_id: u64,
+    /// Seed of the synthetic world.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub qos: QosArgs,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    gmmdet::ipc::quiet_iceoryx_logs();
+    anyhow::ensure!(a.classes >= 2, "--classes must be at least 2");
+    anyhow::ensure!(a.rate > 0.0, "--rate must be positive");
+    let mut world = World::new(a.classes, a.seed);
+    let d = world.dim();
+    let det = DetectorPublisher::new(
+        &a.service,
+        a.detector_id,
+        HEAD_SOFTMAX,
+        d as u32,
+        a.qos.qos(),
+    )?;
+    let period = Duration::from_secs_f64(1.0 / a.rate);
+    let mut next = Instant::now();
+    let mut frame_id = 0u64;
+    println!("ready: publishing on {}/logits, D = {d}", a.service);
+    while a.frames == 0 || frame_id < a.frames {
+        let dets = world.frame(a.detections);
+        let boxes: Vec<[f32; 4]> = (0..dets.len())
+            .map(|i| [i as f32 * 10.0, 0.0, i as f32 * 10.0 + 8.0, 8.0])
+            .collect();
+        let scores: Vec<f32> = dets.iter().map(|x| x.score).collect();
+        let labels: Vec<u32> = dets.iter().map(|x| x.label).collect();
+        let logits: Vec<f32> = dets.iter().flat_map(|x| x.logits.iter().copied()).collect();
+        det.publish(&Frame {
+            frame_id,
+            capture_ns: monotonic_ns(),
+            boxes: &boxes,
+            scores: &scores,
+            labels: &labels,
+            logits: &logits,
+        })?;
+        frame_id += 1;
+        next += period;
+        if !det.wait(next.saturating_duration_since(Instant::now())) {
+            break;
+        }
+    }
+    println!("published {frame_id} frames");
+    Ok(())
+}
