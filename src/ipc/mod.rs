@@ -26,10 +26,20 @@ pub enum IpcError {
     Frame(String),
 }
 
-pub(crate) fn iox<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
-    let what = what.into();
+/// Maps an iceoryx2 error, building the message only on failure (this runs on the hot path).
+pub(crate) fn iox<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> IpcError {
     move |e| IpcError::Iceoryx {
-        what,
+        what: what.to_string(),
+        cause: format!("{e:?}"),
+    }
+}
+
+/// [`iox`] with a message made on failure.
+pub(crate) fn iox_with<E: std::fmt::Debug>(
+    what: impl FnOnce() -> String,
+) -> impl FnOnce(E) -> IpcError {
+    move |e| IpcError::Iceoryx {
+        what: what(),
         cause: format!("{e:?}"),
     }
 }

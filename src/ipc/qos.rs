@@ -9,7 +9,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use super::schema::{LogitBatchHeader, VerdictBatchHeader, Word};
-use super::{iox, service_name, IpcError};
+use super::{iox_with, service_name, IpcError};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Qos {
@@ -63,7 +63,7 @@ impl Qos {
             .enable_safe_overflow(true)
             .max_nodes(self.max_nodes)
             .open_or_create()
-            .map_err(iox(format!("opening {name}")))?;
+            .map_err(iox_with(|| format!("opening {name}")))?;
         let ev = node
             .service_builder(&name)
             .event()
@@ -71,7 +71,7 @@ impl Qos {
             .max_listeners(LOGIT_SUBSCRIBERS)
             .max_nodes(self.max_nodes)
             .open_or_create()
-            .map_err(iox(format!("opening event {name}")))?;
+            .map_err(iox_with(|| format!("opening event {name}")))?;
         Ok((ps, ev))
     }
 
@@ -92,7 +92,7 @@ impl Qos {
             .enable_safe_overflow(true)
             .max_nodes(self.max_nodes)
             .open_or_create()
-            .map_err(iox(format!("opening {name}")))?;
+            .map_err(iox_with(|| format!("opening {name}")))?;
         let ev = node
             .service_builder(&name)
             .event()
@@ -100,7 +100,7 @@ impl Qos {
             .max_listeners(self.max_verdict_subscribers)
             .max_nodes(self.max_nodes)
             .open_or_create()
-            .map_err(iox(format!("opening event {name}")))?;
+            .map_err(iox_with(|| format!("opening event {name}")))?;
         Ok((ps, ev))
     }
 }

@@ -1,0 +1,113 @@
+//! The scorer service's per-batch path (receive, score into the loaned sample, send, notify)
+//! allocates nothing of its own: counted with a wrapping global allocator around
+//! `Server::process_pending`.
+//!
+//! iceoryx2 0.10.0 itself allocates once per loan: `Publisher::loan_slice_uninit` boxes a 48-byte
+//! shared chunk state (`sample_mut_uninit.rs:327`, seen in a backtrace from this allocator). No
+//! 0.10 API avoids it, so the count below is exactly that one; any allocation of ours on top, or a
+//! change in iceoryx2's behaviour, fails the test.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Duration;
+
+use common::{sklearn_fixtures, unique_service};
+use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::{
+    monotonic_ns, DetectorPublisher, Frame, Qos, ServeOptions, Server, VerdictSubscriber, WaitMode,
+};
+use gmmdet::Model;
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: ptr came from System.alloc with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// The one allocation iceoryx2 0.10.0 makes in `loan_slice_uninit`.
+const TRANSPORT_ALLOCATIONS_PER_BATCH: usize = 1;
+
+#[test]
+fn processing_a_batch_allocates_nothing() {
+    let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
+    let service = unique_service("noalloc");
+    for per_class in [false, true] {
+        let opts = ServeOptions {
+            service: format!("{service}-{per_class}"),
+            wait: WaitMode::Spin,
+            per_class,
+            qos: Qos::default(),
+            report_every: Duration::from_secs(3600),
+        };
+        let mut server = Server::new(&model, 1, opts.clone()).unwrap();
+        let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
+        let det =
+            DetectorPublisher::new(&opts.service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+        let n = 100;
+        let logits: Vec<f32> = (0..n * 7)
+            .map(|i| if i % 7 == (i / 7) % 6 { 5.0 } else { -5.0 } + (i % 3) as f32 * 0.1)
+            .collect();
+        let boxes = vec![[0.0, 0.0, 1.0, 1.0]; n];
+        let (scores, labels) = (vec![0.9; n], vec![1u32; n]);
+        let mut counted = 0;
+        for frame_id in 0..40u64 {
+            det.publish(&Frame {
+                frame_id,
+                capture_ns: monotonic_ns(),
+                boxes: &boxes,
+                scores: &scores,
+                labels: &labels,
+                logits: &logits,
+            })
+            .unwrap();
+            // Warm up on the first frames (first loans size the publisher's pool).
+            let measure = frame_id >= 4;
+            COUNTING.store(measure, Ordering::SeqCst);
+            let before = ALLOCATIONS.load(Ordering::SeqCst);
+            let done = server.process_pending();
+            let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
+            COUNTING.store(false, Ordering::SeqCst);
+            assert_eq!(done, 1);
+            let expected = if measure {
+                TRANSPORT_ALLOCATIONS_PER_BATCH
+            } else {
+                0
+            };
+            assert_eq!(
+                allocated, expected,
+                "frame {frame_id} (per_class {per_class}) allocated {allocated} times"
+            );
+            counted += measure as usize;
+            let b = sub.receive().unwrap().expect("verdict published");
+            assert_eq!(b.verdicts().len(), n);
+            assert_eq!(b.per_class().is_some(), per_class);
+        }
+        assert_eq!(counted, 36);
+        assert_eq!(server.totals().batches, 40);
+    }
+}
