@@ -139,7 +139,7 @@ impl Scorer {
                 max_log_likelihood: if valid { ll } else { f32::NAN },
                 best_class: best,
                 predicted_class: u32::MAX,
-                flags: ACCEPT * accept as u32 | INVALID_INPUT * !valid as u32,
+                flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
             };
         }
         Ok(())

@@ -3,6 +3,7 @@
 //! subscribers (a "planner" and a "monitor") consume every verdict.
 
 use std::io::{BufRead, IsTerminal, Write};
+use std::os::unix::process::CommandExt;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
@@ -44,6 +45,8 @@ pub struct Args {
     pub seed: u64,
 }
 
+const TRUTH_RING: usize = 4096;
+
 /// What a subscriber thread has seen so far.
 #[derive(Default)]
 struct Seen {
@@ -64,10 +67,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "need --classes >= 2, --detections >= 1, --frames >= 1, --rate > 0"
     );
     let dir = tempfile::tempdir().context("creating a temporary directory")?;
+    let service = format!("gmmdet-demo-{}", std::process::id());
+    let mut world = World::new(a.classes, a.seed);
+    // The detector first: its first wait installs iceoryx2's SIGINT handler, so Ctrl-C from here
+    // on ends the demo through its summary rather than killing it.
+    let det = DetectorPublisher::new(
+        &service,
+        1,
+        HEAD_SOFTMAX,
+        world.dim() as u32,
+        Qos::default(),
+    )?;
+    let _ = det.wait(Duration::ZERO);
 
     // 1. Fit a model on the synthetic detector's training detections; threshold at 95% TPR.
     let t0 = Instant::now();
-    let mut world = World::new(a.classes, a.seed);
     let train = world.training_set(400);
     let mut model = fit_model(&train, a.components, &FitSettings::default(), &|| {})?;
     let val = world.evaluation_set("synthetic-val", [100, 0, 0, 0]);
@@ -89,8 +103,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64()
     );
 
-    // 2. The scorer, as its own process.
-    let service = format!("gmmdet-demo-{}", std::process::id());
+    // 2. The scorer, as its own process, in its own process group: a terminal's Ctrl-C reaches
+    // only the demo, which then stops the scorer after the last verdicts.
     let wait = match a.wait {
         WaitArg::Event => "event",
         WaitArg::Spin => "spin",
@@ -107,6 +121,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             wait,
         ])
         .stdout(Stdio::piped())
+        .process_group(0)
         .spawn()
         .context("starting gmmdet serve")?;
     let mut serve_out = std::io::BufReader::new(serve.stdout.take().expect("piped"));
@@ -121,14 +136,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         serve.id()
     );
 
-    // 3. The frames, generated up front so the publish loop only publishes.
-    let frames: Vec<_> = (0..a.frames).map(|_| world.frame(a.detections)).collect();
-    let truth: Arc<Vec<Vec<DetectionType>>> = Arc::new(
-        frames
-            .iter()
-            .map(|f| f.iter().map(|d| d.truth).collect())
-            .collect(),
-    );
+    // 3. What each detection really is, kept for the last TRUTH_RING frames (subscribers lag by
+    // at most their queue of 16).
+    let truth: Arc<Mutex<Vec<Vec<DetectionType>>>> =
+        Arc::new(Mutex::new(vec![Vec::new(); TRUTH_RING]));
 
     // 4. Two subscribers, each its own iceoryx2 node in its own thread.
     let stop = Arc::new(AtomicBool::new(false));
@@ -163,8 +174,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             .expect("no panics hold it")
                             .saturating_record(now.saturating_sub(h.capture_ns).max(1));
                     }
-                    let kinds = &truth[h.frame_id as usize];
-                    for (v, t) in batch.verdicts().iter().zip(kinds) {
+                    let kinds = truth.lock().expect("no panics hold it")
+                        [h.frame_id as usize % TRUTH_RING]
+                        .clone();
+                    for (v, t) in batch.verdicts().iter().zip(&kinds) {
                         let acc = v.accept();
                         (if acc { &seen.accepted } else { &seen.rejected }).fetch_add(1, Relaxed);
                         match t {
@@ -212,7 +225,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let (mut next, mut last_line, mut published) = (start, start, 0u64);
     let mut interrupted = false;
-    for (id, f) in frames.iter().enumerate() {
+    for id in 0..a.frames {
+        let f = world.frame(a.detections);
+        truth.lock().expect("no panics hold it")[id as usize % TRUTH_RING] =
+            f.iter().map(|d| d.truth).collect();
         let scores: Vec<f32> = f.iter().map(|d| d.score).collect();
         let labels: Vec<u32> = f.iter().map(|d| d.label).collect();
         let logits: Vec<f32> = f.iter().flat_map(|d| d.logits.iter().copied()).collect();

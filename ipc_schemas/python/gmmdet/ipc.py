@@ -1,0 +1,207 @@
+"""Python clients of `gmmdet serve`, on the official iceoryx2 package and numpy.
+
+    det = DetectorPublisher("gmmdet", detector_id=1, logit_dim=16)
+    det.publish(frame_id, boxes, scores, labels, logits)      # written straight into shared memory
+
+    sub = VerdictSubscriber("gmmdet")
+    with sub.wait(0.1) as batch:                               # None on timeout
+        batch.verdicts["max_log_likelihood"], batch.header.frame_id, batch.per_class
+
+A received batch views shared memory: use it inside the `with` block (or call `release()`), and
+never touch its arrays afterwards. Element counts come from the gmmdet headers, never from
+`Slice.len()` (it returns bytes in iceoryx2 0.10, issue #1533).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import schema as s
+
+iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+
+
+@dataclass(frozen=True)
+class Qos:
+    """The same defaults as the Rust side (src/ipc/qos.rs); every process must state the same."""
+
+    max_detectors: int = 8
+    max_verdict_subscribers: int = 16
+    buffer: int = 16
+    max_nodes: int = 64
+
+
+LOGIT_SUBSCRIBERS = 4
+VERDICT_PUBLISHERS = 2
+
+
+def _services(node, base: str, leg: str, qos: Qos):
+    name = iox2.ServiceName.new(f"{base}/{leg}")
+    if leg == "logits":
+        header, pubs, subs = s.LogitBatchHeader, qos.max_detectors, LOGIT_SUBSCRIBERS
+    else:
+        header, pubs, subs = s.VerdictBatchHeader, VERDICT_PUBLISHERS, qos.max_verdict_subscribers
+    ps = (
+        node.service_builder(name)
+        .publish_subscribe(iox2.Slice[s.Word])
+        .user_header(header)
+        .max_publishers(pubs)
+        .max_subscribers(subs)
+        .subscriber_max_buffer_size(qos.buffer)
+        .history_size(0)
+        .enable_safe_overflow(True)
+        .max_nodes(qos.max_nodes)
+        .open_or_create()
+    )
+    ev = (
+        node.service_builder(name)
+        .event()
+        .max_notifiers(pubs)
+        .max_listeners(subs)
+        .max_nodes(qos.max_nodes)
+        .open_or_create()
+    )
+    return ps, ev
+
+
+def _bytes_at(address: int, nbytes: int):
+    return (ctypes.c_char * nbytes).from_address(address)
+
+
+class DetectorPublisher:
+    """Publishes one detector's frames to NAME/logits."""
+
+    def __init__(self, service: str = "gmmdet", detector_id: int = 1, logit_dim: int = 0,
+                 head: int = s.HEAD_SOFTMAX, qos: Qos = Qos()):
+        if logit_dim <= 0:
+            raise ValueError("logit_dim must be positive")
+        self.detector_id, self.logit_dim, self.head = detector_id, logit_dim, head
+        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self._ps, self._ev = _services(self._node, service, "logits", qos)
+        self._publisher = (
+            self._ps.publisher_builder()
+            .initial_max_slice_len(128 * (s.META_WORDS + logit_dim))
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        self._notifier = self._ev.notifier_builder().create()
+
+    def scorers(self) -> int:
+        """Scorers subscribed to the logits."""
+        return self._ps.dynamic_config.number_of_subscribers
+
+    def publish(self, frame_id: int, boxes, scores, labels, logits, capture_ns: Optional[int] = None) -> int:
+        """One frame: boxes [n, 4], scores [n], labels [n], logits [n, D]. Returns how many
+        subscribers received it."""
+        logits = np.asarray(logits)
+        n = len(logits)
+        if logits.shape != (n, self.logit_dim) and not (n == 0 and logits.size == 0):
+            raise ValueError(f"logits must be [n, {self.logit_dim}], got {logits.shape}")
+        boxes = np.asarray(boxes, dtype=np.float32).reshape(n, 4)
+        if len(scores) != n or len(labels) != n:
+            raise ValueError(f"{n} logit rows but {len(scores)} scores and {len(labels)} labels")
+        sample = self._publisher.loan_slice_uninit(n * (s.META_WORDS + self.logit_dim))
+        if n:
+            mem = _bytes_at(sample.payload_ptr, 4 * n * (s.META_WORDS + self.logit_dim))
+            meta = np.frombuffer(mem, dtype=s.DETECTION_META_DTYPE, count=n)
+            meta["x1"], meta["y1"], meta["x2"], meta["y2"] = boxes.T
+            meta["score"] = scores
+            meta["label"] = labels
+            np.frombuffer(mem, dtype="<f4", count=n * self.logit_dim, offset=4 * s.META_WORDS * n).reshape(
+                n, self.logit_dim)[:] = logits
+            del meta, mem  # no view may outlive the loan
+        h = sample.user_header().contents
+        h.schema_version = s.SCHEMA_VERSION
+        h.head = self.head
+        h.detector_id = self.detector_id
+        h.frame_id = frame_id
+        h.capture_ns = time.monotonic_ns() if capture_ns is None else capture_ns
+        h.publish_ns = time.monotonic_ns()
+        h.num_detections = n
+        h.logit_dim = self.logit_dim
+        del h
+        heard = sample.assume_init().send()
+        self._notifier.notify()
+        return heard
+
+
+class VerdictBatch:
+    """A received verdict batch: numpy views of the shared memory, valid until `release()`."""
+
+    def __init__(self, sample, header: s.VerdictBatchHeader):
+        self._sample = sample
+        self.header = header  # a copy, safe after release
+        n, c = header.num_detections, header.num_classes
+        mem = _bytes_at(sample.payload_ptr, 4 * n * (s.VERDICT_WORDS + c)) if n else b""
+        self.verdicts = np.frombuffer(mem, dtype=s.VERDICT_DTYPE, count=n)
+        self.per_class = (np.frombuffer(mem, dtype="<f4", count=n * c, offset=4 * s.VERDICT_WORDS * n).reshape(n, c)
+                          if c else None)
+
+    @property
+    def accept(self) -> np.ndarray:
+        return (self.verdicts["flags"] & s.ACCEPT) != 0
+
+    def release(self) -> None:
+        """Returns the sample to iceoryx2; the arrays must not be used afterwards."""
+        if self._sample is not None:
+            self.verdicts = self.per_class = None
+            self._sample.delete()
+            self._sample = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+class VerdictSubscriber:
+    """Receives verdict batches from NAME/verdicts and counts the ones it missed."""
+
+    def __init__(self, service: str = "gmmdet", qos: Qos = Qos()):
+        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self._ps, self._ev = _services(self._node, service, "verdicts", qos)
+        self._subscriber = self._ps.subscriber_builder().buffer_size(qos.buffer).create()
+        self._listener = self._ev.listener_builder().create()
+        self._last = None
+        self.lost = 0
+        self.scorer_restarts = 0
+        self.rejected_batches = 0
+
+    def scorers(self) -> int:
+        return self._ps.dynamic_config.number_of_publishers
+
+    def receive(self) -> Optional[VerdictBatch]:
+        while True:
+            sample = self._subscriber.receive()
+            if sample is None:
+                return None
+            h = s.VerdictBatchHeader.from_buffer_copy(sample.user_header().contents)
+            words = sample.header.number_of_elements
+            if h.schema_version != s.SCHEMA_VERSION or h.num_detections * (s.VERDICT_WORDS + h.num_classes) > words:
+                self.rejected_batches += 1
+                sample.delete()
+                continue
+            if self._last is not None:
+                scorer, seq = self._last
+                if scorer == h.scorer_id:
+                    self.lost += max(0, h.sequence - seq - 1)
+                else:
+                    self.scorer_restarts += 1
+                    self.lost += h.sequence
+            self._last = (h.scorer_id, h.sequence)
+            return VerdictBatch(sample, h)
+
+    def wait(self, timeout_s: float) -> Optional[VerdictBatch]:
+        """The next batch, sleeping on the verdict event service up to `timeout_s`."""
+        b = self.receive()
+        if b is not None:
+            return b
+        self._listener.timed_wait(iox2.Duration.from_micros(int(timeout_s * 1e6)))
+        return self.receive()
