@@ -233,7 +233,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let labels: Vec<u32> = f.iter().map(|d| d.label).collect();
         let logits: Vec<f32> = f.iter().flat_map(|d| d.logits.iter().copied()).collect();
         det.publish(&Frame {
-            frame_id: id as u64,
+            frame_id: id,
             capture_ns: monotonic_ns(),
             boxes: &boxes[..f.len()],
             scores: &scores,
