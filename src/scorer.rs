@@ -2,7 +2,7 @@
 //! valid when all its logits are finite; a valid detection is accepted when its max class
 //! log-likelihood is at least the model's threshold theta_OSE (every valid one when there is none).
 
-use crate::kernel::{Kernel, KernelError};
+use crate::kernel::{Isa, Kernel, KernelError};
 use crate::model::Model;
 
 /// Verdict flag: valid and not below the threshold (every valid detection when the model has none).
@@ -73,8 +73,8 @@ pub enum ScoreError {
     },
 }
 
-/// A model ready to score: kernel parameters and threshold. Immutable, so one scorer may serve
-/// several threads.
+/// A model ready to score: kernel parameters, scratch and threshold. Scoring takes `&mut self`
+/// (the scratch); give each thread its own clone.
 #[derive(Debug, Clone)]
 pub struct Scorer {
     kernel: Kernel,
@@ -84,8 +84,13 @@ pub struct Scorer {
 
 impl Scorer {
     pub fn new(model: &Model) -> Result<Self, KernelError> {
+        Self::with_isa(model, Isa::detect())
+    }
+
+    /// A scorer on a chosen instruction set (tests and benchmarks compare them).
+    pub fn with_isa(model: &Model, isa: Isa) -> Result<Self, KernelError> {
         Ok(Self {
-            kernel: Kernel::new(model)?,
+            kernel: Kernel::with_isa(model, isa)?,
             threshold: model.threshold().map_or(f32::NEG_INFINITY, |t| t as f32),
             has_threshold: model.threshold().is_some(),
         })
@@ -101,13 +106,22 @@ impl Scorer {
         self.has_threshold
     }
 
+    pub fn isa(&self) -> Isa {
+        self.kernel.isa()
+    }
+    /// FLOPs per detection as the FMA limit counts them (see [`Kernel::flops_per_detection`]).
+    pub fn flops_per_detection(&self) -> f64 {
+        self.kernel.flops_per_detection()
+    }
+
     /// Scores `out.len()` detections whose logits are `logits` (row-major, `dim` per row), and
-    /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing.
+    /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing; the work depends
+    /// only on the batch size and the model, never on the values.
     pub fn score(
-        &self,
+        &mut self,
         logits: &[f32],
         out: &mut [Verdict],
-        mut per_class: Option<&mut [f32]>,
+        per_class: Option<&mut [f32]>,
     ) -> Result<(), ScoreError> {
         let (d, c, n) = (self.dim(), self.num_classes(), out.len());
         if logits.len() != n * d {
@@ -127,20 +141,28 @@ impl Scorer {
                 });
             }
         }
-        for (i, (x, v)) in logits.chunks_exact(d).zip(out.iter_mut()).enumerate() {
-            let row_pc = per_class
+        // The kernel's (ll, class, valid) triples are written over the verdicts' first fields,
+        // then turned into verdicts in place: no second buffer.
+        let mut start = 0;
+        let mut triples = [(0f32, 0u32, false); crate::kernel::CHUNK];
+        let mut per_class = per_class;
+        while start < n {
+            let m = triples.len().min(n - start);
+            let pc = per_class
                 .as_deref_mut()
-                .map(|pc| &mut pc[i * c..(i + 1) * c]);
-            let (ll, best) = self.kernel.score_row(x, row_pc);
-            // Masked, not branched on: the kernel did the same work for a NaN row.
-            let valid = x.iter().fold(true, |ok, v| ok & v.is_finite());
-            let accept = valid & (ll >= self.threshold);
-            *v = Verdict {
-                max_log_likelihood: if valid { ll } else { f32::NAN },
-                best_class: best,
-                predicted_class: u32::MAX,
-                flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
-            };
+                .map(|pc| &mut pc[start * c..(start + m) * c]);
+            self.kernel
+                .score(&logits[start * d..(start + m) * d], &mut triples[..m], pc);
+            for ((ll, best, valid), v) in triples[..m].iter().zip(&mut out[start..start + m]) {
+                let accept = *valid & (*ll >= self.threshold);
+                *v = Verdict {
+                    max_log_likelihood: if *valid { *ll } else { f32::NAN },
+                    best_class: *best,
+                    predicted_class: u32::MAX,
+                    flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
+                };
+            }
+            start += m;
         }
         Ok(())
     }
@@ -206,13 +228,35 @@ mod tests {
         Model::new(meta, gmms).unwrap()
     }
 
+    fn isas() -> Vec<Isa> {
+        [Isa::Avx512, Isa::Avx2, Isa::Portable]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect()
+    }
+
     #[test]
     fn f32_kernel_is_within_the_documented_bound_of_the_f64_reference() {
-        for (d, k, classes) in [(16, 5, 15), (51, 5, 50), (4, 1, 3), (16, 15, 15)] {
+        for isa in isas() {
+            for (d, k, classes, n) in [
+                (16, 5, 15, 200),
+                (51, 5, 50, 129),
+                (4, 1, 3, 17),
+                (16, 15, 15, 1),
+                (7, 3, 6, 300),
+                (21, 2, 20, 9),
+            ] {
+                within_bound(isa, d, k, classes, n);
+            }
+        }
+    }
+
+    fn within_bound(isa: Isa, d: usize, k: usize, classes: usize, n: usize) {
+        {
             let model = random_model(d, k, classes, d as u64);
-            let scorer = Scorer::new(&model).unwrap();
+            let mut scorer = Scorer::with_isa(&model, isa).unwrap();
+            assert_eq!(scorer.isa(), isa);
             let mut rng = ChaCha8Rng::seed_from_u64(1);
-            let n = 200;
             // Near the clusters, and far away (spread 1..50).
             let rows: Vec<f64> = (0..n * d)
                 .map(|i| {
@@ -262,9 +306,70 @@ mod tests {
     }
 
     #[test]
+    fn every_instruction_set_gives_the_same_verdicts() {
+        let model = random_model(16, 5, 15, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = 250;
+        let mut x: Vec<f32> = (0..n * 16)
+            .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
+            .collect();
+        x[16 * 7 + 3] = f32::NAN;
+        x[16 * 100] = f32::NEG_INFINITY;
+        let runs: Vec<(Isa, Vec<Verdict>)> = isas()
+            .into_iter()
+            .map(|isa| {
+                let mut out = vec![Verdict::default(); n];
+                Scorer::with_isa(&model, isa)
+                    .unwrap()
+                    .score(&x, &mut out, None)
+                    .unwrap();
+                (isa, out)
+            })
+            .collect();
+        let (_, first) = &runs[0];
+        for (isa, out) in &runs[1..] {
+            for (r, (a, b)) in first.iter().zip(out).enumerate() {
+                assert_eq!(
+                    (a.flags, a.best_class),
+                    (b.flags, b.best_class),
+                    "{isa:?} row {r}"
+                );
+                let (p, q) = (a.max_log_likelihood, b.max_log_likelihood);
+                assert!(
+                    (p.is_nan() && q.is_nan()) || (p - q).abs() <= 1e-5 * p.abs().max(1.0),
+                    "{isa:?} row {r}: {p} vs {q}"
+                );
+            }
+        }
+        assert!(!first[7].valid() && !first[100].valid() && first[8].valid());
+    }
+
+    #[test]
+    fn extreme_values_are_masked_not_propagated() {
+        let model = random_model(5, 3, 4, 11);
+        for isa in isas() {
+            let mut s = Scorer::with_isa(&model, isa).unwrap();
+            let mut out = vec![Verdict::default(); 40];
+            s.score(&vec![f32::NAN; 40 * 5], &mut out, None).unwrap();
+            assert!(
+                out.iter()
+                    .all(|v| v.flags == INVALID_INPUT && v.max_log_likelihood.is_nan()),
+                "{isa:?}"
+            );
+            // Finite but absurd logits: valid, rejected, likelihood -inf or finite, never NaN.
+            s.score(&vec![1e30; 40 * 5], &mut out, None).unwrap();
+            assert!(
+                out.iter()
+                    .all(|v| v.valid() && !v.accept() && !v.max_log_likelihood.is_nan()),
+                "{isa:?}"
+            );
+        }
+    }
+
+    #[test]
     fn non_finite_rows_are_invalid_and_rejected_others_untouched() {
         let model = random_model(4, 2, 3, 9);
-        let scorer = Scorer::new(&model).unwrap();
+        let mut scorer = Scorer::new(&model).unwrap();
         let rows = [
             5.0,
             -5.0,
@@ -313,7 +418,7 @@ mod tests {
 
     #[test]
     fn buffer_shapes_are_checked() {
-        let scorer = Scorer::new(&random_model(4, 2, 3, 9)).unwrap();
+        let mut scorer = Scorer::new(&random_model(4, 2, 3, 9)).unwrap();
         let mut out = vec![Verdict::default(); 2];
         assert!(matches!(
             scorer.score(&[0.0; 7], &mut out, None),

@@ -63,7 +63,7 @@ fn scoring_a_frame_allocates_nothing() {
         threshold: Some(-20.0),
         producer: "test".into(),
     };
-    let scorer = Scorer::new(&Model::new(meta, gmms).unwrap()).unwrap();
+    let mut scorer = Scorer::new(&Model::new(meta, gmms).unwrap()).unwrap();
     let logits: Vec<f32> = (0..100 * d).map(|i| (i % 11) as f32 - 5.0).collect();
     let mut out = vec![Verdict::default(); 100];
     let mut per_class = vec![0f32; 300];

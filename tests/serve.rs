@@ -95,7 +95,7 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
 
     let (x, nframes) = frames(20);
     let d = 7;
-    let scorer = Scorer::new(&model).unwrap();
+    let mut scorer = Scorer::new(&model).unwrap();
     let mut all_ll = Vec::new();
     let mut seq0 = None;
     for f in 0..nframes {

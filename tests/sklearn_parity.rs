@@ -35,7 +35,7 @@ fn sklearn_models_score_the_same_near_and_far() {
     for (k, s) in e["scores"].as_object().unwrap() {
         let model = Model::load(&sklearn_fixtures().join(format!("sk_k{k}.safetensors"))).unwrap();
         let want_max = f64s(&s["max"]);
-        let scorer = Scorer::new(&model).unwrap();
+        let mut scorer = Scorer::new(&model).unwrap();
         let x32: Vec<f32> = points.iter().flatten().map(|&v| v as f32).collect();
         let mut out = vec![Verdict::default(); points.len()];
         let mut pc = vec![0f32; points.len() * model.num_classes()];

@@ -43,7 +43,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let file =
         std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let model = Model::load(&a.model)?;
-    let scorer = Scorer::new(&model)?;
+    let mut scorer = Scorer::new(&model)?;
     let input = Detections::load(&a.input).context("reading the detections to score")?;
     anyhow::ensure!(
         input.dim == model.dim(),

@@ -1,8 +1,26 @@
-//! The scoring kernel: every class GMM evaluated for one detection, in f32, from parameters
-//! precomputed once per model. Error bound against the f64 reference (`Gmm::log_likelihood`):
-//! at most 1e-3 + 1e-5 |log-likelihood| (tested), since f32 keeps 24 bits and the largest term,
-//! the squared Mahalanobis norm, is summed from D(D+1)/2 products of centred values.
+//! The scoring kernel: every class GMM evaluated for a batch of detections, in f32, from
+//! parameters packed once per model.
+//!
+//! Detections are the SIMD lanes. A batch is cut into chunks of up to [`CHUNK`] detections,
+//! transposed once into tiles of `L` lanes (dimension-major), and every component streams all
+//! tiles of the chunk while its parameters stay in L1. Per component and tile: centre
+//! (`d_i = x_i - mu_i`), the upper-triangular product `y = d P` in column blocks of 4 (P stored
+//! block-packed, zero-padded to a multiple of 4, so the work depends only on D, k and the batch
+//! size), `maha = |y|^2`; then a branch-free log-sum-exp over components and an argmax over
+//! classes by compare-and-blend. Non-finite logits are replaced by 0 in the transpose and their
+//! lanes marked invalid, so NaN never reaches the arithmetic and nothing branches on values.
+//!
+//! Error bound against the f64 reference (`Gmm::log_likelihood`): at most
+//! 1e-3 + 1e-5 |log-likelihood| (tested on every path).
+//!
+//! One generic body (`body.rs`) is compiled per instruction set (`avx512.rs`, `avx2.rs`,
+//! `portable.rs`); the best the CPU has is chosen once, in [`Kernel::new`].
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+mod body;
 mod portable;
 
 use crate::model::Model;
@@ -11,18 +29,71 @@ use crate::model::Model;
 pub const MAX_COMPONENTS: usize = 64;
 /// Largest logit dimension (LVIS has 1204 with background).
 pub const MAX_DIM: usize = 4096;
+/// Detections per chunk: the transposed chunk and its partial results live in scratch memory
+/// owned by the kernel.
+pub const CHUNK: usize = 128;
 
-/// One class's components, laid out for streaming: component-major, each component's mean,
-/// then its upper-triangular precision-Cholesky factor packed column by column
-/// (column j holds rows 0..=j), so `y_j = sum_{i<=j} (x_i - mu_i) P_ij` reads memory in order.
-#[derive(Debug, Clone)]
-struct ClassParams {
-    class: u32,
-    k: usize,
-    means: Vec<f32>,
-    chol: Vec<f32>,
-    /// `ln pi_c + sum ln diag P_c - D/2 ln 2pi`, rounded to f32 once from f64.
-    consts: Vec<f32>,
+/// The instruction set a kernel runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    /// The best this CPU supports.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Lanes per SIMD vector.
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Avx512 => 16,
+            Isa::Avx2 | Isa::Portable => 8,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Portable => "portable",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        [Isa::Avx512, Isa::Avx2, Isa::Portable]
+            .into_iter()
+            .find(|i| i.name() == s)
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -31,26 +102,80 @@ pub enum KernelError {
     TooManyComponents { class: usize, k: usize },
     #[error("logit dimension {0} is larger than the kernel's {MAX_DIM}")]
     TooLarge(usize),
+    #[error("this CPU does not support the {0} kernel")]
+    Unsupported(&'static str),
 }
 
-/// Precomputed f32 parameters of a whole model.
+/// One class's components.
+#[derive(Debug, Clone)]
+pub(crate) struct ClassParams {
+    pub class: u32,
+    pub k: usize,
+    /// `[k, dp]`, zero-padded.
+    pub means: Vec<f32>,
+    /// Per component, [`packed_len`] floats: for column block b (columns 4b..4b+4), rows
+    /// 0..4b+4, four values `P[i][4b..4b+4]` each (zero below the diagonal and past D).
+    pub chol: Vec<f32>,
+    /// `ln pi_c + sum ln diag P_c - D/2 ln 2pi`, rounded to f32 once from f64.
+    pub consts: Vec<f32>,
+}
+
+/// Dimension padded to whole column blocks.
+pub(crate) fn padded(d: usize) -> usize {
+    d.div_ceil(4) * 4
+}
+
+/// Floats of one component's block-packed factor.
+pub(crate) fn packed_len(dp: usize) -> usize {
+    let nb = dp / 4;
+    16 * nb * (nb + 1) / 2
+}
+
+/// Scratch memory for one chunk, allocated once with the kernel.
+#[derive(Debug, Clone)]
+pub(crate) struct Scratch {
+    /// Transposed chunk: `[tile][dp][L]`.
+    pub xt: Vec<f32>,
+    /// Centred tile pair: `[2][dp][L]`.
+    pub d: Vec<f32>,
+    /// Component values: `[tile][k_max][L]`.
+    pub comp: Vec<f32>,
+    /// Best log-likelihood and class (as f32) per lane: `[tile][L]`.
+    pub best: Vec<f32>,
+    pub best_class: Vec<f32>,
+    /// 1.0 where every logit of the lane is finite.
+    pub valid: Vec<f32>,
+    /// Per-class log-likelihoods of the chunk, `[tile][class slot][L]`, when asked for.
+    pub class_ll: Vec<f32>,
+}
+
+/// Precomputed f32 parameters of a whole model and the scratch to score with them.
 #[derive(Debug, Clone)]
 pub struct Kernel {
-    dim: usize,
-    num_classes: usize,
-    classes: Vec<ClassParams>,
-}
-
-pub(crate) fn packed_len(d: usize) -> usize {
-    d * (d + 1) / 2
+    pub(crate) dim: usize,
+    pub(crate) dp: usize,
+    pub(crate) num_classes: usize,
+    pub(crate) k_max: usize,
+    pub(crate) classes: Vec<ClassParams>,
+    pub(crate) isa: Isa,
+    pub(crate) scratch: Scratch,
 }
 
 impl Kernel {
+    /// The best kernel for this CPU.
     pub fn new(model: &Model) -> Result<Self, KernelError> {
+        Self::with_isa(model, Isa::detect())
+    }
+
+    pub fn with_isa(model: &Model, isa: Isa) -> Result<Self, KernelError> {
+        if !isa.supported() {
+            return Err(KernelError::Unsupported(isa.name()));
+        }
         let d = model.dim();
         if d > MAX_DIM {
             return Err(KernelError::TooLarge(d));
         }
+        let dp = padded(d);
         let half_log_2pi = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
         let mut classes = Vec::new();
         for (class, g) in model.gmms().iter().enumerate() {
@@ -59,12 +184,25 @@ impl Kernel {
             if k > MAX_COMPONENTS {
                 return Err(KernelError::TooManyComponents { class, k });
             }
-            let mut chol = Vec::with_capacity(k * packed_len(d));
+            let mut means = vec![0f32; k * dp];
+            let mut chol = Vec::with_capacity(k * packed_len(dp));
             let mut consts = Vec::with_capacity(k);
             for c in 0..k {
+                for (m, &v) in means[c * dp..c * dp + d].iter_mut().zip(g.mean(c)) {
+                    *m = v as f32;
+                }
                 let p = g.precision_cholesky(c);
-                for j in 0..d {
-                    chol.extend((0..=j).map(|i| p[i * d + j] as f32));
+                let at = |i: usize, j: usize| {
+                    if i < d && j < d && i <= j {
+                        p[i * d + j] as f32
+                    } else {
+                        0.0
+                    }
+                };
+                for b in 0..dp / 4 {
+                    for i in 0..4 * b + 4 {
+                        chol.extend((0..4).map(|jj| at(i, 4 * b + jj)));
+                    }
                 }
                 let log_det: f64 = (0..d).map(|j| p[j * d + j].ln()).sum();
                 consts.push((g.weights()[c].ln() + log_det - half_log_2pi) as f32);
@@ -72,15 +210,31 @@ impl Kernel {
             classes.push(ClassParams {
                 class: class as u32,
                 k,
-                means: g.means().iter().map(|&m| m as f32).collect(),
+                means,
                 chol,
                 consts,
             });
         }
+        let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
+        let l = isa.lanes();
+        let tiles = CHUNK / l;
+        let scratch = Scratch {
+            xt: vec![0.0; tiles * dp * l],
+            d: vec![0.0; 2 * dp * l],
+            comp: vec![0.0; tiles * k_max * l],
+            best: vec![0.0; tiles * l],
+            best_class: vec![0.0; tiles * l],
+            valid: vec![0.0; tiles * l],
+            class_ll: vec![0.0; tiles * classes.len() * l],
+        };
         Ok(Self {
             dim: d,
+            dp,
             num_classes: model.num_classes(),
+            k_max,
             classes,
+            isa,
+            scratch,
         })
     }
 
@@ -90,12 +244,85 @@ impl Kernel {
     pub fn num_classes(&self) -> usize {
         self.num_classes
     }
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
 
-    /// Scores one detection: returns `(max_i log p(x; G_i), argmax)` and, if asked, writes
-    /// every class's log-likelihood (`-inf` where a class has no GMM). A non-finite input makes
-    /// the result NaN; the caller masks it (no branch on the values here).
-    #[inline]
-    pub fn score_row(&self, x: &[f32], per_class: Option<&mut [f32]>) -> (f32, u32) {
-        portable::score_row(self, x, per_class)
+    /// Floating-point operations per detection, as the FMA limit counts them:
+    /// `D^2 + 4D + 2` per component (triangular product, squared norm, centring, constants).
+    pub fn flops_per_detection(&self) -> f64 {
+        let d = self.dim as f64;
+        self.classes.iter().map(|c| c.k as f64).sum::<f64>() * (d * d + 4.0 * d + 2.0)
+    }
+
+    /// Scores `n = logits.len() / dim` detections: for each, `(max_i log p(x; G_i), argmax,
+    /// all finite)` into `out`, and when asked every class's log-likelihood into `per_class`
+    /// (`[n, num_classes]`, `-inf` where a class has no GMM). Allocates nothing.
+    pub fn score(
+        &mut self,
+        logits: &[f32],
+        out: &mut [(f32, u32, bool)],
+        mut per_class: Option<&mut [f32]>,
+    ) {
+        let n = out.len();
+        debug_assert_eq!(logits.len(), n * self.dim);
+        if let Some(pc) = per_class.as_deref_mut() {
+            pc.fill(f32::NEG_INFINITY);
+        }
+        let mut start = 0;
+        while start < n {
+            let m = CHUNK.min(n - start);
+            let rows = &logits[start * self.dim..(start + m) * self.dim];
+            let want_pc = per_class.is_some();
+            self.score_chunk(rows, m, want_pc);
+            self.emit(
+                start,
+                m,
+                &mut out[start..start + m],
+                per_class.as_deref_mut(),
+            );
+            start += m;
+        }
+    }
+
+    fn score_chunk(&mut self, rows: &[f32], m: usize, want_pc: bool) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512::score_chunk(self, rows, m, want_pc),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2::score_chunk(self, rows, m, want_pc),
+            _ => portable::score_chunk(self, rows, m, want_pc),
+        }
+    }
+
+    /// Copies the chunk's lane results out, row order restored.
+    fn emit(
+        &self,
+        start: usize,
+        m: usize,
+        out: &mut [(f32, u32, bool)],
+        per_class: Option<&mut [f32]>,
+    ) {
+        let l = self.isa.lanes();
+        let s = &self.scratch;
+        for (r, o) in out.iter_mut().enumerate() {
+            let (t, lane) = (r / l, r % l);
+            *o = (
+                s.best[t * l + lane],
+                s.best_class[t * l + lane] as u32,
+                s.valid[t * l + lane] != 0.0,
+            );
+        }
+        if let Some(pc) = per_class {
+            let nc = self.classes.len();
+            for r in 0..m {
+                let (t, lane) = (r / l, r % l);
+                let row =
+                    &mut pc[(start + r) * self.num_classes..(start + r + 1) * self.num_classes];
+                for (slot, cls) in self.classes.iter().enumerate() {
+                    row[cls.class as usize] = s.class_ll[(t * nc + slot) * l + lane];
+                }
+            }
+        }
     }
 }

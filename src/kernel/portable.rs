@@ -1,48 +1,84 @@
-//! Portable scalar kernel: the same arithmetic on every CPU.
+//! Portable kernel: the body on plain arrays of 8 lanes (the compiler vectorises what it can).
+//! The same polynomials as the SIMD paths; multiply and add are not fused here.
 
-use super::{packed_len, Kernel, MAX_COMPONENTS, MAX_DIM};
+use super::body::{self, Simd};
+use super::Kernel;
 
-pub(super) fn score_row(
-    kernel: &Kernel,
-    x: &[f32],
-    mut per_class: Option<&mut [f32]>,
-) -> (f32, u32) {
-    let d = kernel.dim;
-    let plen = packed_len(d);
-    if let Some(pc) = per_class.as_deref_mut() {
-        pc.fill(f32::NEG_INFINITY);
+#[derive(Clone, Copy)]
+pub(crate) struct Portable;
+
+type V = [f32; 8];
+
+#[inline(always)]
+fn map(a: V, f: impl Fn(f32) -> f32) -> V {
+    a.map(f)
+}
+#[inline(always)]
+fn zip(a: V, b: V, f: impl Fn(f32, f32) -> f32) -> V {
+    std::array::from_fn(|i| f(a[i], b[i]))
+}
+
+impl Simd for Portable {
+    const L: usize = 8;
+    type V = V;
+    #[inline(always)]
+    fn splat(self, x: f32) -> V {
+        [x; 8]
     }
-    let mut best = (
-        f32::NEG_INFINITY,
-        kernel.classes.first().map_or(0, |c| c.class),
-    );
-    let mut comp = [0f32; MAX_COMPONENTS];
-    let mut diff = [0f32; MAX_DIM];
-    for cls in &kernel.classes {
-        for (c, slot) in comp[..cls.k].iter_mut().enumerate() {
-            let mu = &cls.means[c * d..(c + 1) * d];
-            let chol = &cls.chol[c * plen..(c + 1) * plen];
-            let mut maha = 0f32;
-            let mut off = 0;
-            for j in 0..d {
-                diff[j] = x[j] - mu[j];
-                let col = &chol[off..off + j + 1];
-                let y: f32 = col.iter().zip(&diff[..=j]).map(|(p, v)| p * v).sum();
-                maha += y * y;
-                off += j + 1;
-            }
-            *slot = cls.consts[c] - 0.5 * maha;
-        }
-        let v = &comp[..cls.k];
-        let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let ll = m + v.iter().map(|&a| (a - m).exp()).sum::<f32>().ln();
-        if let Some(pc) = per_class.as_deref_mut() {
-            pc[cls.class as usize] = ll;
-        }
-        // Strictly greater: the first class wins ties, as the reference does.
-        if ll > best.0 {
-            best = (ll, cls.class);
-        }
+    #[inline(always)]
+    fn load(self, a: &[f32]) -> V {
+        a[..8].try_into().expect("8 lanes")
     }
-    best
+    #[inline(always)]
+    fn store(self, v: V, a: &mut [f32]) {
+        a[..8].copy_from_slice(&v);
+    }
+    #[inline(always)]
+    fn add(self, a: V, b: V) -> V {
+        zip(a, b, |x, y| x + y)
+    }
+    #[inline(always)]
+    fn sub(self, a: V, b: V) -> V {
+        zip(a, b, |x, y| x - y)
+    }
+    #[inline(always)]
+    fn mul(self, a: V, b: V) -> V {
+        zip(a, b, |x, y| x * y)
+    }
+    #[inline(always)]
+    fn fma(self, a: V, b: V, c: V) -> V {
+        std::array::from_fn(|i| a[i] * b[i] + c[i])
+    }
+    #[inline(always)]
+    fn max(self, a: V, b: V) -> V {
+        zip(a, b, |x, y| if x > y { x } else { y })
+    }
+    #[inline(always)]
+    fn min(self, a: V, b: V) -> V {
+        zip(a, b, |x, y| if x < y { x } else { y })
+    }
+    #[inline(always)]
+    fn select_gt(self, a: V, b: V, x: V, y: V) -> V {
+        std::array::from_fn(|i| if a[i] > b[i] { x[i] } else { y[i] })
+    }
+    #[inline(always)]
+    fn round(self, v: V) -> V {
+        map(v, f32::round_ties_even)
+    }
+    #[inline(always)]
+    fn pow2i(self, n: V) -> V {
+        map(n, |n| f32::from_bits(((n as i32 + 127) as u32) << 23))
+    }
+    #[inline(always)]
+    fn frexp(self, v: V) -> (V, V) {
+        let e = map(v, |x| ((x.to_bits() >> 23) as i32 - 127) as f32);
+        let m = map(v, |x| {
+            f32::from_bits((x.to_bits() & 0x007f_ffff) | 0x3f80_0000)
+        });
+        (e, m)
+    }
+}
+
+pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+    body::score_chunk(Portable, k, rows, m, want_pc)
 }

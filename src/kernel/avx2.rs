@@ -1,0 +1,98 @@
+//! AVX2 + FMA kernel: 8 lanes.
+
+use std::arch::x86_64::*;
+
+use super::body::{self, Simd};
+use super::Kernel;
+
+/// Exists only where `Isa::Avx2.supported()` (checked in `Kernel::with_isa`).
+#[derive(Clone, Copy)]
+pub(crate) struct Avx2;
+
+// SAFETY (every block in this impl): an `Avx2` value is only used from `score_chunk`, which runs
+// only after `Kernel::with_isa` verified AVX2 and FMA at run time; loads and stores take slices
+// of at least 8 floats (`&a[..8]` checks).
+impl Simd for Avx2 {
+    const L: usize = 8;
+    type V = __m256;
+    #[inline(always)]
+    fn splat(self, x: f32) -> __m256 {
+        unsafe { _mm256_set1_ps(x) }
+    }
+    #[inline(always)]
+    fn load(self, a: &[f32]) -> __m256 {
+        let a = &a[..8];
+        unsafe { _mm256_loadu_ps(a.as_ptr()) }
+    }
+    #[inline(always)]
+    fn store(self, v: __m256, a: &mut [f32]) {
+        let a = &mut a[..8];
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
+    }
+    #[inline(always)]
+    fn add(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn fma(self, a: __m256, b: __m256, c: __m256) -> __m256 {
+        unsafe { _mm256_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
+    fn max(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn min(self, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn select_gt(self, a: __m256, b: __m256, x: __m256, y: __m256) -> __m256 {
+        unsafe { _mm256_blendv_ps(y, x, _mm256_cmp_ps::<_CMP_GT_OQ>(a, b)) }
+    }
+    #[inline(always)]
+    fn round(self, v: __m256) -> __m256 {
+        unsafe { _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v) }
+    }
+    #[inline(always)]
+    fn pow2i(self, n: __m256) -> __m256 {
+        unsafe {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+                _mm256_cvtps_epi32(n),
+                _mm256_set1_epi32(127),
+            )))
+        }
+    }
+    #[inline(always)]
+    fn frexp(self, v: __m256) -> (__m256, __m256) {
+        unsafe {
+            let bits = _mm256_castps_si256(v);
+            let e = _mm256_cvtepi32_ps(_mm256_sub_epi32(
+                _mm256_srli_epi32::<23>(bits),
+                _mm256_set1_epi32(127),
+            ));
+            let m = _mm256_or_si256(
+                _mm256_and_si256(bits, _mm256_set1_epi32(0x007f_ffff)),
+                _mm256_set1_epi32(0x3f80_0000),
+            );
+            (e, _mm256_castsi256_ps(m))
+        }
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+fn score_chunk_avx2(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+    body::score_chunk(Avx2, k, rows, m, want_pc)
+}
+
+pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+    // SAFETY: this kernel was built by `Kernel::with_isa(.., Isa::Avx2)`, which checked the CPU.
+    unsafe { score_chunk_avx2(k, rows, m, want_pc) }
+}

@@ -1,0 +1,276 @@
+//! The kernel body, generic over the instruction set. Each `Simd` implementation is a zero-sized
+//! token; its `#[target_feature]` entry point inlines this body so every primitive compiles to
+//! that instruction set. Nothing here branches on logit values.
+
+use super::{packed_len, Kernel};
+
+/// The primitives the body needs, on vectors of `L` f32 lanes.
+pub(crate) trait Simd: Copy {
+    const L: usize;
+    type V: Copy;
+    fn splat(self, x: f32) -> Self::V;
+    /// Loads the first `L` values of `a`.
+    fn load(self, a: &[f32]) -> Self::V;
+    /// Stores into the first `L` values of `a`.
+    fn store(self, v: Self::V, a: &mut [f32]);
+    fn add(self, a: Self::V, b: Self::V) -> Self::V;
+    fn sub(self, a: Self::V, b: Self::V) -> Self::V;
+    fn mul(self, a: Self::V, b: Self::V) -> Self::V;
+    /// `a * b + c`, fused where the hardware fuses.
+    fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    fn max(self, a: Self::V, b: Self::V) -> Self::V;
+    fn min(self, a: Self::V, b: Self::V) -> Self::V;
+    /// Lane-wise `if a > b { x } else { y }`.
+    fn select_gt(self, a: Self::V, b: Self::V, x: Self::V, y: Self::V) -> Self::V;
+    /// Round to the nearest integer (ties to even), as float.
+    fn round(self, v: Self::V) -> Self::V;
+    /// `2^n` for integer-valued `n` in [-126, 127].
+    fn pow2i(self, n: Self::V) -> Self::V;
+    /// For positive normal `v`: `(e, m)` with `v = m 2^e`, `m` in [1, 2).
+    fn frexp(self, v: Self::V) -> (Self::V, Self::V);
+}
+
+/// `e^x` (Cephes expf: |relative error| < 2e-7 on [-87, 88]); clamped, so no inf or denormal.
+#[inline(always)]
+pub(crate) fn exp<S: Simd>(s: S, x: S::V) -> S::V {
+    let x = s.min(s.max(x, s.splat(-87.0)), s.splat(88.0));
+    let n = s.round(s.mul(x, s.splat(std::f32::consts::LOG2_E)));
+    let r = s.fma(n, s.splat(-0.693_359_4), x);
+    let r = s.fma(n, s.splat(2.121_944_4e-4), r);
+    let mut p = s.splat(1.987_569_1e-4);
+    for c in [
+        1.398_2e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        5.000_000_1e-1,
+    ] {
+        p = s.fma(p, r, s.splat(c));
+    }
+    let y = s.add(s.fma(p, s.mul(r, r), r), s.splat(1.0));
+    s.mul(y, s.pow2i(n))
+}
+
+/// `ln x` for positive normal x (Cephes logf, |relative error| < 2e-7).
+#[inline(always)]
+pub(crate) fn ln<S: Simd>(s: S, x: S::V) -> S::V {
+    let (e, m) = s.frexp(x);
+    let sqrt2 = s.splat(std::f32::consts::SQRT_2);
+    let e = s.select_gt(m, sqrt2, s.add(e, s.splat(1.0)), e);
+    let m = s.select_gt(m, sqrt2, s.mul(m, s.splat(0.5)), m);
+    let f = s.sub(m, s.splat(1.0));
+    let z = s.mul(f, f);
+    let mut y = s.splat(7.037_683_6e-2);
+    for c in [
+        -1.151_461e-1,
+        1.167_699_9e-1,
+        -1.242_014_1e-1,
+        1.424_932_3e-1,
+        -1.666_805_8e-1,
+        2.000_071_4e-1,
+        -2.499_999_4e-1,
+        3.333_333_1e-1,
+    ] {
+        y = s.fma(y, f, s.splat(c));
+    }
+    let y = s.mul(s.mul(y, f), z);
+    let y = s.fma(e, s.splat(-2.121_944_4e-4), y);
+    let y = s.fma(z, s.splat(-0.5), y);
+    s.fma(e, s.splat(0.693_359_4), s.add(f, y))
+}
+
+/// Scores `m` rows (row-major, `dim` each) into the kernel's scratch.
+#[inline(always)]
+pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+    let l = S::L;
+    let (d, dp) = (k.dim, k.dp);
+    let tiles = m.div_ceil(l);
+    let Kernel {
+        classes,
+        scratch: sc,
+        k_max,
+        ..
+    } = k;
+    let plen = packed_len(dp);
+    let nc = classes.len();
+
+    // Transpose to [tile][dim][lane]; non-finite values become 0 and clear the lane's valid flag.
+    for t in 0..tiles {
+        let xt = &mut sc.xt[t * dp * l..(t + 1) * dp * l];
+        for lane in 0..l {
+            let r = t * l + lane;
+            let row = if r < m {
+                &rows[r * d..(r + 1) * d]
+            } else {
+                &[][..]
+            };
+            let mut valid = 1.0f32;
+            for i in 0..dp {
+                let v = row.get(i).copied().unwrap_or(0.0);
+                let ok = v.is_finite();
+                xt[i * l + lane] = if ok { v } else { 0.0 };
+                valid = if ok { valid } else { 0.0 };
+            }
+            sc.valid[t * l + lane] = valid;
+        }
+        s.store(s.splat(f32::NEG_INFINITY), &mut sc.best[t * l..]);
+        s.store(
+            s.splat(classes.first().map_or(0, |c| c.class) as f32),
+            &mut sc.best_class[t * l..],
+        );
+    }
+
+    for (slot, cls) in classes.iter().enumerate() {
+        for c in 0..cls.k {
+            let mu = &cls.means[c * dp..(c + 1) * dp];
+            let p = &cls.chol[c * plen..(c + 1) * plen];
+            let cst = s.splat(cls.consts[c]);
+            let mut t = 0;
+            while t + 1 < tiles {
+                let (m0, m1) = component_pair(s, &sc.xt, &mut sc.d, t, dp, mu, p);
+                s.store(
+                    s.fma(m0, s.splat(-0.5), cst),
+                    &mut sc.comp[(t * *k_max + c) * l..],
+                );
+                s.store(
+                    s.fma(m1, s.splat(-0.5), cst),
+                    &mut sc.comp[((t + 1) * *k_max + c) * l..],
+                );
+                t += 2;
+            }
+            if t < tiles {
+                let m0 = component_single(s, &sc.xt, &mut sc.d, t, dp, mu, p);
+                s.store(
+                    s.fma(m0, s.splat(-0.5), cst),
+                    &mut sc.comp[(t * *k_max + c) * l..],
+                );
+            }
+        }
+        // Log-sum-exp over components, then the running argmax over classes.
+        let class_id = s.splat(cls.class as f32);
+        for t in 0..tiles {
+            let comp = &sc.comp[t * *k_max * l..];
+            let mut mx = s.load(comp);
+            for c in 1..cls.k {
+                mx = s.max(mx, s.load(&comp[c * l..]));
+            }
+            let mut sum = s.splat(0.0);
+            for c in 0..cls.k {
+                sum = s.add(sum, exp(s, s.sub(s.load(&comp[c * l..]), mx)));
+            }
+            let ll = s.add(mx, ln(s, sum));
+            if want_pc {
+                s.store(ll, &mut sc.class_ll[(t * nc + slot) * l..]);
+            }
+            let best = s.load(&sc.best[t * l..]);
+            let best_class = s.load(&sc.best_class[t * l..]);
+            s.store(
+                s.select_gt(ll, best, class_id, best_class),
+                &mut sc.best_class[t * l..],
+            );
+            s.store(s.select_gt(ll, best, ll, best), &mut sc.best[t * l..]);
+        }
+    }
+}
+
+/// Centres tiles `t` and `t + 1` on `mu` and returns their squared norms `|d P|^2`: two vector
+/// loads and four broadcasts feed eight FMAs, so the loop is FMA-bound, not load-bound.
+#[inline(always)]
+fn component_pair<S: Simd>(
+    s: S,
+    xt: &[f32],
+    dbuf: &mut [f32],
+    t: usize,
+    dp: usize,
+    mu: &[f32],
+    p: &[f32],
+) -> (S::V, S::V) {
+    let l = S::L;
+    let (d0, d1) = dbuf.split_at_mut(dp * l);
+    let x0 = &xt[t * dp * l..(t + 1) * dp * l];
+    let x1 = &xt[(t + 1) * dp * l..(t + 2) * dp * l];
+    for ((((a, b), xa), xb), &u) in d0
+        .chunks_exact_mut(l)
+        .zip(d1.chunks_exact_mut(l))
+        .zip(x0.chunks_exact(l))
+        .zip(x1.chunks_exact(l))
+        .zip(mu)
+    {
+        let u = s.splat(u);
+        s.store(s.sub(s.load(xa), u), a);
+        s.store(s.sub(s.load(xb), u), b);
+    }
+    let (d0, d1) = (&*d0, &*d1);
+    let (mut n0, mut n1) = (s.splat(0.0), s.splat(0.0));
+    let mut off = 0;
+    for b in 0..dp / 4 {
+        let rows = 4 * b + 4;
+        let z = s.splat(0.0);
+        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
+        for ((q, va), vb) in p[off..off + 4 * rows]
+            .chunks_exact(4)
+            .zip(d0.chunks_exact(l))
+            .zip(d1.chunks_exact(l))
+        {
+            let (va, vb) = (s.load(va), s.load(vb));
+            let (q0, q1, q2, q3) = (s.splat(q[0]), s.splat(q[1]), s.splat(q[2]), s.splat(q[3]));
+            a0 = s.fma(va, q0, a0);
+            b0 = s.fma(vb, q0, b0);
+            a1 = s.fma(va, q1, a1);
+            b1 = s.fma(vb, q1, b1);
+            a2 = s.fma(va, q2, a2);
+            b2 = s.fma(vb, q2, b2);
+            a3 = s.fma(va, q3, a3);
+            b3 = s.fma(vb, q3, b3);
+        }
+        off += 4 * rows;
+        for (a, b) in [(a0, b0), (a1, b1), (a2, b2), (a3, b3)] {
+            n0 = s.fma(a, a, n0);
+            n1 = s.fma(b, b, n1);
+        }
+    }
+    (n0, n1)
+}
+
+/// The same for one tile (the odd one out).
+#[inline(always)]
+fn component_single<S: Simd>(
+    s: S,
+    xt: &[f32],
+    dbuf: &mut [f32],
+    t: usize,
+    dp: usize,
+    mu: &[f32],
+    p: &[f32],
+) -> S::V {
+    let l = S::L;
+    let d0 = &mut dbuf[..dp * l];
+    let x0 = &xt[t * dp * l..(t + 1) * dp * l];
+    for ((a, xa), &u) in d0.chunks_exact_mut(l).zip(x0.chunks_exact(l)).zip(mu) {
+        s.store(s.sub(s.load(xa), s.splat(u)), a);
+    }
+    let d0 = &*d0;
+    let mut n0 = s.splat(0.0);
+    let mut off = 0;
+    for b in 0..dp / 4 {
+        let rows = 4 * b + 4;
+        let z = s.splat(0.0);
+        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        for (q, va) in p[off..off + 4 * rows]
+            .chunks_exact(4)
+            .zip(d0.chunks_exact(l))
+        {
+            let va = s.load(va);
+            a0 = s.fma(va, s.splat(q[0]), a0);
+            a1 = s.fma(va, s.splat(q[1]), a1);
+            a2 = s.fma(va, s.splat(q[2]), a2);
+            a3 = s.fma(va, s.splat(q[3]), a3);
+        }
+        off += 4 * rows;
+        for a in [a0, a1, a2, a3] {
+            n0 = s.fma(a, a, n0);
+        }
+    }
+    n0
+}
