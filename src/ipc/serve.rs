@@ -238,7 +238,7 @@ impl Server {
                 continue;
             }
             idle = idle.wrapping_add(1);
-            if idle % 4096 == 0 {
+            if idle.is_multiple_of(4096) {
                 if self.node.wait(Duration::ZERO).is_err() {
                     return Ok(());
                 }
