@@ -45,7 +45,7 @@ fn frame_data(logits: &[f32], d: usize, seed: u32) -> Owned {
                 .iter()
                 .enumerate()
                 .fold(0, |b, (j, v)| if *v > row[b] { j } else { b }) as u32;
-            if (i as u32 + seed) % 7 == 0 {
+            if (i as u32 + seed).is_multiple_of(7) {
                 (am + 1) % 6
             } else {
                 am
