@@ -125,25 +125,30 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let mu = &cls.means[c * dp..(c + 1) * dp];
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
+            // Groups of three tiles where the registers allow it (32 on AVX-512), else two.
+            let wide = S::L == 16;
             let mut t = 0;
-            while t + 1 < tiles {
-                let (m0, m1) = component_pair(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                s.store(
-                    s.fma(m0, s.splat(-0.5), cst),
-                    &mut sc.comp[(t * *k_max + c) * l..],
-                );
-                s.store(
-                    s.fma(m1, s.splat(-0.5), cst),
-                    &mut sc.comp[((t + 1) * *k_max + c) * l..],
-                );
-                t += 2;
-            }
-            if t < tiles {
-                let m0 = component_single(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                s.store(
-                    s.fma(m0, s.splat(-0.5), cst),
-                    &mut sc.comp[(t * *k_max + c) * l..],
-                );
+            while t < tiles {
+                let left = tiles - t;
+                let (norms, g): ([S::V; 3], usize) = if wide && left >= 3 {
+                    (
+                        component_group::<S, 3>(s, &sc.xt, &mut sc.d, t, dp, mu, p),
+                        3,
+                    )
+                } else if left >= 2 {
+                    let [a, b] = component_group::<S, 2>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
+                    ([a, b, b], 2)
+                } else {
+                    let [a] = component_group::<S, 1>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
+                    ([a, a, a], 1)
+                };
+                for (j, n) in norms.iter().take(g).enumerate() {
+                    s.store(
+                        s.fma(*n, s.splat(-0.5), cst),
+                        &mut sc.comp[((t + j) * *k_max + c) * l..],
+                    );
+                }
+                t += g;
             }
         }
         // Log-sum-exp over components, then the running argmax over classes.
@@ -173,10 +178,11 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     }
 }
 
-/// Centres tiles `t` and `t + 1` on `mu` and returns their squared norms `|d P|^2`: two vector
-/// loads and four broadcasts feed eight FMAs, so the loop is FMA-bound, not load-bound.
+/// Centres tiles `t..t + T` on `mu` and returns their squared norms `|d P|^2`. Per row of a
+/// column block, T vector loads and four broadcasts feed 4T independent FMA chains: with T = 3
+/// (AVX-512) that is 12 chains, more than FMA latency x ports needs, and the loop is FMA-bound.
 #[inline(always)]
-fn component_pair<S: Simd>(
+fn component_group<S: Simd, const T: usize>(
     s: S,
     xt: &[f32],
     dbuf: &mut [f32],
@@ -184,93 +190,42 @@ fn component_pair<S: Simd>(
     dp: usize,
     mu: &[f32],
     p: &[f32],
-) -> (S::V, S::V) {
+) -> [S::V; T] {
     let l = S::L;
-    let (d0, d1) = dbuf.split_at_mut(dp * l);
-    let x0 = &xt[t * dp * l..(t + 1) * dp * l];
-    let x1 = &xt[(t + 1) * dp * l..(t + 2) * dp * l];
-    for ((((a, b), xa), xb), &u) in d0
-        .chunks_exact_mut(l)
-        .zip(d1.chunks_exact_mut(l))
-        .zip(x0.chunks_exact(l))
-        .zip(x1.chunks_exact(l))
-        .zip(mu)
-    {
+    let span = dp * l;
+    // Centred values interleaved by row, `[row][tile][lane]`: one row slice feeds every tile.
+    let dbuf = &mut dbuf[..span * T];
+    for (i, (row, &u)) in dbuf.chunks_exact_mut(T * l).zip(mu).enumerate() {
         let u = s.splat(u);
-        s.store(s.sub(s.load(xa), u), a);
-        s.store(s.sub(s.load(xb), u), b);
+        for (g, d) in row.chunks_exact_mut(l).enumerate() {
+            s.store(s.sub(s.load(&xt[(t + g) * span + i * l..]), u), d);
+        }
     }
-    let (d0, d1) = (&*d0, &*d1);
-    let (mut n0, mut n1) = (s.splat(0.0), s.splat(0.0));
+    let dbuf = &*dbuf;
+    let z = s.splat(0.0);
+    let mut norm = [z; T];
     let mut off = 0;
     for b in 0..dp / 4 {
         let rows = 4 * b + 4;
-        let z = s.splat(0.0);
-        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
-        let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
-        for ((q, va), vb) in p[off..off + 4 * rows]
+        let mut acc = [[z; 4]; T];
+        for (q, drow) in p[off..off + 4 * rows]
             .chunks_exact(4)
-            .zip(d0.chunks_exact(l))
-            .zip(d1.chunks_exact(l))
+            .zip(dbuf.chunks_exact(T * l))
         {
-            let (va, vb) = (s.load(va), s.load(vb));
-            let (q0, q1, q2, q3) = (s.splat(q[0]), s.splat(q[1]), s.splat(q[2]), s.splat(q[3]));
-            a0 = s.fma(va, q0, a0);
-            b0 = s.fma(vb, q0, b0);
-            a1 = s.fma(va, q1, a1);
-            b1 = s.fma(vb, q1, b1);
-            a2 = s.fma(va, q2, a2);
-            b2 = s.fma(vb, q2, b2);
-            a3 = s.fma(va, q3, a3);
-            b3 = s.fma(vb, q3, b3);
+            let q = [s.splat(q[0]), s.splat(q[1]), s.splat(q[2]), s.splat(q[3])];
+            for (g, a) in acc.iter_mut().enumerate() {
+                let v = s.load(&drow[g * l..]);
+                for c in 0..4 {
+                    a[c] = s.fma(v, q[c], a[c]);
+                }
+            }
         }
         off += 4 * rows;
-        for (a, b) in [(a0, b0), (a1, b1), (a2, b2), (a3, b3)] {
-            n0 = s.fma(a, a, n0);
-            n1 = s.fma(b, b, n1);
+        for g in 0..T {
+            for c in 0..4 {
+                norm[g] = s.fma(acc[g][c], acc[g][c], norm[g]);
+            }
         }
     }
-    (n0, n1)
-}
-
-/// The same for one tile (the odd one out).
-#[inline(always)]
-fn component_single<S: Simd>(
-    s: S,
-    xt: &[f32],
-    dbuf: &mut [f32],
-    t: usize,
-    dp: usize,
-    mu: &[f32],
-    p: &[f32],
-) -> S::V {
-    let l = S::L;
-    let d0 = &mut dbuf[..dp * l];
-    let x0 = &xt[t * dp * l..(t + 1) * dp * l];
-    for ((a, xa), &u) in d0.chunks_exact_mut(l).zip(x0.chunks_exact(l)).zip(mu) {
-        s.store(s.sub(s.load(xa), s.splat(u)), a);
-    }
-    let d0 = &*d0;
-    let mut n0 = s.splat(0.0);
-    let mut off = 0;
-    for b in 0..dp / 4 {
-        let rows = 4 * b + 4;
-        let z = s.splat(0.0);
-        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
-        for (q, va) in p[off..off + 4 * rows]
-            .chunks_exact(4)
-            .zip(d0.chunks_exact(l))
-        {
-            let va = s.load(va);
-            a0 = s.fma(va, s.splat(q[0]), a0);
-            a1 = s.fma(va, s.splat(q[1]), a1);
-            a2 = s.fma(va, s.splat(q[2]), a2);
-            a3 = s.fma(va, s.splat(q[3]), a3);
-        }
-        off += 4 * rows;
-        for a in [a0, a1, a2, a3] {
-            n0 = s.fma(a, a, n0);
-        }
-    }
-    n0
+    norm
 }

@@ -1,0 +1,221 @@
+//! Kernel benchmark: time per frame (median, p99, p99.9) of every instruction set and of the
+//! plain f64 scalar reference, on VOC- and COCO-sized models at batch sizes 1, 10, 100, 1000;
+//! achieved GFLOP/s and the share of the FMA peak measured by `peak` in the same run.
+//!
+//! `cargo bench --bench kernel [-- --quick] [--out DIR]` writes DIR/kernel.json and
+//! DIR/kernel.md (default bench/results). Its own harness: the targets are per-frame
+//! percentiles, which criterion and divan summarise away.
+
+use std::time::{Duration, Instant};
+
+use gmmdet::kernel::Isa;
+use gmmdet::synthetic::{random_model, World};
+use gmmdet::{Scorer, Verdict};
+use hdrhistogram::Histogram;
+use serde_json::json;
+
+mod peak {
+    //! The FMA throughput of one core: independent FMA chains, enough to cover latency x ports.
+    use std::time::Instant;
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn avx512(iters: u64) -> f32 {
+        use std::arch::x86_64::*;
+        let mut acc = [_mm512_set1_ps(1.0); 16];
+        let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_ps(*x, a, b);
+            }
+        }
+        acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn avx2(iters: u64) -> f32 {
+        use std::arch::x86_64::*;
+        let mut acc = [_mm256_set1_ps(1.0); 16];
+        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm256_fmadd_ps(*x, a, b);
+            }
+        }
+        let mut out = [0f32; 8];
+        // SAFETY: out holds 8 floats.
+        unsafe {
+            _mm256_storeu_ps(
+                out.as_mut_ptr(),
+                acc.iter()
+                    .fold(_mm256_setzero_ps(), |s, v| _mm256_add_ps(s, *v)),
+            )
+        };
+        out.iter().sum()
+    }
+
+    /// Best of several runs, GFLOP/s (2 FLOPs per lane per FMA).
+    pub fn gflops(isa: gmmdet::kernel::Isa, seconds: f64) -> Option<f64> {
+        let lanes = isa.lanes() as f64;
+        let run = |iters: u64| -> f64 {
+            let t = Instant::now();
+            let sink = match isa {
+                // SAFETY: only called for instruction sets the CPU supports (`Isa::supported`).
+                #[cfg(target_arch = "x86_64")]
+                gmmdet::kernel::Isa::Avx512 => unsafe { avx512(iters) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                gmmdet::kernel::Isa::Avx2 => unsafe { avx2(iters) },
+                _ => return 0.0,
+            };
+            std::hint::black_box(sink);
+            (iters as f64 * 16.0 * lanes * 2.0) / t.elapsed().as_secs_f64() / 1e9
+        };
+        if !isa.supported() || isa == gmmdet::kernel::Isa::Portable {
+            return None;
+        }
+        let iters = 2_000_000u64;
+        let reps = ((seconds / 0.02).ceil() as usize).max(3);
+        Some((0..reps).map(|_| run(iters)).fold(0.0, f64::max))
+    }
+}
+
+struct Stats {
+    median_us: f64,
+    p99_us: f64,
+    p999_us: f64,
+    frames: u64,
+}
+
+/// Times `f` once per frame until `budget` is spent (at least `min_frames`).
+fn time_frames(budget: Duration, min_frames: u64, mut f: impl FnMut()) -> Stats {
+    for _ in 0..min_frames.min(20) {
+        f(); // warm caches and clocks
+    }
+    let mut h = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds");
+    let start = Instant::now();
+    let mut frames = 0;
+    while frames < min_frames || start.elapsed() < budget {
+        let t = Instant::now();
+        f();
+        h.saturating_record(t.elapsed().as_nanos().max(1) as u64);
+        frames += 1;
+    }
+    let us = |q: f64| h.value_at_quantile(q) as f64 / 1000.0;
+    Stats {
+        median_us: us(0.5),
+        p99_us: us(0.99),
+        p999_us: us(0.999),
+        frames,
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let out_dir = args
+        .iter()
+        .position(|a| a == "--out")
+        .and_then(|i| args.get(i + 1))
+        .map_or("bench/results", |s| s.as_str())
+        .to_string();
+    let budget = Duration::from_secs_f64(if quick { 0.03 } else { 0.6 });
+
+    let best = Isa::detect();
+    let peak = peak::gflops(best, if quick { 0.05 } else { 0.5 });
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_default();
+    println!(
+        "cpu: {cpu}; best kernel: {}; measured {} FMA peak: {}",
+        best.name(),
+        best.name(),
+        peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
+    );
+
+    let models = [
+        ("VOC-sized (15 classes, D=16, k=5)", 15, 5),
+        ("VOC-sized, k=15", 15, 15),
+        ("COCO-sized (50 classes, D=51, k=5)", 50, 5),
+        ("COCO-sized, k=15", 50, 15),
+    ];
+    let batches = [1usize, 10, 100, 1000];
+    let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2, Isa::Portable]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect();
+    let mut rows = Vec::new();
+    let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for (name, classes, k) in models {
+        let model = random_model(classes, k, 1);
+        let d = model.dim();
+        let mut world = World::new(classes, 3);
+        let pool: Vec<f32> = world
+            .frame(1000)
+            .iter()
+            .flat_map(|x| x.logits.clone())
+            .collect();
+        for &n in &batches {
+            let logits = &pool[..n * d];
+            let mut out = vec![Verdict::default(); n];
+            let flops = Scorer::new(&model)
+                .expect("model fits the kernel")
+                .flops_per_detection()
+                * n as f64;
+            // The plain scalar reference (f64, one detection at a time).
+            let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
+            let reference = time_frames(budget / 2, 3, || {
+                let s: f64 = rows64
+                    .chunks_exact(d)
+                    .map(|x| model.max_log_likelihood(x).0)
+                    .sum();
+                std::hint::black_box(s);
+            });
+            for &isa in &isas {
+                let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
+                let st = time_frames(budget, 10, || {
+                    scorer.score(logits, &mut out, None).expect("shapes match")
+                });
+                let gflops = flops / (st.median_us * 1e3);
+                let pct = peak.map(|p| 100.0 * gflops / p);
+                let speedup = reference.median_us / st.median_us;
+                md += &format!(
+                    "| {name} | {n} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
+                    isa.name(),
+                    st.median_us,
+                    st.p99_us,
+                    st.p999_us,
+                    st.p999_us / st.median_us,
+                    pct.map_or("-".into(), |p| format!("{p:.0}%"))
+                );
+                rows.push(json!({
+                    "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(),
+                    "median_us": st.median_us, "p99_us": st.p99_us, "p999_us": st.p999_us, "frames": st.frames,
+                    "gflops": gflops, "percent_of_peak": pct, "fma_limit_us": peak.map(|p| flops / p / 1e3),
+                    "reference_f64_median_us": reference.median_us, "speedup_vs_f64_scalar": speedup,
+                }));
+            }
+            println!("{name}, batch {n}: done");
+        }
+    }
+    std::fs::create_dir_all(&out_dir).expect("creating the results directory");
+    let result = json!({ "cpu": cpu, "best_kernel": best.name(), "fma_peak_gflops": peak, "quick": quick, "results": rows });
+    std::fs::write(
+        format!("{out_dir}/kernel.json"),
+        serde_json::to_string_pretty(&result).expect("json"),
+    )
+    .expect("writing kernel.json");
+    let header = format!(
+        "Kernel benchmark on {cpu}, one thread; FMA peak ({}) measured in the same run: {}.\n\n",
+        best.name(),
+        peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
+    );
+    std::fs::write(format!("{out_dir}/kernel.md"), header + &md).expect("writing kernel.md");
+    println!("{md}");
+}
