@@ -205,30 +205,6 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     rng.sample(StandardNormal)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn seeded_and_shaped() {
-        let (mut a, mut b) = (World::new(4, 1), World::new(4, 1));
-        assert_eq!(a.frame(10), b.frame(10));
-        let t = a.training_set(5);
-        assert_eq!((t.len(), t.dim), (20, 5));
-        let v = a.evaluation_set("v", [2, 1, 1, 3]);
-        assert_eq!(v.len(), 4 * 4 + 3);
-    }
-
-    #[test]
-    fn correct_detections_predict_their_class_mostly() {
-        let mut w = World::new(5, 2);
-        let hits = (0..500)
-            .filter(|i| w.detection(i % 5, DetectionType::Correct).label as usize == i % 5)
-            .count();
-        assert!(hits > 450, "{hits}");
-    }
-}
-
 /// A model with random but valid parameters: `classes` known classes, softmax head
 /// (D = classes + 1), `k` components each, means near the class anchors. For benchmarks and
 /// tests that need a model's shape, not a fit.
@@ -284,4 +260,28 @@ pub fn random_model(classes: usize, k: usize, seed: u64) -> crate::Model {
         producer: "gmmdet synthetic::random_model".into(),
     };
     Model::new(meta, gmms).expect("consistent by construction")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeded_and_shaped() {
+        let (mut a, mut b) = (World::new(4, 1), World::new(4, 1));
+        assert_eq!(a.frame(10), b.frame(10));
+        let t = a.training_set(5);
+        assert_eq!((t.len(), t.dim), (20, 5));
+        let v = a.evaluation_set("v", [2, 1, 1, 3]);
+        assert_eq!(v.len(), 4 * 4 + 3);
+    }
+
+    #[test]
+    fn correct_detections_predict_their_class_mostly() {
+        let mut w = World::new(5, 2);
+        let hits = (0..500)
+            .filter(|i| w.detection(i % 5, DetectionType::Correct).label as usize == i % 5)
+            .count();
+        assert!(hits > 450, "{hits}");
+    }
 }

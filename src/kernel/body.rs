@@ -215,8 +215,8 @@ fn component_group<S: Simd, const T: usize>(
             let q = [s.splat(q[0]), s.splat(q[1]), s.splat(q[2]), s.splat(q[3])];
             for (g, a) in acc.iter_mut().enumerate() {
                 let v = s.load(&drow[g * l..]);
-                for c in 0..4 {
-                    a[c] = s.fma(v, q[c], a[c]);
+                for (ac, qc) in a.iter_mut().zip(q) {
+                    *ac = s.fma(v, qc, *ac);
                 }
             }
         }
