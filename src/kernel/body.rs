@@ -221,9 +221,9 @@ fn component_group<S: Simd, const T: usize>(
             }
         }
         off += 4 * rows;
-        for g in 0..T {
-            for c in 0..4 {
-                norm[g] = s.fma(acc[g][c], acc[g][c], norm[g]);
+        for (n, a) in norm.iter_mut().zip(&acc) {
+            for &y in a {
+                *n = s.fma(y, y, *n);
             }
         }
     }
