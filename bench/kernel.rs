@@ -121,6 +121,13 @@ fn main() {
         .map_or("bench/results", |s| s.as_str())
         .to_string();
     let budget = Duration::from_secs_f64(if quick { 0.03 } else { 0.6 });
+    // `--filter TEXT`: only models whose name contains TEXT (for quick experiments).
+    let filter = args
+        .iter()
+        .position(|a| a == "--filter")
+        .and_then(|i| args.get(i + 1))
+        .cloned()
+        .unwrap_or_default();
 
     let best = Isa::detect();
     let peak = peak::gflops(best, if quick { 0.05 } else { 0.5 });
@@ -152,7 +159,7 @@ fn main() {
         .collect();
     let mut rows = Vec::new();
     let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|\n");
-    for (name, classes, k) in models {
+    for (name, classes, k) in models.into_iter().filter(|m| m.0.contains(&filter)) {
         let model = random_model(classes, k, 1);
         let d = model.dim();
         let mut world = World::new(classes, 3);

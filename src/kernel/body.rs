@@ -125,22 +125,26 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let mu = &cls.means[c * dp..(c + 1) * dp];
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
-            // Groups of three tiles where the registers allow it (32 on AVX-512), else two.
+            // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two:
+            // more tiles per group amortise the broadcasts and loop overhead over more FMAs.
             let wide = S::L == 16;
             let mut t = 0;
             while t < tiles {
                 let left = tiles - t;
-                let (norms, g): ([S::V; 3], usize) = if wide && left >= 3 {
+                let (norms, g): ([S::V; 4], usize) = if wide && left >= 4 {
                     (
-                        component_group::<S, 3>(s, &sc.xt, &mut sc.d, t, dp, mu, p),
-                        3,
+                        component_group::<S, 4>(s, &sc.xt, &mut sc.d, t, dp, mu, p),
+                        4,
                     )
+                } else if wide && left == 3 {
+                    let [a, b, c] = component_group::<S, 3>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
+                    ([a, b, c, c], 3)
                 } else if left >= 2 {
                     let [a, b] = component_group::<S, 2>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                    ([a, b, b], 2)
+                    ([a, b, b, b], 2)
                 } else {
                     let [a] = component_group::<S, 1>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                    ([a, a, a], 1)
+                    ([a, a, a, a], 1)
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(

@@ -136,7 +136,7 @@ pub(crate) fn packed_len(dp: usize) -> usize {
 pub(crate) struct Scratch {
     /// Transposed chunk: `[tile][dp][L]`.
     pub xt: Vec<f32>,
-    /// Centred tile group: `[3][dp][L]`.
+    /// Centred tile group: `[dp][4][L]`.
     pub d: Vec<f32>,
     /// Component values: `[tile][k_max][L]`.
     pub comp: Vec<f32>,
@@ -220,7 +220,7 @@ impl Kernel {
         let tiles = CHUNK / l;
         let scratch = Scratch {
             xt: vec![0.0; tiles * dp * l],
-            d: vec![0.0; 3 * dp * l],
+            d: vec![0.0; 4 * dp * l],
             comp: vec![0.0; tiles * k_max * l],
             best: vec![0.0; tiles * l],
             best_class: vec![0.0; tiles * l],
