@@ -59,6 +59,9 @@ pub struct Args {
     /// Seconds between progress lines (tracing, info level).
     #[arg(long, default_value_t = 5.0)]
     pub report_every: f64,
+    /// Do not score: answer every batch with zeroed verdict records (measures the transport floor).
+    #[arg(long)]
+    pub transport_only: bool,
     #[command(flatten)]
     pub qos: QosArgs,
 }
@@ -77,6 +80,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         per_class: a.per_class,
         qos: a.qos.qos(),
         report_every: Duration::from_secs_f64(a.report_every.max(0.01)),
+        transport_only: a.transport_only,
     };
     let mut server =
         Server::new(&model, fnv1a(&bytes), opts).context("starting the scorer service")?;

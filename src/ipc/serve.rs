@@ -37,6 +37,9 @@ pub struct ServeOptions {
     pub qos: Qos,
     /// How often a tracing line reports progress.
     pub report_every: Duration,
+    /// Publish empty verdict records without scoring: the transport's own round trip, for
+    /// benchmarks (the floor under every scored round trip).
+    pub transport_only: bool,
 }
 
 /// What the scorer did, printed on exit and in the periodic report.
@@ -302,7 +305,9 @@ impl Server {
             let (records, per_class) = out.payload_mut().split_at_mut(n * VERDICT_WORDS);
             let verdicts: &mut [Verdict] = bytemuck::cast_slice_mut(records);
             let metas: &[DetectionMeta] = bytemuck::cast_slice(&words[..n * META_WORDS]);
-            if scored {
+            if self.opts.transport_only {
+                // Records stay zeroed: only the transport's work is measured.
+            } else if scored {
                 let logits: &[f32] = bytemuck::cast_slice(
                     &words[n * META_WORDS..n * (META_WORDS + self.dim as usize)],
                 );

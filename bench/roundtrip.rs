@@ -1,0 +1,396 @@
+//! End-to-end round trip: a detector publishes a 100-detection frame, `gmmdet serve` (a child
+//! process) scores it, the detector receives the verdicts. Per model, in one run:
+//!
+//! - the transport floor: `serve --transport-only` (same payloads, no scoring), spin and event;
+//! - the scored round trip, `--wait spin` and `--wait event`;
+//! - a conventional baseline: the same scorer behind a Unix domain socket, postcard-encoded;
+//! - the in-process kernel time of the same frames (the target: spin p50 within floor + kernel + 2 us).
+//!
+//! `cargo bench --bench roundtrip [-- --frames N | --quick] [--out DIR]` writes roundtrip.json,
+//! roundtrip.md and roundtrip.png (latency CDFs) to DIR (default bench/results).
+
+use std::io::{BufRead, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::synthetic::{random_model, World};
+use gmmdet::{Model, Scorer, Verdict};
+use hdrhistogram::Histogram;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+const BATCH: usize = 100;
+
+#[derive(Serialize, Deserialize)]
+struct WireFrame {
+    frame_id: u64,
+    dim: u32,
+    logits: Vec<f32>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct WireVerdict {
+    max_log_likelihood: f32,
+    best_class: u32,
+    flags: u32,
+}
+
+fn hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
+}
+
+struct Frames {
+    d: usize,
+    pool: Vec<Vec<f32>>,
+    boxes: Vec<[f32; 4]>,
+    scores: Vec<f32>,
+    labels: Vec<u32>,
+}
+
+fn frames(classes: usize) -> Frames {
+    let mut w = World::new(classes, 5);
+    let pool = (0..64)
+        .map(|_| {
+            w.frame(BATCH)
+                .iter()
+                .flat_map(|d| d.logits.clone())
+                .collect()
+        })
+        .collect();
+    Frames {
+        d: classes + 1,
+        pool,
+        boxes: vec![[0.0, 0.0, 10.0, 10.0]; BATCH],
+        scores: vec![0.9; BATCH],
+        labels: vec![0; BATCH],
+    }
+}
+
+fn start_serve(model: &Path, service: &str, extra: &[&str]) -> Child {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "serve",
+            "--model",
+            model.to_str().expect("utf-8"),
+            "--service",
+            service,
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("starting gmmdet serve");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
+        .read_line(&mut line)
+        .expect("ready line");
+    assert!(line.starts_with("ready"), "{line}");
+    child
+}
+
+fn stop(mut child: Child) {
+    let _ = rustix::process::kill_process(
+        rustix::process::Pid::from_child(&child),
+        rustix::process::Signal::TERM,
+    );
+    let _ = child.wait();
+}
+
+/// Round trips through `gmmdet serve`; the client busy-polls (`spin`) or sleeps on the event.
+fn over_iceoryx(
+    model: &Path,
+    f: &Frames,
+    n: u64,
+    serve_args: &[&str],
+    spin: bool,
+) -> Histogram<u64> {
+    let service = format!("gmmdet-bench-{}-{}", std::process::id(), monotonic_ns());
+    let child = start_serve(model, &service, serve_args);
+    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, f.d as u32, Qos::default())
+        .expect("publisher");
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).expect("subscriber");
+    let t = Instant::now();
+    while (det.scorers() == 0 || sub.scorers() == 0) && t.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut h = hist();
+    for i in 0..n + 200 {
+        let capture = monotonic_ns();
+        let frame = Frame {
+            frame_id: i,
+            capture_ns: capture,
+            boxes: &f.boxes,
+            scores: &f.scores,
+            labels: &f.labels,
+            logits: &f.pool[i as usize % f.pool.len()],
+        };
+        det.publish(&frame).expect("publish");
+        loop {
+            let got = if spin {
+                sub.receive()
+            } else {
+                sub.wait(Duration::from_secs(1))
+            }
+            .expect("receive");
+            if let Some(b) = got {
+                assert_eq!(b.header().frame_id, i, "verdicts arrive in order");
+                break;
+            }
+        }
+        if i >= 200 {
+            h.saturating_record(monotonic_ns() - capture); // the first 200 warm up
+        }
+    }
+    assert_eq!(sub.lost(), 0);
+    stop(child);
+    h
+}
+
+/// The conventional design: the same scorer behind a Unix domain socket, postcard frames.
+fn uds_server(path: &str, model: &str) {
+    let model = Model::load(Path::new(model)).expect("model");
+    let mut scorer = Scorer::new(&model).expect("kernel");
+    let listener = UnixListener::bind(path).expect("bind");
+    println!("ready");
+    std::io::stdout().flush().expect("stdout");
+    let (mut s, _) = listener.accept().expect("accept");
+    let mut len = [0u8; 4];
+    let mut buf = Vec::new();
+    let mut verdicts = vec![Verdict::default(); BATCH];
+    while s.read_exact(&mut len).is_ok() {
+        buf.resize(u32::from_le_bytes(len) as usize, 0);
+        s.read_exact(&mut buf).expect("frame");
+        let f: WireFrame = postcard::from_bytes(&buf).expect("decode");
+        let n = f.logits.len() / f.dim as usize;
+        verdicts.resize(n, Verdict::default());
+        scorer.score(&f.logits, &mut verdicts, None).expect("shape");
+        let out: Vec<WireVerdict> = verdicts
+            .iter()
+            .map(|v| WireVerdict {
+                max_log_likelihood: v.max_log_likelihood,
+                best_class: v.best_class,
+                flags: v.flags,
+            })
+            .collect();
+        let bytes = postcard::to_allocvec(&out).expect("encode");
+        s.write_all(&(bytes.len() as u32).to_le_bytes())
+            .and_then(|_| s.write_all(&bytes))
+            .expect("reply");
+    }
+}
+
+fn over_uds(model: &Path, f: &Frames, n: u64) -> Histogram<u64> {
+    let path = std::env::temp_dir().join(format!("gmmdet-bench-{}.sock", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    let mut child = Command::new(std::env::current_exe().expect("self"))
+        .args([
+            "--uds-server",
+            path.to_str().expect("utf-8"),
+            model.to_str().expect("utf-8"),
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("uds server");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
+        .read_line(&mut line)
+        .expect("ready");
+    let mut s = UnixStream::connect(&path).expect("connect");
+    let mut h = hist();
+    let mut len = [0u8; 4];
+    let mut buf = Vec::new();
+    for i in 0..n + 200 {
+        let capture = monotonic_ns();
+        let bytes = postcard::to_allocvec(&WireFrame {
+            frame_id: i,
+            dim: f.d as u32,
+            logits: f.pool[i as usize % f.pool.len()].clone(),
+        })
+        .expect("encode");
+        s.write_all(&(bytes.len() as u32).to_le_bytes())
+            .and_then(|_| s.write_all(&bytes))
+            .expect("send");
+        s.read_exact(&mut len).expect("reply");
+        buf.resize(u32::from_le_bytes(len) as usize, 0);
+        s.read_exact(&mut buf).expect("reply");
+        let v: Vec<WireVerdict> = postcard::from_bytes(&buf).expect("decode");
+        assert_eq!(v.len(), BATCH);
+        if i >= 200 {
+            h.saturating_record(monotonic_ns() - capture);
+        }
+    }
+    drop(s);
+    let _ = child.wait();
+    let _ = std::fs::remove_file(&path);
+    h
+}
+
+fn kernel_median_us(model: &Model, f: &Frames) -> f64 {
+    let mut scorer = Scorer::new(model).expect("kernel");
+    let mut out = vec![Verdict::default(); BATCH];
+    let mut h = hist();
+    for i in 0..3000 {
+        let t = Instant::now();
+        scorer
+            .score(&f.pool[i % f.pool.len()], &mut out, None)
+            .expect("shape");
+        h.saturating_record(t.elapsed().as_nanos().max(1) as u64);
+    }
+    h.value_at_quantile(0.5) as f64 / 1000.0
+}
+
+fn plot(path: &str, series: &[(String, Histogram<u64>)]) -> Result<(), Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    let font = [
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+        "/usr/share/fonts/truetype/dejavu/DejaVuSansMono.ttf",
+    ]
+    .iter()
+    .find_map(|p| std::fs::read(p).ok())
+    .ok_or("no DejaVu font for the plot's text")?;
+    plotters::style::register_font(
+        "sans-serif",
+        FontStyle::Normal,
+        Box::leak(font.into_boxed_slice()),
+    )
+    .map_err(|_| "font")?;
+    let xmax = series
+        .iter()
+        .map(|(_, h)| h.value_at_quantile(0.999) as f64 / 1000.0)
+        .fold(1.0, f64::max)
+        * 1.5;
+    let xmin = series
+        .iter()
+        .map(|(_, h)| h.min() as f64 / 1000.0)
+        .fold(f64::INFINITY, f64::min)
+        .max(0.5)
+        * 0.8;
+    let root = BitMapBackend::new(path, (1100, 650)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "gmmdet round trip, 100-detection frames (CDF up to p99.9)",
+            ("sans-serif", 24),
+        )
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d((xmin..xmax).log_scale(), 0f64..1f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("round trip, microseconds (log scale)")
+        .y_desc("fraction of frames")
+        .draw()?;
+    for (i, (name, h)) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let pts: Vec<(f64, f64)> = (0..=999)
+            .map(|q| q as f64 / 1000.0)
+            .map(|q| (h.value_at_quantile(q) as f64 / 1000.0, q))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts, color.stroke_width(2)))?
+            .label(name.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(i) = args.iter().position(|a| a == "--uds-server") {
+        return uds_server(&args[i + 1], &args[i + 2]);
+    }
+    let quick = args.iter().any(|a| a == "--quick");
+    let n: u64 = args
+        .iter()
+        .position(|a| a == "--frames")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(if quick { 2000 } else { 100_000 });
+    let out_dir = args
+        .iter()
+        .position(|a| a == "--out")
+        .and_then(|i| args.get(i + 1))
+        .map_or("bench/results", |s| s.as_str())
+        .to_string();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let q = |h: &Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
+    let mut rows = Vec::new();
+    let mut md = format!("{n} frames per row, 100 detections each.\n\n| model | path | p50 us | p99 us | p99.9 us | max us |\n|---|---|---|---|---|---|\n");
+    let mut curves = Vec::new();
+    let mut summary = Vec::new();
+    for (name, classes) in [("VOC-sized k=5", 15), ("COCO-sized k=5", 50)] {
+        let model = random_model(classes, 5, 1);
+        let path = dir.path().join(format!("{classes}.safetensors"));
+        model.save(&path).expect("model");
+        let f = frames(classes);
+        let kernel = kernel_median_us(&model, &f);
+        let runs = [
+            (
+                "transport floor, spin",
+                over_iceoryx(&path, &f, n, &["--transport-only", "--wait", "spin"], true),
+            ),
+            (
+                "transport floor, event",
+                over_iceoryx(&path, &f, n, &["--transport-only"], false),
+            ),
+            (
+                "gmmdet serve, spin",
+                over_iceoryx(&path, &f, n, &["--wait", "spin"], true),
+            ),
+            (
+                "gmmdet serve, event",
+                over_iceoryx(&path, &f, n, &[], false),
+            ),
+            ("Unix socket + postcard", over_uds(&path, &f, n)),
+        ];
+        for (label, h) in &runs {
+            md += &format!(
+                "| {name} | {label} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+                q(h, 0.5),
+                q(h, 0.99),
+                q(h, 0.999),
+                h.max() as f64 / 1000.0
+            );
+            rows.push(json!({"model": name, "path": label, "p50_us": q(h, 0.5), "p99_us": q(h, 0.99), "p999_us": q(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
+            curves.push((format!("{name}: {label}"), h.clone()));
+        }
+        let (floor, spin, event, uds) = (
+            q(&runs[0].1, 0.5),
+            q(&runs[2].1, 0.5),
+            q(&runs[3].1, 0.5),
+            q(&runs[4].1, 0.5),
+        );
+        summary.push(json!({"model": name, "kernel_median_us": kernel, "spin_p50_minus_floor_minus_kernel_us": spin - floor - kernel,
+                            "event_p50_minus_spin_p50_us": event - spin, "uds_over_iceoryx_spin": uds / spin}));
+        md += &format!("| {name} | kernel alone (in process) | {kernel:.1} | | | |\n");
+        println!("{name}: floor {floor:.1} us, kernel {kernel:.1} us, spin {spin:.1} us (floor + kernel + {:.1}), event {event:.1} us (spin + {:.1}), UDS {uds:.1} us ({:.2}x spin)",
+                 spin - floor - kernel, event - spin, uds / spin);
+    }
+    std::fs::create_dir_all(&out_dir).expect("results dir");
+    std::fs::write(
+        format!("{out_dir}/roundtrip.json"),
+        serde_json::to_string_pretty(&json!({"frames": n, "results": rows, "summary": summary}))
+            .expect("json"),
+    )
+    .expect("write");
+    std::fs::write(format!("{out_dir}/roundtrip.md"), &md).expect("write");
+    if let Err(e) = plot(&format!("{out_dir}/roundtrip.png"), &curves) {
+        eprintln!("no plot: {e}");
+    }
+    println!("{md}");
+}
