@@ -171,60 +171,25 @@ impl Scorer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gmm::Gmm;
-    use crate::model::{ClassInfo, Head, ModelMeta, FORMAT_VERSION};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// A random softmax-head model: `classes` known classes, every other one without a GMM.
+    /// A random softmax-head model (D = classes + 1) with every third class left without a GMM
+    /// and a threshold, so both sides of the policy run.
     fn random_model(d: usize, k: usize, classes: usize, seed: u64) -> Model {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let gmms: Vec<Option<Gmm>> = (0..classes)
-            .map(|c| {
-                if c % 3 == 2 {
-                    return None;
-                }
-                let raw: Vec<f64> = (0..k).map(|_| rng.random_range(0.2..1.0)).collect();
-                let s: f64 = raw.iter().sum();
-                let means = (0..k * d)
-                    .map(|i| if i % d == c { 5.0 } else { -5.0 } + rng.random_range(-1.0..1.0))
-                    .collect();
-                let mut prec = vec![0.0; k * d * d];
-                for comp in 0..k {
-                    for i in 0..d {
-                        for j in i..d {
-                            prec[comp * d * d + i * d + j] = if i == j {
-                                rng.random_range(0.5..3.0)
-                            } else {
-                                rng.random_range(-0.3..0.3)
-                            };
-                        }
-                    }
-                }
-                Some(Gmm::new(d, raw.iter().map(|w| w / s).collect(), means, prec).unwrap())
-            })
+        assert_eq!(d, classes + 1);
+        let base = crate::synthetic::random_model(classes, k, seed);
+        let gmms: Vec<_> = base
+            .gmms()
+            .iter()
+            .enumerate()
+            .map(|(c, g)| if c % 3 == 2 { None } else { g.clone() })
             .collect();
-        let meta = ModelMeta {
-            format_version: FORMAT_VERSION,
-            head: Head::Softmax,
-            dim: d,
-            num_classes: classes,
-            classes: gmms
-                .iter()
-                .map(|g| ClassInfo {
-                    name: None,
-                    has_gmm: g.is_some(),
-                    n_correct: None,
-                    n_fit: None,
-                    fit_set: None,
-                })
-                .collect(),
-            components: Some(k),
-            fit: None,
-            selection: vec![],
-            threshold: Some(-60.0),
-            producer: "test".into(),
-        };
+        let mut meta = base.meta().clone();
+        for (info, g) in meta.classes.iter_mut().zip(&gmms) {
+            info.has_gmm = g.is_some();
+        }
+        meta.threshold = Some(-60.0);
         Model::new(meta, gmms).unwrap()
     }
 

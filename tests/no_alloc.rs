@@ -3,8 +3,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use gmmdet::gmm::{fit, EmSettings};
-use gmmdet::model::{ClassInfo, Head, ModelMeta, FORMAT_VERSION};
+use gmmdet::synthetic::random_model;
 use gmmdet::{Model, Scorer, Verdict};
 
 struct Counting;
@@ -33,37 +32,12 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn scoring_a_frame_allocates_nothing() {
-    // A real fitted model: 3 classes, D = 4 (softmax head), k = 3.
+    // 3 classes, D = 4 (softmax head), k = 3, with a threshold.
+    let base = random_model(3, 3, 0);
+    let mut meta = base.meta().clone();
+    meta.threshold = Some(-20.0);
+    let mut scorer = Scorer::new(&Model::new(meta, base.gmms().to_vec()).unwrap()).unwrap();
     let d = 4;
-    let mut gmms = Vec::new();
-    for c in 0..3 {
-        let pts: Vec<f64> = (0..200)
-            .flat_map(|i| (0..d).map(move |j| if j == c { 5.0 } else { -5.0 } + ((i * 7 + j * 13) % 17) as f64 / 17.0))
-            .collect();
-        gmms.push(Some(fit(&pts, d, 3, &EmSettings::default()).unwrap().gmm));
-    }
-    let meta = ModelMeta {
-        format_version: FORMAT_VERSION,
-        head: Head::Softmax,
-        dim: d,
-        num_classes: 3,
-        classes: vec![
-            ClassInfo {
-                name: None,
-                has_gmm: true,
-                n_correct: None,
-                n_fit: None,
-                fit_set: None
-            };
-            3
-        ],
-        components: Some(3),
-        fit: None,
-        selection: vec![],
-        threshold: Some(-20.0),
-        producer: "test".into(),
-    };
-    let mut scorer = Scorer::new(&Model::new(meta, gmms).unwrap()).unwrap();
     let logits: Vec<f32> = (0..100 * d).map(|i| (i % 11) as f32 - 5.0).collect();
     let mut out = vec![Verdict::default(); 100];
     let mut per_class = vec![0f32; 300];

@@ -205,14 +205,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .context("a verdict subscriber did not start")?;
     }
 
-    // 5. The detector.
-    let det = DetectorPublisher::new(
-        &service,
-        1,
-        HEAD_SOFTMAX,
-        world.dim() as u32,
-        Qos::default(),
-    )?;
+    // 5. The detector publishes.
     let deadline = Instant::now() + Duration::from_secs(10);
     while det.scorers() == 0 && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(5));

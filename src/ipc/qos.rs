@@ -51,28 +51,13 @@ impl Qos {
         node: &Node<ipc::Service>,
         base: &str,
     ) -> Result<(LogitService, EventService), IpcError> {
-        let name = service_name(base, "logits")?;
-        let ps = node
-            .service_builder(&name)
-            .publish_subscribe::<[Word]>()
-            .user_header::<LogitBatchHeader>()
-            .max_publishers(self.max_detectors)
-            .max_subscribers(LOGIT_SUBSCRIBERS)
-            .subscriber_max_buffer_size(self.buffer)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .max_nodes(self.max_nodes)
-            .open_or_create()
-            .map_err(iox_with(|| format!("opening {name}")))?;
-        let ev = node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(self.max_detectors)
-            .max_listeners(LOGIT_SUBSCRIBERS)
-            .max_nodes(self.max_nodes)
-            .open_or_create()
-            .map_err(iox_with(|| format!("opening event {name}")))?;
-        Ok((ps, ev))
+        open(
+            node,
+            &service_name(base, "logits")?,
+            self.max_detectors,
+            LOGIT_SUBSCRIBERS,
+            self,
+        )
     }
 
     pub(crate) fn verdicts(
@@ -80,27 +65,48 @@ impl Qos {
         node: &Node<ipc::Service>,
         base: &str,
     ) -> Result<(VerdictService, EventService), IpcError> {
-        let name = service_name(base, "verdicts")?;
-        let ps = node
-            .service_builder(&name)
-            .publish_subscribe::<[Word]>()
-            .user_header::<VerdictBatchHeader>()
-            .max_publishers(VERDICT_PUBLISHERS)
-            .max_subscribers(self.max_verdict_subscribers)
-            .subscriber_max_buffer_size(self.buffer)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .max_nodes(self.max_nodes)
-            .open_or_create()
-            .map_err(iox_with(|| format!("opening {name}")))?;
-        let ev = node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(VERDICT_PUBLISHERS)
-            .max_listeners(self.max_verdict_subscribers)
-            .max_nodes(self.max_nodes)
-            .open_or_create()
-            .map_err(iox_with(|| format!("opening event {name}")))?;
-        Ok((ps, ev))
+        open(
+            node,
+            &service_name(base, "verdicts")?,
+            VERDICT_PUBLISHERS,
+            self.max_verdict_subscribers,
+            self,
+        )
     }
+}
+
+/// One leg: the publish-subscribe service with user header `H`, and its event service.
+type Leg<H> = (
+    publish_subscribe::PortFactory<ipc::Service, [Word], H>,
+    EventService,
+);
+
+fn open<H: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    publishers: usize,
+    subscribers: usize,
+    qos: &Qos,
+) -> Result<Leg<H>, IpcError> {
+    let ps = node
+        .service_builder(name)
+        .publish_subscribe::<[Word]>()
+        .user_header::<H>()
+        .max_publishers(publishers)
+        .max_subscribers(subscribers)
+        .subscriber_max_buffer_size(qos.buffer)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .max_nodes(qos.max_nodes)
+        .open_or_create()
+        .map_err(iox_with(|| format!("opening {name}")))?;
+    let ev = node
+        .service_builder(name)
+        .event()
+        .max_notifiers(publishers)
+        .max_listeners(subscribers)
+        .max_nodes(qos.max_nodes)
+        .open_or_create()
+        .map_err(iox_with(|| format!("opening event {name}")))?;
+    Ok((ps, ev))
 }
