@@ -1,7 +1,9 @@
 //! Subcommands, one file each.
 
+mod calibrate;
 mod demo;
 mod detector;
+mod eval;
 mod fit;
 mod inspect;
 mod score;
@@ -32,6 +34,10 @@ enum Command {
     Score(score::Args),
     /// Print a readable summary of a model file.
     Inspect(inspect::Args),
+    /// Choose the rejection threshold on a validation set and write it into the model.
+    Calibrate(calibrate::Args),
+    /// Open-set evaluation: GMM-Det against the baseline measures (AUROC, TPR at OSR, MUE).
+    Eval(eval::Args),
     /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
     Serve(serve::Args),
     /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
@@ -45,6 +51,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
+        Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Demo(a) => demo::run(a),
         Command::SyntheticDetector(a) => detector::run(a),

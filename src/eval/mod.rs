@@ -1,5 +1,7 @@
 //! Evaluation: how well an uncertainty score separates detections to keep from errors.
 
+pub mod measures;
+pub mod report;
 pub mod roc;
 
 pub use roc::{auroc, roc_curve, threshold_for_tpr, Roc, RocError};

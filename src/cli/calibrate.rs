@@ -1,0 +1,112 @@
+//! `gmmdet calibrate`
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use gmmdet::data::{DetectionType, Detections};
+use gmmdet::eval::{roc_curve, threshold_for_tpr};
+use gmmdet::{Model, Scorer, Verdict};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model file; the threshold is written into it (or into --out).
+    #[arg(long)]
+    model: PathBuf,
+    /// Associated validation detections (logits, type).
+    #[arg(long)]
+    val: PathBuf,
+    /// Highest fraction of open-set errors (or their proxy) that may be accepted.
+    #[arg(
+        long,
+        conflicts_with = "target_tpr",
+        required_unless_present = "target_tpr"
+    )]
+    target_osr: Option<f64>,
+    /// Lowest fraction of correct detections that must be accepted.
+    #[arg(long)]
+    target_tpr: Option<f64>,
+    /// Write the calibrated model here instead of over --model.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let mut model = Model::load(&a.model)?;
+    let val = Detections::load(&a.val).context("reading the validation set")?;
+    anyhow::ensure!(
+        val.dim == model.dim(),
+        "{}: logit dimension {} does not match the model's {}",
+        val.file.display(),
+        val.dim,
+        model.dim()
+    );
+    val.require_finite_logits()?;
+    let types = val.require_types()?;
+    // The same f32 scorer as `serve`, so the threshold means exactly what the service applies.
+    let mut scorer = Scorer::new(&model)?;
+    let x: Vec<f32> = val.logits.iter().map(|&v| v as f32).collect();
+    let mut v = vec![Verdict::default(); val.len()];
+    scorer.score(&x, &mut v, None)?;
+    let pick = |t| {
+        v.iter()
+            .zip(types)
+            .filter(|(_, &ty)| ty == t)
+            .map(|(v, _)| v.max_log_likelihood as f64)
+            .collect::<Vec<_>>()
+    };
+    let pos = pick(DetectionType::Correct);
+    let (neg, what) = match pick(DetectionType::OpenSet) {
+        n if !n.is_empty() => (n, "open-set errors (type 2)"),
+        _ => (
+            pick(DetectionType::Misclassified),
+            "misclassified detections (type 1) as the proxy for open-set errors",
+        ),
+    };
+    if pos.is_empty() || neg.is_empty() {
+        bail!("{}: calibration needs correct (type 0) detections and open-set (type 2) or misclassified (type 1) ones", val.file.display());
+    }
+    let accepted =
+        |t: f64, s: &[f64]| s.iter().filter(|&&x| x >= t).count() as f64 / s.len() as f64;
+    let threshold = match (a.target_osr, a.target_tpr) {
+        (Some(osr), _) => {
+            anyhow::ensure!((0.0..=1.0).contains(&osr), "--target-osr must be in [0, 1]");
+            // The most permissive ROC point whose open-set rate stays within the target.
+            let roc = roc_curve(&pos, &neg)?;
+            let i = (0..roc.fpr.len())
+                .filter(|&i| roc.fpr[i] <= osr)
+                .max_by(|&a, &b| roc.tpr[a].total_cmp(&roc.tpr[b]).then(b.cmp(&a)))
+                .expect("(0, 0) qualifies");
+            // The first point is +inf (accept nothing); use just above the top score then.
+            if roc.thresholds[i].is_finite() {
+                roc.thresholds[i]
+            } else {
+                pos.iter()
+                    .chain(&neg)
+                    .copied()
+                    .fold(f64::NEG_INFINITY, f64::max)
+                    + 1.0
+            }
+        }
+        (None, Some(tpr)) => {
+            threshold_for_tpr(&pos, tpr).context("--target-tpr must be in [0, 1]")?
+        }
+        (None, None) => unreachable!("clap requires one"),
+    };
+    model
+        .set_threshold(Some(threshold))
+        .map_err(anyhow::Error::msg)?;
+    let out = a.out.as_ref().unwrap_or(&a.model);
+    model.save(out)?;
+    println!(
+        "calibrated on {} correct detections against {} {what}",
+        pos.len(),
+        neg.len()
+    );
+    println!(
+        "threshold {threshold:.4}: expected TPR {:.4}, open-set error rate {:.4}; written to {}",
+        accepted(threshold, &pos),
+        accepted(threshold, &neg),
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,157 @@
+//! `gmmdet eval`
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use gmmdet::data::{DetectionType, Detections};
+use gmmdet::eval::measures::{self, Measure, Spherical};
+use gmmdet::eval::report::{report, MeasureReport, OSR_TARGETS};
+use gmmdet::{Model, Scorer, Verdict};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model file.
+    #[arg(long)]
+    model: PathBuf,
+    /// Associated test detections (logits, type; scores for the `score` measure).
+    #[arg(long)]
+    test: PathBuf,
+    /// Associated training detections: enables the `simple` ablation (one spherical Gaussian per class).
+    #[arg(long)]
+    train: Option<PathBuf>,
+    /// Also write the results as JSON (stable keys, ROC curves included).
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let model = Model::load(&a.model)?;
+    let head = model.meta().head;
+    let test = Detections::load(&a.test).context("reading the test set")?;
+    anyhow::ensure!(
+        test.dim == model.dim(),
+        "{}: logit dimension {} does not match the model's {}",
+        test.file.display(),
+        test.dim,
+        model.dim()
+    );
+    test.require_finite_logits()?;
+    let types = test.require_types()?;
+    let n = test.len();
+
+    let mut scores: Vec<(Measure, Vec<f64>)> = Vec::new();
+    let mut scorer = Scorer::new(&model)?;
+    let x: Vec<f32> = test.logits.iter().map(|&v| v as f32).collect();
+    let mut v = vec![Verdict::default(); n];
+    scorer.score(&x, &mut v, None)?;
+    scores.push((
+        Measure::Gmm,
+        v.iter().map(|v| v.max_log_likelihood as f64).collect(),
+    ));
+    let conf = match test.scores.as_deref() {
+        Some(s) => {
+            test.require_column("scores")?;
+            s.to_vec()
+        }
+        None => (0..n)
+            .map(|i| measures::confidence(head, test.row(i)))
+            .collect(),
+    };
+    scores.push((Measure::Score, conf));
+    scores.push((
+        Measure::Entropy,
+        (0..n)
+            .map(|i| measures::neg_entropy(head, test.row(i)))
+            .collect(),
+    ));
+    if let Some(train) = &a.train {
+        let train = Detections::load(train).context("reading the training set")?;
+        anyhow::ensure!(
+            train.dim == test.dim,
+            "{}: logit dimension {} does not match {}",
+            train.file.display(),
+            train.dim,
+            test.dim
+        );
+        train.require_finite_logits()?;
+        let labels = train.require_labels(model.num_classes())?;
+        let s = Spherical::fit(&train, labels, model.num_classes());
+        scores.push((
+            Measure::Simple,
+            (0..n).map(|i| s.score(test.row(i))).collect(),
+        ));
+    }
+    scores.push((
+        Measure::Energy,
+        (0..n)
+            .map(|i| measures::energy(head, test.row(i)))
+            .collect(),
+    ));
+    scores.push((
+        Measure::MaxLogit,
+        (0..n)
+            .map(|i| measures::max_logit(head, test.row(i)))
+            .collect(),
+    ));
+
+    let mut reports: BTreeMap<&str, MeasureReport> = BTreeMap::new();
+    let mut order = Vec::new();
+    for (m, s) in &scores {
+        let pick = |t| {
+            s.iter()
+                .zip(types)
+                .filter(|(_, &ty)| ty == t)
+                .map(|(v, _)| *v)
+                .collect::<Vec<_>>()
+        };
+        let (pos, neg) = (pick(DetectionType::Correct), pick(DetectionType::OpenSet));
+        if neg.is_empty() {
+            bail!(
+                "{}: no open-set errors (type 2) to evaluate against",
+                test.file.display()
+            );
+        }
+        reports.insert(
+            m.key(),
+            report(&pos, &neg, &OSR_TARGETS).with_context(|| format!("measure {}", m.key()))?,
+        );
+        order.push(m.key());
+    }
+    let r0 = &reports[order[0]];
+    println!(
+        "{} correct detections (type 0) against {} open-set errors (type 2)",
+        r0.positives, r0.negatives
+    );
+    println!(
+        "{:<10} {:>7} {:>13} {:>13} {:>13} {:>7}",
+        "measure", "AUROC", "TPR@5%OSR", "TPR@10%OSR", "TPR@20%OSR", "MUE"
+    );
+    for key in &order {
+        let r = &reports[key];
+        let t = |k: &str| {
+            format!(
+                "{:.3} ({:.3})",
+                r.tpr_at_osr[k], r.tpr_at_osr_interpolated[k]
+            )
+        };
+        println!(
+            "{key:<10} {:>7.4} {:>13} {:>13} {:>13} {:>7.4}",
+            r.auroc,
+            t("0.05"),
+            t("0.1"),
+            t("0.2"),
+            r.min_uncertainty_error
+        );
+    }
+    println!(
+        "TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses."
+    );
+    if let Some(path) = &a.json {
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        serde_json::to_writer_pretty(std::io::BufWriter::new(file), &reports)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
