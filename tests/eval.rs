@@ -172,3 +172,32 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         "one target is required: {err}"
     );
 }
+
+#[test]
+fn plots_are_written_as_png_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let plots = dir.path().join("figs");
+    let (ok, out, err) = gmmdet(&[
+        "eval",
+        "--model",
+        &f("sk_k5.safetensors"),
+        "--test",
+        &f("test.json"),
+        "--plots",
+        plots.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("roc.png"), "{out}");
+    for name in ["roc.png", "accepted.png"] {
+        let bytes = std::fs::read(plots.join(name)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{name} is a PNG");
+        // 900 x 700, as drawn (IHDR width and height).
+        assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 900);
+        assert_eq!(u32::from_be_bytes(bytes[20..24].try_into().unwrap()), 700);
+        assert!(
+            bytes.len() > 20_000,
+            "{name} has content ({} bytes)",
+            bytes.len()
+        );
+    }
+}

@@ -23,6 +23,10 @@ pub struct Args {
     /// Also write the results as JSON (stable keys, ROC curves included).
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write the figures here: roc.png (all measures' ROC curves) and accepted.png (accepted
+    /// correct detections against accepted open-set errors as the threshold varies).
+    #[arg(long)]
+    plots: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -147,6 +151,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!(
         "TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses."
     );
+    if let Some(dir) = &a.plots {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
+        gmmdet::eval::plots::write_figures(dir, &series)?;
+        println!(
+            "figures: {}/roc.png, {}/accepted.png",
+            dir.display(),
+            dir.display()
+        );
+    }
     if let Some(path) = &a.json {
         let file =
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;

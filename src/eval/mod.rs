@@ -1,6 +1,7 @@
 //! Evaluation: how well an uncertainty score separates detections to keep from errors.
 
 pub mod measures;
+pub mod plots;
 pub mod report;
 pub mod roc;
 

@@ -1,0 +1,137 @@
+//! The evaluation figures as PNG: ROC curves of every measure on one chart (the paper's Fig. 3)
+//! and accepted correct detections against accepted open-set errors as the threshold varies
+//! (Fig. 4). Text is drawn with a TrueType font found at run time (DejaVu Sans, or `GMMDET_FONT`).
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use super::report::MeasureReport;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error(
+        "no font for the figures' text: set GMMDET_FONT to a .ttf file (looked for DejaVu Sans)"
+    )]
+    NoFont,
+    #[error("drawing {file}: {message}")]
+    Draw { file: String, message: String },
+}
+
+const FONTS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+fn register_font() -> Result<(), PlotError> {
+    static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *DONE.get_or_init(|| {
+        let from_env = std::env::var("GMMDET_FONT").ok();
+        let bytes = from_env
+            .iter()
+            .map(String::as_str)
+            .chain(FONTS)
+            .find_map(|p| std::fs::read(p).ok());
+        match bytes {
+            Some(b) => plotters::style::register_font(
+                "sans-serif",
+                FontStyle::Normal,
+                Box::leak(b.into_boxed_slice()),
+            )
+            .is_ok(),
+            None => false,
+        }
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(PlotError::NoFont)
+    }
+}
+
+type Series<'a> = (&'a str, &'a MeasureReport);
+
+fn draw(
+    file: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    x_max: f64,
+    y_max: f64,
+    series: &[Series],
+    point: impl Fn(&MeasureReport, usize) -> (f64, f64),
+) -> Result<(), PlotError> {
+    register_font()?;
+    let err = |e: &dyn std::fmt::Display| PlotError::Draw {
+        file: file.display().to_string(),
+        message: e.to_string(),
+    };
+    let root = BitMapBackend::new(file, (900, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(15)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..x_max, 0f64..y_max)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| err(&e))?;
+    for (i, (name, r)) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let pts: Vec<(f64, f64)> = (0..r.roc.fpr.len()).map(|j| point(r, j)).collect();
+        chart
+            .draw_series(LineSeries::new(pts, color.stroke_width(3)))
+            .map_err(|e| err(&e))?
+            .label(format!("{name} (AUROC {:.3})", r.auroc))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 18))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+/// Writes `roc.png` and `accepted.png` into `dir`.
+pub fn write_figures(dir: &Path, series: &[Series]) -> Result<(), PlotError> {
+    draw(
+        &dir.join("roc.png"),
+        "ROC: correct (type 0) vs open-set errors (type 2)",
+        "open-set error rate (FPR)",
+        "true positive rate",
+        1.0,
+        1.0,
+        series,
+        |r, j| (r.roc.fpr[j], r.roc.tpr[j]),
+    )?;
+    let n_neg = series.iter().map(|s| s.1.negatives).max().unwrap_or(1) as f64;
+    let n_pos = series.iter().map(|s| s.1.positives).max().unwrap_or(1) as f64;
+    draw(
+        &dir.join("accepted.png"),
+        "Accepted detections as the threshold varies",
+        "accepted open-set errors",
+        "accepted correct detections",
+        n_neg,
+        n_pos,
+        series,
+        |r, j| {
+            (
+                r.roc.fpr[j] * r.negatives as f64,
+                r.roc.tpr[j] * r.positives as f64,
+            )
+        },
+    )
+}
