@@ -52,13 +52,18 @@ fn register_font() -> Result<(), PlotError> {
 
 type Series<'a> = (&'a str, &'a MeasureReport);
 
-fn draw(
-    file: &Path,
-    title: &str,
-    x_desc: &str,
-    y_desc: &str,
+/// A chart's title, axis labels and ranges (from 0).
+struct Axes<'a> {
+    title: &'a str,
+    x: &'a str,
+    y: &'a str,
     x_max: f64,
     y_max: f64,
+}
+
+fn draw(
+    file: &Path,
+    ax: &Axes,
     series: &[Series],
     point: impl Fn(&MeasureReport, usize) -> (f64, f64),
 ) -> Result<(), PlotError> {
@@ -70,11 +75,11 @@ fn draw(
     let root = BitMapBackend::new(file, (900, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 26))
+        .caption(ax.title, ("sans-serif", 26))
         .margin(15)
         .x_label_area_size(50)
         .y_label_area_size(70)
-        .build_cartesian_2d(0f64..x_max, 0f64..y_max)
+        .build_cartesian_2d(0f64..ax.x_max, 0f64..ax.y_max)
         .map_err(|e| err(&e))?;
     chart
         .configure_mesh()
@@ -107,31 +112,29 @@ fn draw(
 
 /// Writes `roc.png` and `accepted.png` into `dir`.
 pub fn write_figures(dir: &Path, series: &[Series]) -> Result<(), PlotError> {
-    draw(
-        &dir.join("roc.png"),
-        "ROC: correct (type 0) vs open-set errors (type 2)",
-        "open-set error rate (FPR)",
-        "true positive rate",
-        1.0,
-        1.0,
-        series,
-        |r, j| (r.roc.fpr[j], r.roc.tpr[j]),
-    )?;
+    let roc = Axes {
+        title: "ROC: correct (type 0) vs open-set errors (type 2)",
+        x: "open-set error rate (FPR)",
+        y: "true positive rate",
+        x_max: 1.0,
+        y_max: 1.0,
+    };
+    draw(&dir.join("roc.png"), &roc, series, |r, j| {
+        (r.roc.fpr[j], r.roc.tpr[j])
+    })?;
     let n_neg = series.iter().map(|s| s.1.negatives).max().unwrap_or(1) as f64;
     let n_pos = series.iter().map(|s| s.1.positives).max().unwrap_or(1) as f64;
-    draw(
-        &dir.join("accepted.png"),
-        "Accepted detections as the threshold varies",
-        "accepted open-set errors",
-        "accepted correct detections",
-        n_neg,
-        n_pos,
-        series,
-        |r, j| {
-            (
-                r.roc.fpr[j] * r.negatives as f64,
-                r.roc.tpr[j] * r.positives as f64,
-            )
-        },
-    )
+    let accepted = Axes {
+        title: "Accepted detections as the threshold varies",
+        x: "accepted open-set errors",
+        y: "accepted correct detections",
+        x_max: n_neg,
+        y_max: n_pos,
+    };
+    draw(&dir.join("accepted.png"), &accepted, series, |r, j| {
+        (
+            r.roc.fpr[j] * r.negatives as f64,
+            r.roc.tpr[j] * r.positives as f64,
+        )
+    })
 }
