@@ -83,8 +83,8 @@ fn draw(
         .map_err(|e| err(&e))?;
     chart
         .configure_mesh()
-        .x_desc(x_desc)
-        .y_desc(y_desc)
+        .x_desc(ax.x)
+        .y_desc(ax.y)
         .label_style(("sans-serif", 16))
         .draw()
         .map_err(|e| err(&e))?;
