@@ -1,4 +1,5 @@
 pub mod data;
+pub mod dataset;
 pub mod eval;
 pub mod fit;
 pub mod gmm;

@@ -1,5 +1,6 @@
 //! Subcommands, one file each.
 
+mod associate;
 mod calibrate;
 mod demo;
 mod detector;
@@ -34,6 +35,8 @@ enum Command {
     Score(score::Args),
     /// Print a readable summary of a model file.
     Inspect(inspect::Args),
+    /// Associate detections (with logits) to ground truth: the authors' training / evaluation files.
+    Associate(associate::Args),
     /// Choose the rejection threshold on a validation set and write it into the model.
     Calibrate(calibrate::Args),
     /// Open-set evaluation: GMM-Det against the baseline measures (AUROC, TPR at OSR, MUE).
@@ -51,6 +54,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Associate(a) => associate::run(a),
         Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
