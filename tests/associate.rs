@@ -99,3 +99,99 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
         "{err}"
     );
 }
+
+#[test]
+fn dataset_split_keeps_known_only_images_and_reports_ratios() {
+    let dir = tempfile::tempdir().unwrap();
+    let coco = json!({
+        "info": {"description": "kept as it is"},
+        "images": (1..=10).map(|i| json!({"id": i, "file_name": format!("{i}.jpg")})).collect::<Vec<_>>(),
+        "categories": [{"id": 1, "name": "a"}, {"id": 2, "name": "b"}, {"id": 3, "name": "c"}],
+        "annotations": [
+            // images 1-6: only a/b; image 7: a with a crowd of c; image 8: c; 9, 10: empty
+            {"image_id": 1, "category_id": 1, "bbox": [0, 0, 1, 1]}, {"image_id": 2, "category_id": 1, "bbox": [0, 0, 1, 1]},
+            {"image_id": 3, "category_id": 2, "bbox": [0, 0, 1, 1]}, {"image_id": 4, "category_id": 2, "bbox": [0, 0, 1, 1]},
+            {"image_id": 5, "category_id": 1, "bbox": [0, 0, 1, 1]}, {"image_id": 6, "category_id": 2, "bbox": [0, 0, 1, 1]},
+            {"image_id": 7, "category_id": 1, "bbox": [0, 0, 1, 1]}, {"image_id": 7, "category_id": 3, "bbox": [0, 0, 1, 1], "iscrowd": 1},
+            {"image_id": 8, "category_id": 3, "bbox": [0, 0, 1, 1]}
+        ]
+    });
+    let ann = dir.path().join("instances.json");
+    std::fs::write(&ann, coco.to_string()).unwrap();
+    let out = dir.path().join("split");
+    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "dataset",
+            "split",
+            "--annotations",
+            ann.to_str().unwrap(),
+            "--known",
+            "2",
+            "--val-fraction",
+            "0.25",
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["kept_images"], 8);
+    assert_eq!(report["classes"][0]["instances"], 4);
+    assert_eq!(report["classes"][0]["kept"], 3);
+    assert_eq!(report["classes"][1]["ratio"], 1.0);
+    let read = |f: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join(f)).unwrap()).unwrap()
+    };
+    let (train, val) = (read("train.json"), read("val.json"));
+    let ids = |v: &serde_json::Value| {
+        v["images"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| i["id"].as_u64().unwrap())
+            .collect::<Vec<_>>()
+    };
+    let (t, v) = (ids(&train), ids(&val));
+    assert_eq!((t.len(), v.len()), (6, 2));
+    let mut all: Vec<u64> = t.iter().chain(&v).copied().collect();
+    all.sort_unstable();
+    assert_eq!(
+        all,
+        vec![1, 2, 3, 4, 5, 6, 9, 10],
+        "images 7 and 8 hold class c"
+    );
+    assert!(train["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|a| t.contains(&a["image_id"].as_u64().unwrap())));
+    assert_eq!(train["info"]["description"], "kept as it is");
+    // The same by name, with c known and a not: the remap puts c first.
+    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "dataset",
+            "split",
+            "--annotations",
+            ann.to_str().unwrap(),
+            "--known-classes",
+            "c,b",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["classes"][0]["class"], "c");
+    assert_eq!(
+        report["kept_images"], 6,
+        "images 3, 4, 6 (b only), 8 (c only), 9, 10"
+    );
+    // c keeps 1 of its 2 instances (image 7 goes: a is unknown now): 0.5 < 2/3, flagged.
+    assert_eq!(report["classes"][0]["ratio"], 0.5);
+    assert_eq!(report["classes"][0]["below_recommended"], true);
+}

@@ -2,6 +2,7 @@
 
 mod associate;
 mod calibrate;
+mod dataset;
 mod demo;
 mod detector;
 mod eval;
@@ -35,6 +36,9 @@ enum Command {
     Score(score::Args),
     /// Print a readable summary of a model file.
     Inspect(inspect::Args),
+    /// Build open-set datasets.
+    #[command(subcommand)]
+    Dataset(dataset::Command),
     /// Associate detections (with logits) to ground truth: the authors' training / evaluation files.
     Associate(associate::Args),
     /// Choose the rejection threshold on a validation set and write it into the model.
@@ -54,6 +58,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Dataset(c) => dataset::run(c),
         Command::Associate(a) => associate::run(a),
         Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),

@@ -1,6 +1,7 @@
 //! Ground truth of labelled datasets, in one shape for association and splitting.
 
 pub mod coco;
+pub mod split;
 
 /// A labelled object. Boxes are `[x1, y1, x2, y2]` in pixels.
 #[derive(Debug, Clone, PartialEq)]
