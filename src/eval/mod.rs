@@ -1,5 +1,6 @@
 //! Evaluation: how well an uncertainty score separates detections to keep from errors.
 
+pub mod ap;
 pub mod associate;
 pub mod measures;
 pub mod plots;
