@@ -90,18 +90,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let images: std::collections::HashSet<u64> = gt.images.iter().map(|i| i.id).collect();
     let dim = raw.first().map_or(0, |d| d.logits.len());
     let mut dets = Vec::with_capacity(raw.len());
+    let mut elsewhere = 0usize;
     for (k, d) in raw.into_iter().enumerate() {
         let where_ = || format!("{}: detection {k}", a.detections.display());
         let Some(&label) = class_of.get(&d.category_id) else {
             bail!("{}: unknown category_id {}", where_(), d.category_id)
         };
         if !images.contains(&d.image_id) {
-            bail!(
-                "{}: image_id {} is not in {}",
-                where_(),
-                d.image_id,
-                a.gt.display()
-            );
+            // Detections run over a whole pool, ground truth of one split: not an error.
+            elsewhere += 1;
+            continue;
         }
         if d.logits.len() != dim || dim == 0 || d.logits.iter().any(|v| !v.is_finite()) {
             bail!(
@@ -118,6 +116,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             label,
             logits: d.logits,
         });
+    }
+    if elsewhere > 0 {
+        println!(
+            "{elsewhere} detections on images not in {} skipped",
+            a.gt.display()
+        );
     }
     let s = AssociateSettings {
         known: a.known,

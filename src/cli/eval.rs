@@ -23,6 +23,13 @@ pub struct Args {
     /// Also write the results as JSON (stable keys, ROC curves included).
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Ground truth (COCO instances JSON) of the test images: with --detections, reports mAP at
+    /// IoU 0.5 over the known classes, with all detections and after GMM-Det's rejection.
+    #[arg(long, requires = "detections")]
+    gt: Option<PathBuf>,
+    /// The detector's raw detections on those images: COCO results JSON with "logits".
+    #[arg(long, requires = "gt")]
+    detections: Option<PathBuf>,
     /// Write the figures here: roc.png (all measures' ROC curves) and accepted.png (accepted
     /// correct detections against accepted open-set errors as the threshold varies).
     #[arg(long)]
@@ -161,11 +168,108 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             dir.display()
         );
     }
+    let map = match (&a.gt, &a.detections) {
+        (Some(gt), Some(dets)) => {
+            // The rejection threshold: the model's, else the GMM's ROC point nearest 20% OSR.
+            let g = &reports["gmm"];
+            let theta = model.threshold().unwrap_or_else(|| {
+                g.roc.thresholds[gmmdet::eval::report::nearest_point(&g.roc, 0.2)]
+            });
+            let m = mean_ap(&model, gt, dets, theta)?;
+            println!("mAP@0.5 over the {} known classes: {:.4} with all detections, {:.4} after rejecting below {theta:.3}", model.num_classes(), m.all, m.after_rejection);
+            Some(m)
+        }
+        _ => None,
+    };
     if let Some(path) = &a.json {
         let file =
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        serde_json::to_writer_pretty(std::io::BufWriter::new(file), &reports)
+        let mut v = serde_json::to_value(&reports)?;
+        if let Some(m) = map {
+            v["map50"] = serde_json::to_value(m)?;
+        }
+        serde_json::to_writer_pretty(std::io::BufWriter::new(file), &v)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[derive(serde::Serialize)]
+struct MeanAp {
+    all: f64,
+    after_rejection: f64,
+    threshold: f64,
+}
+
+/// AP50 over the known classes, of all detections and of those GMM-Det accepts.
+fn mean_ap(
+    model: &Model,
+    gt: &std::path::Path,
+    dets: &std::path::Path,
+    theta: f64,
+) -> anyhow::Result<MeanAp> {
+    use gmmdet::eval::ap::{ap50, ApDetection};
+    let gt = gmmdet::dataset::coco::load(gt)?;
+    let raw: Vec<serde_json::Value> = serde_json::from_slice(
+        &std::fs::read(dets).with_context(|| format!("reading {}", dets.display()))?,
+    )
+    .with_context(|| format!("{}: not a COCO results JSON array", dets.display()))?;
+    let mut scorer = Scorer::new(model)?;
+    let (mut all, mut accepted) = (Vec::new(), Vec::new());
+    let mut one = [Verdict::default()];
+    for (k, d) in raw.iter().enumerate() {
+        let bad = || {
+            anyhow::anyhow!(
+                "{}: detection {k} needs image_id, category_id, bbox, score and {} logits",
+                dets.display(),
+                model.dim()
+            )
+        };
+        let class = d["category_id"]
+            .as_u64()
+            .and_then(|id| gt.class_ids.iter().position(|&c| c == id))
+            .ok_or_else(bad)?;
+        let b: Vec<f64> = d["bbox"]
+            .as_array()
+            .ok_or_else(bad)?
+            .iter()
+            .filter_map(|v| v.as_f64())
+            .collect();
+        let logits: Vec<f32> = d["logits"]
+            .as_array()
+            .ok_or_else(bad)?
+            .iter()
+            .filter_map(|v| v.as_f64())
+            .map(|v| v as f32)
+            .collect();
+        if b.len() != 4 || logits.len() != model.dim() {
+            return Err(bad());
+        }
+        let det = ApDetection {
+            image_id: d["image_id"].as_u64().ok_or_else(bad)?,
+            class,
+            bbox: [b[0], b[1], b[0] + b[2], b[1] + b[3]],
+            score: d["score"].as_f64().ok_or_else(bad)?,
+        };
+        scorer.score(&logits, &mut one, None)?;
+        if one[0].valid() && one[0].max_log_likelihood as f64 >= theta {
+            accepted.push(det.clone());
+        }
+        all.push(det);
+    }
+    let known = model.num_classes();
+    let mean_known = |d: &[ApDetection]| {
+        let (_, per) = ap50(&gt, d, 100);
+        let v: Vec<f64> = per.iter().take(known).flatten().copied().collect();
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    Ok(MeanAp {
+        all: mean_known(&all),
+        after_rejection: mean_known(&accepted),
+        threshold: theta,
+    })
 }
