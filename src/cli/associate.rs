@@ -4,7 +4,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::dataset::coco;
+use gmmdet::dataset::{coco, voc};
 use gmmdet::eval::associate::{associate_eval, associate_train, AssociateSettings, Detection};
 use serde::{Deserialize, Serialize};
 
@@ -19,9 +19,20 @@ pub enum Mode {
 #[derive(clap::Args)]
 pub struct Args {
     /// Ground truth: COCO instances JSON (class order = its `categories` order).
+    #[arg(
+        long,
+        conflicts_with = "voc_root",
+        required_unless_present = "voc_root"
+    )]
+    gt: Option<PathBuf>,
+    /// Ground truth: a Pascal VOC root (Annotations XML), with --image-set.
     #[arg(long)]
-    gt: PathBuf,
-    /// Detections: COCO results JSON with a "logits" array per detection.
+    voc_root: Option<PathBuf>,
+    /// The VOC image set (ImageSets/Main/<set>.txt).
+    #[arg(long, default_value = "test")]
+    image_set: String,
+    /// Detections: COCO results JSON with a "logits" array per detection, or the authors' raw
+    /// form, an object from image (id, file name or VOC id) to rows [logits..., x1, y1, x2, y2, score].
     #[arg(long)]
     detections: PathBuf,
     /// Known classes: the first N of the class order; the rest are unknown.
@@ -63,21 +74,67 @@ struct Out {
     ious: Vec<f64>,
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
-    let gt = coco::load(&a.gt)?;
-    anyhow::ensure!(
-        a.known >= 1 && a.known <= gt.classes.len(),
-        "--known {} but {} has {} classes",
-        a.known,
-        a.gt.display(),
-        gt.classes.len()
-    );
-    let text = std::fs::read(&a.detections)
-        .with_context(|| format!("reading {}", a.detections.display()))?;
-    let raw: Vec<RawDetection> = serde_json::from_slice(&text).with_context(|| {
+/// The authors' raw form: image key -> rows `[logits..., x1, y1, x2, y2, score]`.
+fn raw_form(
+    v: &serde_json::Map<String, serde_json::Value>,
+    gt: &gmmdet::dataset::GroundTruth,
+    known: usize,
+    file: &std::path::Path,
+) -> anyhow::Result<(Vec<Detection>, usize)> {
+    let mut by_key: HashMap<String, u64> = HashMap::new();
+    for im in &gt.images {
+        by_key.insert(im.id.to_string(), im.id);
+        by_key.insert(im.file_name.clone(), im.id);
+        if let Some(stem) = std::path::Path::new(&im.file_name)
+            .file_stem()
+            .and_then(|s| s.to_str())
+        {
+            by_key.insert(stem.to_string(), im.id);
+        }
+    }
+    let (mut dets, mut elsewhere, mut width) = (Vec::new(), 0, None);
+    for (key, rows) in v {
+        let rows = rows
+            .as_array()
+            .with_context(|| format!("{}: image {key:?}: not a list of rows", file.display()))?;
+        let Some(&image_id) = by_key.get(key) else {
+            elsewhere += rows.len();
+            continue;
+        };
+        for (r, row) in rows.iter().enumerate() {
+            let vals: Vec<f64> = row
+                .as_array()
+                .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+                .unwrap_or_default();
+            let w = *width.get_or_insert(vals.len());
+            if vals.len() != w || w < 5 + known || vals.iter().any(|x| !x.is_finite()) {
+                bail!("{}: image {key:?}, row {r}: expected {} finite numbers (logits, x1, y1, x2, y2, score)", file.display(), w.max(5 + known));
+            }
+            let d = w - 5;
+            let logits = vals[..d].to_vec();
+            let label = (0..known).fold(0, |b, j| if logits[j] > logits[b] { j } else { b });
+            dets.push(Detection {
+                image_id,
+                bbox: [vals[d], vals[d + 1], vals[d + 2], vals[d + 3]],
+                score: vals[d + 4],
+                label,
+                logits,
+            });
+        }
+    }
+    Ok((dets, elsewhere))
+}
+
+/// COCO results with logits.
+fn coco_results(
+    v: serde_json::Value,
+    gt: &gmmdet::dataset::GroundTruth,
+    file: &std::path::Path,
+) -> anyhow::Result<(Vec<Detection>, usize)> {
+    let raw: Vec<RawDetection> = serde_json::from_value(v).with_context(|| {
         format!(
             "{}: not a COCO results JSON array with logits",
-            a.detections.display()
+            file.display()
         )
     })?;
     // COCO results name categories by id; classes are positions in the ground truth's order.
@@ -89,12 +146,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .collect();
     let images: std::collections::HashSet<u64> = gt.images.iter().map(|i| i.id).collect();
     let dim = raw.first().map_or(0, |d| d.logits.len());
-    let mut dets = Vec::with_capacity(raw.len());
-    let mut elsewhere = 0usize;
+    let (mut dets, mut elsewhere) = (Vec::with_capacity(raw.len()), 0);
     for (k, d) in raw.into_iter().enumerate() {
-        let where_ = || format!("{}: detection {k}", a.detections.display());
         let Some(&label) = class_of.get(&d.category_id) else {
-            bail!("{}: unknown category_id {}", where_(), d.category_id)
+            bail!(
+                "{}: detection {k}: unknown category_id {}",
+                file.display(),
+                d.category_id
+            )
         };
         if !images.contains(&d.image_id) {
             // Detections run over a whole pool, ground truth of one split: not an error.
@@ -103,8 +162,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         if d.logits.len() != dim || dim == 0 || d.logits.iter().any(|v| !v.is_finite()) {
             bail!(
-                "{}: logits must be {dim} finite values, got {}",
-                where_(),
+                "{}: detection {k}: logits must be {dim} finite values, got {}",
+                file.display(),
                 d.logits.len()
             );
         }
@@ -117,10 +176,34 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             logits: d.logits,
         });
     }
+    Ok((dets, elsewhere))
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let (gt, source) = match (&a.gt, &a.voc_root) {
+        (Some(g), _) => (coco::load(g)?, g.clone()),
+        (None, Some(root)) => (voc::load(root, &a.image_set)?, root.clone()),
+        (None, None) => unreachable!("clap requires one"),
+    };
+    anyhow::ensure!(
+        a.known >= 1 && a.known <= gt.classes.len(),
+        "--known {} but {} has {} classes",
+        a.known,
+        source.display(),
+        gt.classes.len()
+    );
+    let text = std::fs::read(&a.detections)
+        .with_context(|| format!("reading {}", a.detections.display()))?;
+    let v: serde_json::Value = serde_json::from_slice(&text)
+        .with_context(|| format!("{}: not JSON", a.detections.display()))?;
+    let (dets, elsewhere) = match v {
+        serde_json::Value::Object(m) => raw_form(&m, &gt, a.known, &a.detections)?,
+        v => coco_results(v, &gt, &a.detections)?,
+    };
     if elsewhere > 0 {
         println!(
             "{elsewhere} detections on images not in {} skipped",
-            a.gt.display()
+            source.display()
         );
     }
     let s = AssociateSettings {

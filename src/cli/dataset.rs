@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gmmdet::dataset::split::{known_only, train_val, SplitReport};
-use gmmdet::dataset::{coco, GroundTruth};
+use gmmdet::dataset::{coco, voc, GroundTruth};
 
 #[derive(clap::Subcommand)]
 pub enum Command {
@@ -16,26 +16,33 @@ pub enum Command {
 
 #[derive(clap::Args)]
 pub struct SplitArgs {
-    /// COCO instances JSON to split (e.g. instances_train2017.json).
-    #[arg(long)]
-    annotations: PathBuf,
-    /// Known classes: the first N in the file's category order (COCO-OS: 50).
+    /// COCO instances JSON to split (e.g. instances_train2017.json); writes DIR/train.json.
     #[arg(
         long,
-        conflicts_with = "known_classes",
-        required_unless_present = "known_classes"
+        conflicts_with = "voc_root",
+        required_unless_present = "voc_root"
     )]
+    annotations: Option<PathBuf>,
+    /// Pascal VOC roots (e.g. VOCdevkit/VOC2007; several for VOC07+12); writes DIR/<image set>.txt,
+    /// or DIR/<root name>/<image set>.txt with several roots.
+    #[arg(long, num_args = 1..)]
+    voc_root: Vec<PathBuf>,
+    /// The VOC image set to split (ImageSets/Main/<set>.txt).
+    #[arg(long, default_value = "trainval")]
+    image_set: String,
+    /// Known classes: the first N in the dataset's class order (default: 15 for VOC, 50 for COCO).
+    #[arg(long, conflicts_with = "known_classes")]
     known: Option<usize>,
     /// Known classes by name, comma-separated, instead of the first N.
     #[arg(long, value_delimiter = ',')]
     known_classes: Option<Vec<String>>,
-    /// Also split the kept images into train and val with this fraction in val (the paper: 0.2).
+    /// COCO: also split the kept images into train and val with this fraction in val (the paper: 0.2).
     #[arg(long)]
     val_fraction: Option<f64>,
     /// Seed of the train/val split.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output directory: train.json (and val.json), in the input's format.
+    /// Output directory.
     #[arg(long)]
     out: PathBuf,
     /// Print the report as JSON.
@@ -85,27 +92,95 @@ fn known_first(
 }
 
 fn split(a: SplitArgs) -> anyhow::Result<()> {
-    let gt = coco::load(&a.annotations)?;
-    let (gt, known) = match (&a.known_classes, a.known) {
-        (Some(names), _) => known_first(gt, names, &a.annotations)?,
-        (None, Some(n)) => {
+    // VOC roots merge into one ground truth; `origin[i]` says which root and id image i was.
+    let (gt, origin, default_known) = match &a.annotations {
+        Some(ann) => (coco::load(ann)?, Vec::new(), 50),
+        None => {
+            let mut merged: Option<GroundTruth> = None;
+            let mut origin = Vec::new();
+            for (r, root) in a.voc_root.iter().enumerate() {
+                let g = voc::load(root, &a.image_set)?;
+                let m = merged.get_or_insert_with(|| GroundTruth {
+                    images: Vec::new(),
+                    ..g.clone()
+                });
+                for mut im in g.images {
+                    origin.push((r, im.file_name.clone()));
+                    im.id = m.images.len() as u64;
+                    m.images.push(im);
+                }
+            }
+            anyhow::ensure!(
+                a.val_fraction.is_none(),
+                "--val-fraction is for COCO; VOC has its own val lists"
+            );
+            (merged.context("no --voc-root")?, origin, 15)
+        }
+    };
+    let source = a
+        .annotations
+        .clone()
+        .unwrap_or_else(|| a.voc_root[0].clone());
+    let (gt, known) = match &a.known_classes {
+        Some(names) => known_first(gt, names, &source)?,
+        None => {
+            let n = a.known.unwrap_or(default_known);
             anyhow::ensure!(
                 n >= 1 && n <= gt.classes.len(),
                 "--known {n} but {} has {} classes",
-                a.annotations.display(),
+                source.display(),
                 gt.classes.len()
             );
             (gt, n)
         }
-        (None, None) => unreachable!("clap requires one"),
     };
     if let Some(f) = a.val_fraction {
         anyhow::ensure!((0.0..1.0).contains(&f), "--val-fraction must be in [0, 1)");
     }
     let (ids, report) = known_only(&gt, known);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    // Write the input back filtered, so every field the file has (info, licenses, ...) survives.
-    let raw: serde_json::Value = serde_json::from_slice(&std::fs::read(&a.annotations)?)?;
+    match &a.annotations {
+        Some(ann) => write_coco(ann, &a.out, &ids, a.val_fraction, a.seed, &report)?,
+        None => {
+            let several = a.voc_root.len() > 1;
+            for (r, root) in a.voc_root.iter().enumerate() {
+                let lines: Vec<&str> = ids
+                    .iter()
+                    .map(|&i| &origin[i as usize])
+                    .filter(|(rr, _)| *rr == r)
+                    .map(|(_, id)| id.as_str())
+                    .collect();
+                let dir = if several {
+                    a.out.join(root.file_name().unwrap_or(root.as_os_str()))
+                } else {
+                    a.out.clone()
+                };
+                std::fs::create_dir_all(&dir)?;
+                let path = dir.join(format!("{}.txt", a.image_set));
+                std::fs::write(&path, lines.join("\n") + "\n")
+                    .with_context(|| format!("writing {}", path.display()))?;
+                eprintln!(
+                    "{}: {} of its images kept -> {}",
+                    root.display(),
+                    lines.len(),
+                    path.display()
+                );
+            }
+        }
+    }
+    print_report(&report, a.json)
+}
+
+/// Writes the COCO input back filtered, so every field the file has (info, licenses, ...) survives.
+fn write_coco(
+    ann: &std::path::Path,
+    out: &std::path::Path,
+    ids: &[u64],
+    val_fraction: Option<f64>,
+    seed: u64,
+    report: &SplitReport,
+) -> anyhow::Result<()> {
+    let raw: serde_json::Value = serde_json::from_slice(&std::fs::read(ann)?)?;
     let write = |name: &str, keep: &[u64]| -> anyhow::Result<()> {
         let keep: HashSet<u64> = keep.iter().copied().collect();
         let mut v = raw.clone();
@@ -117,13 +192,13 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
         if let Some(anns) = v["annotations"].as_array_mut() {
             anns.retain(|an| kept(an, "image_id"));
         }
-        let path = a.out.join(name);
+        let path = out.join(name);
         std::fs::write(&path, serde_json::to_vec(&v)?)
             .with_context(|| format!("writing {}", path.display()))
     };
-    match a.val_fraction {
+    match val_fraction {
         Some(f) => {
-            let (train, val) = train_val(&ids, f, a.seed);
+            let (train, val) = train_val(ids, f, seed);
             write("train.json", &train)?;
             write("val.json", &val)?;
             eprintln!(
@@ -135,11 +210,11 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
             );
         }
         None => {
-            write("train.json", &ids)?;
+            write("train.json", ids)?;
             eprintln!("{} images: {} kept", report.images, report.kept_images);
         }
     }
-    print_report(&report, a.json)
+    Ok(())
 }
 
 fn print_report(r: &SplitReport, json: bool) -> anyhow::Result<()> {

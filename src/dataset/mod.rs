@@ -2,6 +2,7 @@
 
 pub mod coco;
 pub mod split;
+pub mod voc;
 
 /// A labelled object. Boxes are `[x1, y1, x2, y2]` in pixels.
 #[derive(Debug, Clone, PartialEq)]
