@@ -213,10 +213,12 @@ fn generated_dataset_to_evaluation() {
         assert!(e[key]["tpr_at_osr"]["0.05"].is_number(), "{key}");
     }
     let m = &e["map50"];
+    assert_eq!(m["metric"], "coco");
     assert!(
-        m["all"].as_f64().unwrap() > 0.5 && m["after_rejection"].as_f64().unwrap() > 0.0,
+        m["closed_set"].as_f64().unwrap() > 0.5 && m["open_set"].as_f64().unwrap() > 0.3,
         "{m}"
     );
+    assert!(m["open_set_after_rejection"].as_f64().unwrap() > 0.0, "{m}");
     for f in ["roc.png", "accepted.png"] {
         assert!(std::fs::metadata(d.join("figs").join(f)).unwrap().len() > 10_000);
     }

@@ -23,12 +23,19 @@ pub struct Args {
     /// Also write the results as JSON (stable keys, ROC curves included).
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Ground truth (COCO instances JSON) of the test images: with --detections, reports mAP at
-    /// IoU 0.5 over the known classes, with all detections and after GMM-Det's rejection.
-    #[arg(long, requires = "detections")]
+    /// Ground truth of the test images, COCO instances JSON: with --detections, reports mAP at
+    /// IoU 0.5 over the known classes (COCOeval's AP).
+    #[arg(long, requires = "detections", conflicts_with = "voc_root")]
     gt: Option<PathBuf>,
-    /// The detector's raw detections on those images: COCO results JSON with "logits".
-    #[arg(long, requires = "gt")]
+    /// Ground truth of the test images, a Pascal VOC root (VOC2007's 11-point AP).
+    #[arg(long, requires = "detections")]
+    voc_root: Option<PathBuf>,
+    /// The VOC image set of the test images.
+    #[arg(long, default_value = "test")]
+    image_set: String,
+    /// The detector's raw detections on the test images, with logits (COCO results JSON or the
+    /// authors' raw form).
+    #[arg(long)]
     detections: Option<PathBuf>,
     /// Write the figures here: roc.png (all measures' ROC curves) and accepted.png (accepted
     /// correct detections against accepted open-set errors as the threshold varies).
@@ -168,18 +175,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             dir.display()
         );
     }
-    let map = match (&a.gt, &a.detections) {
-        (Some(gt), Some(dets)) => {
+    let map = match &a.detections {
+        Some(dets) => {
             // The rejection threshold: the model's, else the GMM's ROC point nearest 20% OSR.
             let g = &reports["gmm"];
             let theta = model.threshold().unwrap_or_else(|| {
                 g.roc.thresholds[gmmdet::eval::report::nearest_point(&g.roc, 0.2)]
             });
-            let m = mean_ap(&model, gt, dets, theta)?;
-            println!("mAP@0.5 over the {} known classes: {:.4} with all detections, {:.4} after rejecting below {theta:.3}", model.num_classes(), m.all, m.after_rejection);
+            let m = mean_ap(&model, &a, dets, theta)?;
+            println!(
+                "mAP@0.5 over the {} known classes: closed-set images {:.4}; all images {:.4} with every detection, {:.4} after rejecting below {theta:.3}",
+                model.num_classes(),
+                m.closed_set,
+                m.open_set,
+                m.open_set_after_rejection
+            );
             Some(m)
         }
-        _ => None,
+        None => None,
     };
     if let Some(path) = &a.json {
         let file =
@@ -196,70 +209,60 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
 #[derive(serde::Serialize)]
 struct MeanAp {
-    all: f64,
-    after_rejection: f64,
+    /// The test images without unknown-class objects, every detection (the closed-set test set).
+    closed_set: f64,
+    /// All test images, every detection.
+    open_set: f64,
+    /// All test images, the detections GMM-Det accepts.
+    open_set_after_rejection: f64,
     threshold: f64,
+    /// "coco" (COCOeval's 101-point AP) or "voc07" (11-point).
+    metric: &'static str,
 }
 
-/// AP50 over the known classes, of all detections and of those GMM-Det accepts.
-fn mean_ap(
-    model: &Model,
-    gt: &std::path::Path,
-    dets: &std::path::Path,
-    theta: f64,
-) -> anyhow::Result<MeanAp> {
-    use gmmdet::eval::ap::{ap50, ApDetection};
-    let gt = gmmdet::dataset::coco::load(gt)?;
-    let raw: Vec<serde_json::Value> = serde_json::from_slice(
-        &std::fs::read(dets).with_context(|| format!("reading {}", dets.display()))?,
-    )
-    .with_context(|| format!("{}: not a COCO results JSON array", dets.display()))?;
-    let mut scorer = Scorer::new(model)?;
-    let (mut all, mut accepted) = (Vec::new(), Vec::new());
-    let mut one = [Verdict::default()];
-    for (k, d) in raw.iter().enumerate() {
-        let bad = || {
-            anyhow::anyhow!(
-                "{}: detection {k} needs image_id, category_id, bbox, score and {} logits",
-                dets.display(),
-                model.dim()
-            )
-        };
-        let class = d["category_id"]
-            .as_u64()
-            .and_then(|id| gt.class_ids.iter().position(|&c| c == id))
-            .ok_or_else(bad)?;
-        let b: Vec<f64> = d["bbox"]
-            .as_array()
-            .ok_or_else(bad)?
-            .iter()
-            .filter_map(|v| v.as_f64())
-            .collect();
-        let logits: Vec<f32> = d["logits"]
-            .as_array()
-            .ok_or_else(bad)?
-            .iter()
-            .filter_map(|v| v.as_f64())
-            .map(|v| v as f32)
-            .collect();
-        if b.len() != 4 || logits.len() != model.dim() {
-            return Err(bad());
-        }
-        let det = ApDetection {
-            image_id: d["image_id"].as_u64().ok_or_else(bad)?,
-            class,
-            bbox: [b[0], b[1], b[0] + b[2], b[1] + b[3]],
-            score: d["score"].as_f64().ok_or_else(bad)?,
-        };
-        scorer.score(&logits, &mut one, None)?;
-        if one[0].valid() && one[0].max_log_likelihood as f64 >= theta {
-            accepted.push(det.clone());
-        }
-        all.push(det);
-    }
+/// Table III's mAPs over the known classes.
+fn mean_ap(model: &Model, a: &Args, dets: &std::path::Path, theta: f64) -> anyhow::Result<MeanAp> {
+    use gmmdet::eval::ap::{ap50, voc07_ap50, ApDetection};
     let known = model.num_classes();
-    let mean_known = |d: &[ApDetection]| {
-        let (_, per) = ap50(&gt, d, 100);
+    let (gt, metric) = match (&a.gt, &a.voc_root) {
+        (Some(g), _) => (gmmdet::dataset::coco::load(g)?, "coco"),
+        (None, Some(r)) => (gmmdet::dataset::voc::load(r, &a.image_set)?, "voc07"),
+        (None, None) => {
+            anyhow::bail!("--detections needs the test ground truth: --gt or --voc-root")
+        }
+    };
+    let (detections, _) = super::detections::load(dets, &gt, known)?;
+    let mut scorer = Scorer::new(model)?;
+    let mut one = [Verdict::default()];
+    let mut all = Vec::with_capacity(detections.len());
+    let mut accepted = Vec::new();
+    for d in &detections {
+        anyhow::ensure!(
+            d.logits.len() == model.dim(),
+            "{}: detections have {} logits, the model {}",
+            dets.display(),
+            d.logits.len(),
+            model.dim()
+        );
+        let ap = ApDetection {
+            image_id: d.image_id,
+            class: d.label,
+            bbox: d.bbox,
+            score: d.score,
+        };
+        let x: Vec<f32> = d.logits.iter().map(|&v| v as f32).collect();
+        scorer.score(&x, &mut one, None)?;
+        if one[0].valid() && one[0].max_log_likelihood as f64 >= theta {
+            accepted.push(ap.clone());
+        }
+        all.push(ap);
+    }
+    let mean_known = |gt: &gmmdet::dataset::GroundTruth, d: &[ApDetection]| {
+        let (_, per) = if metric == "coco" {
+            ap50(gt, d, 100)
+        } else {
+            voc07_ap50(gt, d)
+        };
         let v: Vec<f64> = per.iter().take(known).flatten().copied().collect();
         if v.is_empty() {
             0.0
@@ -267,9 +270,27 @@ fn mean_ap(
             v.iter().sum::<f64>() / v.len() as f64
         }
     };
+    let (clean, _) = gmmdet::dataset::split::known_only(&gt, known);
+    let clean: std::collections::HashSet<u64> = clean.into_iter().collect();
+    let closed = gmmdet::dataset::GroundTruth {
+        images: gt
+            .images
+            .iter()
+            .filter(|im| clean.contains(&im.id))
+            .cloned()
+            .collect(),
+        ..gt.clone()
+    };
+    let closed_dets: Vec<ApDetection> = all
+        .iter()
+        .filter(|d| clean.contains(&d.image_id))
+        .cloned()
+        .collect();
     Ok(MeanAp {
-        all: mean_known(&all),
-        after_rejection: mean_known(&accepted),
+        closed_set: mean_known(&closed, &closed_dets),
+        open_set: mean_known(&gt, &all),
+        open_set_after_rejection: mean_known(&gt, &accepted),
         threshold: theta,
+        metric,
     })
 }

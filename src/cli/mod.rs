@@ -4,6 +4,7 @@ mod associate;
 mod calibrate;
 mod dataset;
 mod demo;
+mod detections;
 mod detector;
 mod eval;
 mod fit;

@@ -159,3 +159,121 @@ mod tests {
         assert!((ap50(&gt, &[d(0.0, 0.9), d(50.0, 0.8)], 100).0 - 51.0 / 101.0).abs() < 1e-12);
     }
 }
+
+/// Pascal VOC AP at IoU 0.5 per class and its mean, as the VOC devkit computes it (VOC2007's
+/// 11-point interpolation): per class, detections in descending score order over the whole set;
+/// each takes its image's best-overlap object of the class (IoU > 0.5, +1 pixel convention); on a
+/// difficult object it counts neither way, on one already taken it is a false positive.
+pub fn voc07_ap50(gt: &GroundTruth, dets: &[ApDetection]) -> (f64, Vec<Option<f64>>) {
+    let per_class: Vec<Option<f64>> = (0..gt.classes.len())
+        .map(|class| {
+            let n_pos = gt
+                .images
+                .iter()
+                .flat_map(|im| &im.objects)
+                .filter(|o| o.class == class && !o.ignore)
+                .count();
+            if n_pos == 0 {
+                return None;
+            }
+            let mut ds: Vec<&ApDetection> = dets.iter().filter(|d| d.class == class).collect();
+            ds.sort_by(|a, b| b.score.total_cmp(&a.score));
+            let mut taken: std::collections::HashMap<(u64, usize), bool> =
+                std::collections::HashMap::new();
+            let (mut tp, mut fp) = (0.0, 0.0);
+            let mut curve = Vec::new();
+            for d in ds {
+                let objs: Vec<(usize, &crate::dataset::Object)> = gt
+                    .images
+                    .iter()
+                    .filter(|im| im.id == d.image_id)
+                    .flat_map(|im| im.objects.iter().enumerate())
+                    .filter(|(_, o)| o.class == class)
+                    .collect();
+                let best = objs
+                    .iter()
+                    .map(|(j, o)| (*j, o.ignore, super::associate::iou(&d.bbox, &o.bbox, true)))
+                    .max_by(|a, b| a.2.total_cmp(&b.2));
+                match best {
+                    Some((_, true, v)) if v > 0.5 => continue, // difficult: ignored
+                    Some((j, false, v))
+                        if v > 0.5 && !taken.get(&(d.image_id, j)).copied().unwrap_or(false) =>
+                    {
+                        taken.insert((d.image_id, j), true);
+                        tp += 1.0;
+                    }
+                    _ => fp += 1.0,
+                }
+                curve.push((tp / n_pos as f64, tp / (tp + fp)));
+            }
+            let ap: f64 = (0..=10)
+                .map(|t| {
+                    let t = t as f64 / 10.0;
+                    curve
+                        .iter()
+                        .filter(|(r, _)| *r >= t)
+                        .map(|(_, p)| *p)
+                        .fold(0.0, f64::max)
+                })
+                .sum::<f64>()
+                / 11.0;
+            Some(ap)
+        })
+        .collect();
+    let valid: Vec<f64> = per_class.iter().flatten().copied().collect();
+    (
+        if valid.is_empty() {
+            0.0
+        } else {
+            valid.iter().sum::<f64>() / valid.len() as f64
+        },
+        per_class,
+    )
+}
+
+#[cfg(test)]
+mod voc_tests {
+    use super::*;
+    use crate::dataset::{Image, Object};
+
+    #[test]
+    fn voc07_ap_on_a_hand_worked_case() {
+        // One class, three objects (one difficult), five detections:
+        //   0.9 on A (TP), 0.8 on A again (FP: taken), 0.7 on the difficult one (ignored),
+        //   0.6 on nothing (FP), 0.5 on B (TP).
+        // Curve (recall, precision): (0.5, 1), (0.5, 0.5), (0.5, 1/3), (1, 0.5).
+        // 11-point: t = 0..0.5 -> max p = 1 (6 points); t = 0.6..1 -> 0.5 (5 points): AP = 8.5 / 11.
+        let o = |x: f64, ignore: bool| Object {
+            bbox: [x, 0.0, x + 9.0, 9.0],
+            class: 0,
+            ignore,
+        };
+        let gt = GroundTruth {
+            classes: vec!["a".into()],
+            class_ids: vec![0],
+            images: vec![Image {
+                id: 0,
+                file_name: String::new(),
+                objects: vec![o(0.0, false), o(50.0, false), o(100.0, true)],
+            }],
+        };
+        let d = |x: f64, score: f64| ApDetection {
+            image_id: 0,
+            class: 0,
+            bbox: [x, 0.0, x + 9.0, 9.0],
+            score,
+        };
+        let (ap, per) = voc07_ap50(
+            &gt,
+            &[
+                d(0.0, 0.9),
+                d(0.5, 0.8),
+                d(100.0, 0.7),
+                d(300.0, 0.6),
+                d(50.0, 0.5),
+            ],
+        );
+        assert!((ap - 8.5 / 11.0).abs() < 1e-12, "{ap}");
+        assert_eq!(per.len(), 1);
+    }
+}
