@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::data::{DetectionType, Detections};
+use gmmdet::data::{scores_of, DetectionType, Detections};
 use gmmdet::eval::{roc_curve, threshold_for_tpr};
 use gmmdet::{Model, Scorer, Verdict};
 
@@ -47,13 +47,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let x: Vec<f32> = val.logits.iter().map(|&v| v as f32).collect();
     let mut v = vec![Verdict::default(); val.len()];
     scorer.score(&x, &mut v, None)?;
-    let pick = |t| {
-        v.iter()
-            .zip(types)
-            .filter(|(_, &ty)| ty == t)
-            .map(|(v, _)| v.max_log_likelihood as f64)
-            .collect::<Vec<_>>()
-    };
+    let lls: Vec<f64> = v.iter().map(|v| v.max_log_likelihood as f64).collect();
+    let pick = |t| scores_of(&lls, types, t);
     let pos = pick(DetectionType::Correct);
     let (neg, what) = match pick(DetectionType::OpenSet) {
         n if !n.is_empty() => (n, "open-set errors (type 2)"),

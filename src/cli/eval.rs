@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::data::{DetectionType, Detections};
+use gmmdet::data::{scores_of, DetectionType, Detections};
 use gmmdet::eval::measures::{self, Measure, Spherical};
 use gmmdet::eval::report::{report, MeasureReport, OSR_TARGETS};
 use gmmdet::{Model, Scorer, Verdict};
@@ -116,13 +116,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut reports: BTreeMap<&str, MeasureReport> = BTreeMap::new();
     let mut order = Vec::new();
     for (m, s) in &scores {
-        let pick = |t| {
-            s.iter()
-                .zip(types)
-                .filter(|(_, &ty)| ty == t)
-                .map(|(v, _)| *v)
-                .collect::<Vec<_>>()
-        };
+        let pick = |t| scores_of(s, types, t);
         let (pos, neg) = (pick(DetectionType::Correct), pick(DetectionType::OpenSet));
         if neg.is_empty() {
             bail!(

@@ -37,6 +37,16 @@ impl DetectionType {
     }
 }
 
+/// The scores of the detections of type `t` (`scores` and `types` in the same row order).
+pub fn scores_of(scores: &[f64], types: &[DetectionType], t: DetectionType) -> Vec<f64> {
+    scores
+        .iter()
+        .zip(types)
+        .filter(|(_, &ty)| ty == t)
+        .map(|(s, _)| *s)
+        .collect()
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     #[error("{}: {source}", file.display())]

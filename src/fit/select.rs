@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 
 use super::{build_model, fit_all, FitSettings, PipelineError, Progress, Training};
-use crate::data::{DetectionType, Detections};
+use crate::data::{scores_of, DetectionType, Detections};
 use crate::eval::auroc;
 use crate::model::{Model, SelectionRow};
 
@@ -23,14 +23,7 @@ pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, Pipeline
         .into_par_iter()
         .map(|i| model.max_log_likelihood(val.row(i)).0)
         .collect();
-    let pick = |t| {
-        scores
-            .iter()
-            .zip(types)
-            .filter(|(_, &ty)| ty == t)
-            .map(|(s, _)| *s)
-            .collect::<Vec<_>>()
-    };
+    let pick = |t| scores_of(&scores, types, t);
     auroc(
         &pick(DetectionType::Correct),
         &pick(DetectionType::Misclassified),
