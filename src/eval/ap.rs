@@ -38,6 +38,7 @@ fn coco_iou(d: &[f64; 4], g: &[f64; 4], crowd: bool) -> f64 {
 
 /// AP at IoU 0.5 per class (`None` for a class without objects) and their mean.
 pub fn ap50(gt: &GroundTruth, dets: &[ApDetection], max_dets: usize) -> (f64, Vec<Option<f64>>) {
+    let per_image = super::by_image(dets, |d| d.image_id);
     let mut images: Vec<&crate::dataset::Image> = gt.images.iter().collect();
     images.sort_by_key(|im| im.id); // COCOeval walks image ids in sorted order
     let per_class: Vec<Option<f64>> = (0..gt.classes.len())
@@ -50,9 +51,12 @@ pub fn ap50(gt: &GroundTruth, dets: &[ApDetection], max_dets: usize) -> (f64, Ve
                 let mut objs: Vec<_> = im.objects.iter().filter(|o| o.class == class).collect();
                 objs.sort_by_key(|o| o.ignore);
                 n_objects += objs.iter().filter(|o| !o.ignore).count();
-                let mut ds: Vec<&ApDetection> = dets
-                    .iter()
-                    .filter(|d| d.image_id == im.id && d.class == class)
+                let mut ds: Vec<&ApDetection> = per_image
+                    .get(&im.id)
+                    .into_iter()
+                    .flatten()
+                    .map(|&i| &dets[i])
+                    .filter(|d| d.class == class)
                     .collect();
                 ds.sort_by(|a, b| b.score.total_cmp(&a.score));
                 ds.truncate(max_dets);
@@ -165,6 +169,8 @@ mod tests {
 /// each takes its image's best-overlap object of the class (IoU > 0.5, +1 pixel convention); on a
 /// difficult object it counts neither way, on one already taken it is a false positive.
 pub fn voc07_ap50(gt: &GroundTruth, dets: &[ApDetection]) -> (f64, Vec<Option<f64>>) {
+    let images: std::collections::HashMap<u64, &crate::dataset::Image> =
+        gt.images.iter().map(|im| (im.id, im)).collect();
     let per_class: Vec<Option<f64>> = (0..gt.classes.len())
         .map(|class| {
             let n_pos = gt
@@ -183,10 +189,9 @@ pub fn voc07_ap50(gt: &GroundTruth, dets: &[ApDetection]) -> (f64, Vec<Option<f6
             let (mut tp, mut fp) = (0.0, 0.0);
             let mut curve = Vec::new();
             for d in ds {
-                let objs: Vec<(usize, &crate::dataset::Object)> = gt
-                    .images
-                    .iter()
-                    .filter(|im| im.id == d.image_id)
+                let objs: Vec<(usize, &crate::dataset::Object)> = images
+                    .get(&d.image_id)
+                    .into_iter()
                     .flat_map(|im| im.objects.iter().enumerate())
                     .filter(|(_, o)| o.class == class)
                     .collect();

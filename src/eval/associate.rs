@@ -82,9 +82,14 @@ pub fn associate_eval(
     s: &AssociateSettings,
 ) -> Vec<Associated> {
     let mut out = Vec::new();
+    let per_image = super::by_image(dets, |d| d.image_id);
     for image in &gt.images {
-        let mut idx: Vec<usize> = (0..dets.len())
-            .filter(|&i| dets[i].image_id == image.id && dets[i].score >= s.score_thresh)
+        let mut idx: Vec<usize> = per_image
+            .get(&image.id)
+            .into_iter()
+            .flatten()
+            .copied()
+            .filter(|&i| dets[i].score >= s.score_thresh)
             .collect();
         idx.sort_by(|&a, &b| dets[b].score.total_cmp(&dets[a].score));
         let objs = &image.objects;
@@ -148,10 +153,14 @@ pub fn associate_train(
     s: &AssociateSettings,
 ) -> Vec<(usize, f64)> {
     let mut out = Vec::new();
+    let per_image = super::by_image(dets, |d| d.image_id);
     for image in &gt.images {
-        for (i, d) in dets.iter().enumerate().filter(|(_, d)| {
-            d.image_id == image.id && d.score >= s.score_thresh && d.label < s.known
-        }) {
+        let mine = per_image
+            .get(&image.id)
+            .into_iter()
+            .flatten()
+            .map(|&i| (i, &dets[i]));
+        for (i, d) in mine.filter(|(_, d)| d.score >= s.score_thresh && d.label < s.known) {
             let best = image
                 .objects
                 .iter()
