@@ -22,6 +22,30 @@ pub struct SyntheticDetection {
     pub truth: DetectionType,
 }
 
+/// A frame's detections as the arrays a publisher takes (see `ipc::Frame`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameArrays {
+    pub boxes: Vec<[f32; 4]>,
+    pub scores: Vec<f32>,
+    pub labels: Vec<u32>,
+    /// Row-major `[n, D]`.
+    pub logits: Vec<f32>,
+}
+
+impl FrameArrays {
+    /// Boxes are laid out side by side (the scorer does not look at them).
+    pub fn new(dets: &[SyntheticDetection]) -> Self {
+        Self {
+            boxes: (0..dets.len())
+                .map(|i| [i as f32 * 10.0, 0.0, i as f32 * 10.0 + 8.0, 8.0])
+                .collect(),
+            scores: dets.iter().map(|d| d.score).collect(),
+            labels: dets.iter().map(|d| d.label).collect(),
+            logits: dets.iter().flat_map(|d| d.logits.iter().copied()).collect(),
+        }
+    }
+}
+
 pub struct World {
     classes: usize,
     /// Per class and mode: offset `[D]` and lower-triangular covariance factor `[D, D]`.

@@ -15,7 +15,7 @@ use gmmdet::eval::threshold_for_tpr;
 use gmmdet::fit::{fit_model, FitSettings};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
-use gmmdet::synthetic::World;
+use gmmdet::synthetic::{FrameArrays, World};
 use hdrhistogram::Histogram;
 
 use super::serve::WaitArg;
@@ -211,9 +211,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(5));
     }
     let period = Duration::from_secs_f64(1.0 / a.rate);
-    let boxes: Vec<[f32; 4]> = (0..a.detections)
-        .map(|i| [i as f32 * 10.0, 0.0, i as f32 * 10.0 + 8.0, 8.0])
-        .collect();
     let live = std::io::stderr().is_terminal();
     let start = Instant::now();
     let (mut next, mut last_line, mut published) = (start, start, 0u64);
@@ -222,16 +219,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let f = world.frame(a.detections);
         truth.lock().expect("no panics hold it")[id as usize % TRUTH_RING] =
             f.iter().map(|d| d.truth).collect();
-        let scores: Vec<f32> = f.iter().map(|d| d.score).collect();
-        let labels: Vec<u32> = f.iter().map(|d| d.label).collect();
-        let logits: Vec<f32> = f.iter().flat_map(|d| d.logits.iter().copied()).collect();
+        let arrays = FrameArrays::new(&f);
         det.publish(&Frame {
             frame_id: id,
             capture_ns: monotonic_ns(),
-            boxes: &boxes[..f.len()],
-            scores: &scores,
-            labels: &labels,
-            logits: &logits,
+            boxes: &arrays.boxes,
+            scores: &arrays.scores,
+            labels: &arrays.labels,
+            logits: &arrays.logits,
         })?;
         published += 1;
         if last_line.elapsed() >= Duration::from_secs(1) {

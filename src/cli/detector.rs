@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame};
-use gmmdet::synthetic::World;
+use gmmdet::synthetic::{FrameArrays, World};
 
 use super::serve::QosArgs;
 
@@ -53,20 +53,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut frame_id = 0u64;
     println!("ready: publishing on {}/logits, D = {d}", a.service);
     while a.frames == 0 || frame_id < a.frames {
-        let dets = world.frame(a.detections);
-        let boxes: Vec<[f32; 4]> = (0..dets.len())
-            .map(|i| [i as f32 * 10.0, 0.0, i as f32 * 10.0 + 8.0, 8.0])
-            .collect();
-        let scores: Vec<f32> = dets.iter().map(|x| x.score).collect();
-        let labels: Vec<u32> = dets.iter().map(|x| x.label).collect();
-        let logits: Vec<f32> = dets.iter().flat_map(|x| x.logits.iter().copied()).collect();
+        let f = FrameArrays::new(&world.frame(a.detections));
         det.publish(&Frame {
             frame_id,
             capture_ns: monotonic_ns(),
-            boxes: &boxes,
-            scores: &scores,
-            labels: &labels,
-            logits: &logits,
+            boxes: &f.boxes,
+            scores: &f.scores,
+            labels: &f.labels,
+            logits: &f.logits,
         })?;
         frame_id += 1;
         next += period;

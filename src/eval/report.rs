@@ -70,12 +70,7 @@ pub fn report(
     targets: &[f64],
 ) -> Result<MeasureReport, RocError> {
     let roc = roc_curve(positives, negatives)?;
-    let auroc = roc
-        .fpr
-        .windows(2)
-        .zip(roc.tpr.windows(2))
-        .map(|(f, t)| (f[1] - f[0]) * (t[1] + t[0]) / 2.0)
-        .sum();
+    let auroc = roc.area();
     let (np, nn) = (positives.len(), negatives.len());
     let mut tpr_at_osr = BTreeMap::new();
     let mut tpr_interp = BTreeMap::new();

@@ -73,15 +73,20 @@ pub fn roc_curve(positives: &[f64], negatives: &[f64]) -> Result<Roc, RocError> 
     Ok(roc)
 }
 
-/// Area under the ROC curve by the trapezoidal rule (ties count one half).
+impl Roc {
+    /// Area under the curve by the trapezoidal rule (ties count one half).
+    pub fn area(&self) -> f64 {
+        self.fpr
+            .windows(2)
+            .zip(self.tpr.windows(2))
+            .map(|(f, t)| (f[1] - f[0]) * (t[1] + t[0]) / 2.0)
+            .sum()
+    }
+}
+
+/// Area under the ROC curve of `positives` against `negatives`.
 pub fn auroc(positives: &[f64], negatives: &[f64]) -> Result<f64, RocError> {
-    let roc = roc_curve(positives, negatives)?;
-    Ok(roc
-        .fpr
-        .windows(2)
-        .zip(roc.tpr.windows(2))
-        .map(|(f, t)| (f[1] - f[0]) * (t[1] + t[0]) / 2.0)
-        .sum())
+    Ok(roc_curve(positives, negatives)?.area())
 }
 
 #[cfg(test)]
