@@ -93,8 +93,14 @@ fn known_first(
 
 fn split(a: SplitArgs) -> anyhow::Result<()> {
     // VOC roots merge into one ground truth; `origin[i]` says which root and id image i was.
+    // The COCO file is read once: parsed here, written back filtered below.
+    let mut coco_bytes = Vec::new();
     let (gt, origin, default_known) = match &a.annotations {
-        Some(ann) => (coco::load(ann)?, Vec::new(), 50),
+        Some(ann) => {
+            coco_bytes =
+                std::fs::read(ann).with_context(|| format!("reading {}", ann.display()))?;
+            (coco::parse(ann, &coco_bytes)?, Vec::new(), 50)
+        }
         None => {
             let mut merged: Option<GroundTruth> = None;
             let mut origin = Vec::new();
@@ -140,7 +146,15 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
     let (ids, report) = known_only(&gt, known);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     match &a.annotations {
-        Some(ann) => write_coco(ann, &a.out, &ids, a.val_fraction, a.seed, &report)?,
+        Some(ann) => write_coco(
+            ann,
+            &coco_bytes,
+            &a.out,
+            &ids,
+            a.val_fraction,
+            a.seed,
+            &report,
+        )?,
         None => {
             let several = a.voc_root.len() > 1;
             for (r, root) in a.voc_root.iter().enumerate() {
@@ -174,13 +188,15 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
 /// Writes the COCO input back filtered, so every field the file has (info, licenses, ...) survives.
 fn write_coco(
     ann: &std::path::Path,
+    bytes: &[u8],
     out: &std::path::Path,
     ids: &[u64],
     val_fraction: Option<f64>,
     seed: u64,
     report: &SplitReport,
 ) -> anyhow::Result<()> {
-    let raw: serde_json::Value = serde_json::from_slice(&std::fs::read(ann)?)?;
+    let raw: serde_json::Value =
+        serde_json::from_slice(bytes).with_context(|| format!("{}: not JSON", ann.display()))?;
     let write = |name: &str, keep: &[u64]| -> anyhow::Result<()> {
         let keep: HashSet<u64> = keep.iter().copied().collect();
         let mut v = raw.clone();

@@ -43,7 +43,12 @@ pub fn load(path: &Path) -> Result<GroundTruth, DatasetError> {
         file: path.to_owned(),
         source,
     })?;
-    let raw: RawCoco = serde_json::from_slice(&bytes).map_err(|e| DatasetError::Format {
+    parse(path, &bytes)
+}
+
+/// Parses instances JSON already read; `path` only names the source in errors.
+pub fn parse(path: &Path, bytes: &[u8]) -> Result<GroundTruth, DatasetError> {
+    let raw: RawCoco = serde_json::from_slice(bytes).map_err(|e| DatasetError::Format {
         file: path.to_owned(),
         message: format!("not COCO instances JSON: {e}"),
     })?;
