@@ -2,6 +2,7 @@
 
     det = DetectorPublisher("gmmdet", detector_id=1, logit_dim=16)
     det.publish(frame_id, boxes, scores, labels, logits)      # written straight into shared memory
+    det.publish_frame(frame_id, frame)                          # a gmmdet.frame.Frame
 
     sub = VerdictSubscriber("gmmdet")
     with sub.wait(0.1) as batch:                               # None on timeout
@@ -129,6 +130,13 @@ class DetectorPublisher:
         heard = sample.assume_init().send()
         self._notifier.notify()
         return heard
+
+    def publish_frame(self, frame_id: int, frame, capture_ns: Optional[int] = None) -> int:
+        """A `gmmdet.frame.Frame` (e.g. from `LogitDetector.frame`); its head must be this
+        publisher's."""
+        if frame.head != self.head:
+            raise ValueError(f"frame head {frame.head} but the publisher was made for head {self.head}")
+        return self.publish(frame_id, frame.boxes, frame.scores, frame.labels, frame.logits, capture_ns)
 
 
 class VerdictBatch:
