@@ -1,6 +1,7 @@
 //! Choosing k: fit every class for every candidate k, score the validation set, keep the k whose
 //! max-log-likelihood best separates correct (type 0) from misclassified (type 1) detections.
 
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use super::{build_model, fit_all, FitSettings, PipelineError, Progress, Training};
@@ -16,14 +17,35 @@ pub struct Selection {
     pub model: Model,
 }
 
-/// Validation AUROC of a model: type 0 positives, type 1 negatives, reference f64 scores.
+/// Validation AUROC of a model: type 0 positives, type 1 negatives, f64 scores (the reference
+/// likelihood, batched: one GEMM per component over the rows that count, classes in parallel).
 pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, PipelineError> {
     let types = val.require_types()?;
-    let scores: Vec<f64> = (0..val.len())
-        .into_par_iter()
-        .map(|i| model.max_log_likelihood(val.row(i)).0)
+    let rows: Vec<usize> = (0..val.len())
+        .filter(|&i| {
+            matches!(
+                types[i],
+                DetectionType::Correct | DetectionType::Misclassified
+            )
+        })
         .collect();
-    let pick = |t| scores_of(&scores, types, t);
+    let x = DMatrix::from_fn(rows.len(), val.dim, |r, j| val.row(rows[r])[j]);
+    let per_class: Vec<Option<Vec<f64>>> = model
+        .gmms()
+        .par_iter()
+        .map(|g| g.as_ref().map(|g| g.log_likelihood_rows(&x)))
+        .collect();
+    // The max over classes, as Model::max_log_likelihood takes it.
+    let mut scores = vec![f64::NEG_INFINITY; rows.len()];
+    for ll in per_class.iter().flatten() {
+        for (s, &v) in scores.iter_mut().zip(ll) {
+            if v > *s || *s == f64::NEG_INFINITY {
+                *s = v;
+            }
+        }
+    }
+    let row_types: Vec<DetectionType> = rows.iter().map(|&i| types[i]).collect();
+    let pick = |t| scores_of(&scores, &row_types, t);
     auroc(
         &pick(DetectionType::Correct),
         &pick(DetectionType::Misclassified),

@@ -3,12 +3,10 @@
 //! stop when the mean log-likelihood (the lower bound) changes by less than `tol`, keep the best of
 //! `n_init` starts. All in f64, with Cholesky factors rather than inverses.
 
-use std::f64::consts::PI;
-
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 
 use super::numpy_random::NumpyRandomState;
-use super::{kmeans, Gmm};
+use super::{batch, kmeans, Gmm};
 
 /// The fit settings of scikit-learn's `GaussianMixture`; defaults are the GMM-Det authors'.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -120,7 +118,7 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
 
 /// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
 fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
-    let mut w = estimate_weighted_log_prob(x, p);
+    let mut w = batch::weighted_log_prob(x, &p.weights, &p.means, &p.precisions_chol);
     let mut total = 0.0;
     for mut row in w.row_iter_mut() {
         let m = row.max();
@@ -129,33 +127,6 @@ fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
         row.apply(|v| *v = (*v - norm).exp());
     }
     (total / x.nrows() as f64, w)
-}
-
-/// `ln pi_c + ln N(x_i; mu_c, Sigma_c)`, n x k.
-fn estimate_weighted_log_prob(x: &DMatrix<f64>, p: &Params) -> DMatrix<f64> {
-    let (n, d) = x.shape();
-    let k = p.weights.len();
-    let norm = -0.5 * d as f64 * (2.0 * PI).ln();
-    let mut out = DMatrix::zeros(n, k);
-    for c in 0..k {
-        let pc = &p.precisions_chol[c];
-        let log_det: f64 = pc.diagonal().iter().map(|v| v.ln()).sum();
-        // y = x P - mu P, one GEMM per component.
-        let shift = p.means.row(c) * pc;
-        let y = x * pc;
-        let mut maha = DVector::<f64>::zeros(n);
-        for (j, col) in y.column_iter().enumerate() {
-            for (m, v) in maha.iter_mut().zip(col.iter()) {
-                let t = v - shift[j];
-                *m += t * t;
-            }
-        }
-        let base = p.weights[c].ln() + norm + log_det;
-        for (o, m) in out.column_mut(c).iter_mut().zip(maha.iter()) {
-            *o = base - 0.5 * m;
-        }
-    }
-    out
 }
 
 /// M-step: weights, means and regularised covariances from responsibilities, then the
@@ -168,7 +139,9 @@ fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Param
         .column_iter()
         .map(|c| c.sum() + 10.0 * f64::EPSILON)
         .collect();
-    let mut means = resp.tr_mul(x);
+    // A^T B as transpose + GEMM: nalgebra's tr_mul is dot products, several times slower than
+    // matrixmultiply's packed kernels at these sizes.
+    let mut means = resp.transpose() * x;
     for (c, mut row) in means.row_iter_mut().enumerate() {
         row /= nk[c];
     }
@@ -176,21 +149,33 @@ fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Param
     let weights = nk.iter().map(|v| v / total).collect();
     let mut precisions_chol = Vec::with_capacity(k);
     let mut diff = DMatrix::zeros(n, d);
+    let mut weighted_t = DMatrix::zeros(d, n);
+    let mut cov = DMatrix::zeros(d, d);
     for (c, &nk_c) in nk.iter().enumerate() {
-        diff.copy_from(x);
-        for mut row in diff.row_iter_mut() {
-            row -= means.row(c);
+        let r = resp.column(c);
+        let r = r.as_slice();
+        let (xs, ds, ws) = (x.as_slice(), diff.as_mut_slice(), weighted_t.as_mut_slice());
+        for j in 0..d {
+            let mu = means[(c, j)];
+            // column j of x and diff (contiguous), row j of weighted_t (stride d)
+            for (i, (dv, &xv)) in ds[j * n..(j + 1) * n]
+                .iter_mut()
+                .zip(&xs[j * n..(j + 1) * n])
+                .enumerate()
+            {
+                let v = xv - mu;
+                *dv = v;
+                ws[i * d + j] = r[i] * v;
+            }
         }
-        let mut weighted = diff.clone();
-        for (mut row, r) in weighted.row_iter_mut().zip(resp.column(c).iter()) {
-            row *= *r;
-        }
-        let mut cov = weighted.tr_mul(&diff) / nk_c;
+        weighted_t.mul_to(&diff, &mut cov);
+        cov /= nk_c;
         for i in 0..d {
             cov[(i, i)] += reg_covar;
         }
-        precisions_chol
-            .push(precision_cholesky(cov).ok_or(FitError::IllConditioned { component: c })?);
+        precisions_chol.push(
+            precision_cholesky(cov.clone()).ok_or(FitError::IllConditioned { component: c })?,
+        );
     }
     Ok(Params {
         weights,
@@ -232,6 +217,7 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use std::f64::consts::PI;
 
     /// Points from two well separated 2-D Gaussians with known parameters.
     fn two_blobs(n: usize) -> Vec<f64> {

@@ -5,6 +5,7 @@
 //! upper-triangular precision-Cholesky factors `[k, d, d]` (row-major), so that
 //! `log N(x; mu, Sigma) = -0.5 * (d ln 2pi + |(x - mu) P|^2) + sum(ln diag P)`.
 
+mod batch;
 pub mod em;
 pub mod kmeans;
 mod numpy_random;

@@ -1,0 +1,116 @@
+//! Batched f64 log-probabilities: one GEMM per component over all points, the way scikit-learn's
+//! `_estimate_log_gaussian_prob` does it. EM's E-step and the validation scoring of `fit` use it;
+//! [`Gmm::log_likelihood`] stays the plain per-point reference the tests hold everything to.
+
+use std::f64::consts::PI;
+
+use nalgebra::DMatrix;
+
+use super::Gmm;
+
+/// `ln pi_c + ln N(x_i; mu_c, Sigma_c)` for the rows of `x` (n x d): n x k.
+/// `means` is k x d; each precision-Cholesky factor d x d, upper triangular.
+pub(crate) fn weighted_log_prob(
+    x: &DMatrix<f64>,
+    weights: &[f64],
+    means: &DMatrix<f64>,
+    precisions_chol: &[DMatrix<f64>],
+) -> DMatrix<f64> {
+    let (n, d) = x.shape();
+    let k = weights.len();
+    let norm = -0.5 * d as f64 * (2.0 * PI).ln();
+    // y = x [P_1 .. P_k] in one GEMM (x is packed once), minus mu_c P_c per column block.
+    let mut stacked = DMatrix::zeros(d, k * d);
+    for (c, pc) in precisions_chol.iter().enumerate() {
+        stacked.columns_mut(c * d, d).copy_from(pc);
+    }
+    let y = x * &stacked;
+    let ys = y.as_slice(); // column-major: column c*d + j is n contiguous values
+    let mut out = DMatrix::zeros(n, k);
+    let mut maha = vec![0.0; n];
+    for (c, pc) in precisions_chol.iter().enumerate() {
+        let log_det: f64 = pc.diagonal().iter().map(|v| v.ln()).sum();
+        let shift = means.row(c) * pc;
+        maha.fill(0.0);
+        for j in 0..d {
+            let col = &ys[(c * d + j) * n..(c * d + j + 1) * n];
+            let sj = shift[j];
+            for (m, &v) in maha.iter_mut().zip(col) {
+                let t = v - sj;
+                *m += t * t;
+            }
+        }
+        let base = weights[c].ln() + norm + log_det;
+        for (o, m) in out.column_mut(c).iter_mut().zip(&maha) {
+            *o = base - 0.5 * m;
+        }
+    }
+    out
+}
+
+/// Each row's `ln sum_c exp(row_c)`, written over nothing: returns the n values.
+pub(crate) fn log_sum_exp_rows(w: &DMatrix<f64>) -> Vec<f64> {
+    w.row_iter()
+        .map(|row| {
+            let m = row.max();
+            if !m.is_finite() {
+                return m;
+            }
+            m + row.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+        })
+        .collect()
+}
+
+impl Gmm {
+    /// [`Gmm::log_likelihood`] of every row of `x` (n x d), batched; equal to it up to the order
+    /// of summation (tested to 1e-12 relative).
+    pub fn log_likelihood_rows(&self, x: &DMatrix<f64>) -> Vec<f64> {
+        assert_eq!(x.ncols(), self.dim, "point dimension");
+        let (k, d) = (self.n_components(), self.dim);
+        let means = DMatrix::from_row_slice(k, d, &self.means);
+        let prec: Vec<DMatrix<f64>> = (0..k)
+            .map(|c| DMatrix::from_row_slice(d, d, self.precision_cholesky(c)))
+            .collect();
+        log_sum_exp_rows(&weighted_log_prob(x, &self.weights, &means, &prec))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn batched_equals_the_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (k, d, n) = (4, 6, 50);
+        let mut w: Vec<f64> = (0..k).map(|_| rng.random_range(0.1..1.0)).collect();
+        let s: f64 = w.iter().sum();
+        w.iter_mut().for_each(|v| *v /= s);
+        let means: Vec<f64> = (0..k * d).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let mut prec = vec![0.0; k * d * d];
+        for c in 0..k {
+            for i in 0..d {
+                for j in i..d {
+                    prec[c * d * d + i * d + j] = if i == j {
+                        rng.random_range(0.5..2.0)
+                    } else {
+                        rng.random_range(-0.5..0.5)
+                    };
+                }
+            }
+        }
+        let g = Gmm::new(d, w, means, prec).unwrap();
+        let pts: Vec<f64> = (0..n * d).map(|_| rng.random_range(-6.0..6.0)).collect();
+        let got = g.log_likelihood_rows(&DMatrix::from_row_slice(n, d, &pts));
+        for (i, x) in pts.chunks(d).enumerate() {
+            let want = g.log_likelihood(x);
+            assert!(
+                (got[i] - want).abs() <= 1e-12 * want.abs().max(1.0),
+                "{i}: {} vs {want}",
+                got[i]
+            );
+        }
+    }
+}
