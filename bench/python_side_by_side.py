@@ -148,10 +148,19 @@ def fitting(coco, quick):
         np.savez(val, logits=val_x, type=np.array([0] * (40 * classes) + [1] * (40 * classes)))
         sweep = range(3, 16) if not quick else range(3, 5)
 
+        sk_ll = {}  # (k, class) -> scikit-learn's mean training log-likelihood
+
         def sk_fit(ks, cls):
             for k in ks:
                 for i in cls:
-                    GaussianMixture(k, covariance_type="full", max_iter=200, n_init=2, random_state=0).fit(xs[i])
+                    g = GaussianMixture(k, covariance_type="full", max_iter=200, n_init=2, random_state=0).fit(xs[i])
+                    sk_ll[(k, i)] = g.score(xs[i])
+
+        def quality(classes):
+            """Worst class's gmmdet - scikit-learn mean training log-likelihood, at gmmdet's k."""
+            m = model_file.load(os.path.join(tmp, "m.safetensors"))
+            k = m["meta"]["components"]
+            return k, min(float(model_file.score_samples(m, xs[i])[:, i].mean()) - sk_ll[(k, i)] for i in classes)
 
         def gm_fit(comp, threads):
             env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
@@ -170,10 +179,13 @@ def fitting(coco, quick):
             if comp is None:
                 continue  # one class alone is not a CLI run; reported through "all classes"
             t1, t2 = gm_fit(comp, 1), gm_fit(comp, 2)
+            k, dll = quality(cls)
             rows.append({"data": name, "fit": label, "sklearn_s": t_sk, "gmmdet_1_thread_s": t1, "gmmdet_2_threads_s": t2,
-                         "speedup_1_thread": t_sk / t1, "speedup_2_threads": t_sk / t2})
+                         "speedup_1_thread": t_sk / t1, "speedup_2_threads": t_sk / t2, "chosen_k": k,
+                         "worst_class_ll_minus_sklearn": dll})
             print(f"{name} {label}: sklearn {t_sk:.2f} s, gmmdet {t1:.2f} s (1 thread) / {t2:.2f} s (2) "
-                  f"-> {t_sk / t1:.1f}x / {t_sk / t2:.1f}x", flush=True)
+                  f"-> {t_sk / t1:.1f}x / {t_sk / t2:.1f}x; k = {k}, worst class mean log-likelihood "
+                  f"gmmdet - sklearn = {dll:+.2e}", flush=True)
     return rows
 
 
@@ -193,8 +205,8 @@ def main():
     md = ["| model (batch 100) | scikit-learn us | numpy f32 us | gmmdet us | x vs scikit-learn | x vs numpy |", "|---|---|---|---|---|---|"]
     md += [f"| {r['model']} | {r['sklearn_us']:.0f} | {r['numpy_us']:.0f} | {r['gmmdet_us']:.1f} | {r['speedup_vs_sklearn']:.0f} | {r['speedup_vs_numpy']:.1f} |" for r in result["scoring"]]
     if "fitting" in result:
-        md += ["", "| data | fit | scikit-learn s | gmmdet s (1 thread) | gmmdet s (2) | x (1 thread) | x (2) |", "|---|---|---|---|---|---|---|"]
-        md += [f"| {r['data']} | {r['fit']} | {r['sklearn_s']:.2f} | {r['gmmdet_1_thread_s']:.2f} | {r['gmmdet_2_threads_s']:.2f} | {r['speedup_1_thread']:.1f} | {r['speedup_2_threads']:.1f} |" for r in result["fitting"]]
+        md += ["", "| data | fit | scikit-learn s | gmmdet s (1 thread) | gmmdet s (2) | x (1 thread) | x (2) | k | worst class ll, gmmdet - sklearn |", "|---|---|---|---|---|---|---|---|---|"]
+        md += [f"| {r['data']} | {r['fit']} | {r['sklearn_s']:.2f} | {r['gmmdet_1_thread_s']:.2f} | {r['gmmdet_2_threads_s']:.2f} | {r['speedup_1_thread']:.1f} | {r['speedup_2_threads']:.1f} | {r['chosen_k']} | {r['worst_class_ll_minus_sklearn']:+.1e} |" for r in result["fitting"]]
     with open(os.path.join(a.out, "python_side_by_side.md"), "w") as f:
         f.write("\n".join(md) + "\n")
     print("\n".join(md))
