@@ -54,6 +54,21 @@ pub struct FitReport {
     pub converged: bool,
 }
 
+/// The training points in both layouts: `x` (n x d) for the E-step's GEMM and the M-step's
+/// centred columns, `xt` (d x n, one point per column) so the M-step writes its weighted
+/// transpose contiguously. Made once per fit.
+struct Points {
+    x: DMatrix<f64>,
+    xt: DMatrix<f64>,
+}
+
+impl Points {
+    fn new(x: DMatrix<f64>) -> Self {
+        let xt = x.transpose();
+        Self { x, xt }
+    }
+}
+
 /// Parameters in the shape EM works on.
 struct Params {
     weights: Vec<f64>,
@@ -75,7 +90,7 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
     if n < k.max(2) {
         return Err(FitError::TooFewSamples { n, k });
     }
-    let x = DMatrix::from_row_slice(n, dim, points);
+    let pts = Points::new(DMatrix::from_row_slice(n, dim, points));
     // One generator across all starts, as scikit-learn shares one RandomState.
     let mut rng = NumpyRandomState::new(s.seed);
     let mut best: Option<(Params, f64, usize, bool)> = None;
@@ -85,15 +100,15 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
         for (i, &l) in labels.iter().enumerate() {
             resp[(i, l)] = 1.0;
         }
-        let mut params = m_step(&x, &resp, s.reg_covar)?;
+        let mut params = m_step(&pts, &resp, s.reg_covar)?;
         let mut lower_bound = f64::NEG_INFINITY;
         let mut converged = false;
         let mut n_iter = 0;
         for it in 1..=s.max_iter {
             n_iter = it;
             let prev = lower_bound;
-            let (log_prob_norm, resp) = e_step(&x, &params);
-            params = m_step(&x, &resp, s.reg_covar)?;
+            let (log_prob_norm, resp) = e_step(&pts.x, &params);
+            params = m_step(&pts, &resp, s.reg_covar)?;
             lower_bound = log_prob_norm;
             if (lower_bound - prev).abs() < s.tol {
                 converged = true;
@@ -129,9 +144,13 @@ fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
     (total / x.nrows() as f64, w)
 }
 
+/// Responsibilities at or below this are left out of a component's covariance.
+const NEGLIGIBLE: f64 = 1e-20;
+
 /// M-step: weights, means and regularised covariances from responsibilities, then the
 /// precision-Cholesky factors.
-fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
+fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
+    let x = &pts.x;
     let (n, d) = x.shape();
     let k = resp.ncols();
     // scikit-learn adds 10 eps so an empty component divides by something.
@@ -148,24 +167,35 @@ fn m_step(x: &DMatrix<f64>, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Param
     let total: f64 = nk.iter().sum();
     let weights = nk.iter().map(|v| v / total).collect();
     let mut precisions_chol = Vec::with_capacity(k);
-    let mut diff = DMatrix::zeros(n, d);
-    let mut weighted_t = DMatrix::zeros(d, n);
     let mut cov = DMatrix::zeros(d, d);
+    let mut rows = Vec::with_capacity(n);
     for (c, &nk_c) in nk.iter().enumerate() {
-        let r = resp.column(c);
-        let r = r.as_slice();
-        let (xs, ds, ws) = (x.as_slice(), diff.as_mut_slice(), weighted_t.as_mut_slice());
-        for j in 0..d {
-            let mu = means[(c, j)];
-            // column j of x and diff (contiguous), row j of weighted_t (stride d)
-            for (i, (dv, &xv)) in ds[j * n..(j + 1) * n]
-                .iter_mut()
-                .zip(&xs[j * n..(j + 1) * n])
-                .enumerate()
-            {
-                let v = xv - mu;
-                *dv = v;
-                ws[i * d + j] = r[i] * v;
+        let r = &resp.as_slice()[c * n..(c + 1) * n];
+        let mu: Vec<f64> = means.row(c).iter().copied().collect();
+        // Only the points this component owns a share of: below NEGLIGIBLE a point changes the
+        // covariance by less than 1e-12 of itself (tested against the dense sum), and with
+        // separated components most points are far below it.
+        rows.clear();
+        rows.extend((0..n).filter(|&i| r[i] > NEGLIGIBLE));
+        let m = rows.len();
+        // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point: both
+        // written contiguously.
+        let mut diff = DMatrix::zeros(m, d);
+        for ((dcol, xcol), &mu_j) in diff
+            .as_mut_slice()
+            .chunks_exact_mut(m.max(1))
+            .zip(x.as_slice().chunks_exact(n))
+            .zip(&mu)
+        {
+            for (dv, &i) in dcol.iter_mut().zip(&rows) {
+                *dv = xcol[i] - mu_j;
+            }
+        }
+        let mut weighted_t = DMatrix::zeros(d, m);
+        for (wcol, &i) in weighted_t.as_mut_slice().chunks_exact_mut(d).zip(&rows) {
+            let xcol = &pts.xt.as_slice()[i * d..(i + 1) * d];
+            for ((wv, &xv), &mu_j) in wcol.iter_mut().zip(xcol).zip(&mu) {
+                *wv = r[i] * (xv - mu_j);
             }
         }
         weighted_t.mul_to(&diff, &mut cov);
@@ -271,13 +301,14 @@ mod tests {
         for i in 0..500 {
             resp[(i, i % 3)] = 1.0; // a poor start, so EM has work to do
         }
-        let mut p = m_step(&x, &resp, 1e-6).unwrap();
+        let pts = Points::new(x.clone());
+        let mut p = m_step(&pts, &resp, 1e-6).unwrap();
         let mut prev = f64::NEG_INFINITY;
         for _ in 0..30 {
             let (ll, r) = e_step(&x, &p);
             assert!(ll >= prev - 1e-9, "{ll} < {prev}");
             prev = ll;
-            p = m_step(&x, &r, 1e-6).unwrap();
+            p = m_step(&pts, &r, 1e-6).unwrap();
         }
     }
 
@@ -286,13 +317,50 @@ mod tests {
         // One component, all responsibilities 1: the sample mean and biased covariance + reg.
         let pts = [0.0, 0.0, 2.0, 0.0, 0.0, 4.0, 2.0, 4.0];
         let x = DMatrix::from_row_slice(4, 2, &pts);
-        let p = m_step(&x, &DMatrix::from_element(4, 1, 1.0), 0.5).unwrap();
+        let p = m_step(&Points::new(x), &DMatrix::from_element(4, 1, 1.0), 0.5).unwrap();
         assert!((p.means[(0, 0)] - 1.0).abs() < 1e-12 && (p.means[(0, 1)] - 2.0).abs() < 1e-12);
         // var x = 1, var y = 4, cov 0 -> Sigma = diag(1.5, 4.5), P = diag(1/sqrt 1.5, 1/sqrt 4.5)
         let pc = &p.precisions_chol[0];
         assert!((pc[(0, 0)] - 1.5f64.sqrt().recip()).abs() < 1e-9);
         assert!((pc[(1, 1)] - 4.5f64.sqrt().recip()).abs() < 1e-9);
         assert!(pc[(0, 1)].abs() < 1e-12 && pc[(1, 0)] == 0.0);
+    }
+
+    #[test]
+    fn negligible_responsibilities_change_nothing_measurable() {
+        // Two blobs, responsibilities exact for one and down to 1e-30 for the other: the M-step
+        // that skips the negligible ones against the dense weighted sum written out here.
+        let pts = two_blobs(400);
+        let x = DMatrix::from_row_slice(400, 2, &pts);
+        let mut resp = DMatrix::zeros(400, 2);
+        for i in 0..400 {
+            let far = if i % 4 == 0 {
+                1e-30
+            } else {
+                1e-15 * (i % 7) as f64
+            };
+            let own = usize::from(i % 4 != 0);
+            resp[(i, own)] = 1.0 - far;
+            resp[(i, 1 - own)] = far;
+        }
+        let p = m_step(&Points::new(x.clone()), &resp, 1e-6).unwrap();
+        for c in 0..2 {
+            let nk: f64 = resp.column(c).sum() + 10.0 * f64::EPSILON;
+            let mu: Vec<f64> = (0..2)
+                .map(|j| (0..400).map(|i| resp[(i, c)] * x[(i, j)]).sum::<f64>() / nk)
+                .collect();
+            let mut cov = DMatrix::from_fn(2, 2, |a, b| {
+                (0..400)
+                    .map(|i| resp[(i, c)] * (x[(i, a)] - mu[a]) * (x[(i, b)] - mu[b]))
+                    .sum::<f64>()
+                    / nk
+            });
+            cov[(0, 0)] += 1e-6;
+            cov[(1, 1)] += 1e-6;
+            let want = precision_cholesky(cov).unwrap();
+            let err = (&p.precisions_chol[c] - &want).abs().max() / want.abs().max();
+            assert!(err < 1e-12, "component {c}: relative error {err}");
+        }
     }
 
     #[test]

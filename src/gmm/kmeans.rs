@@ -8,8 +8,31 @@ use super::numpy_random::NumpyRandomState;
 pub const MAX_ITER: usize = 300;
 pub const TOL: f64 = 1e-4;
 
+/// Squared distance in eight independent partial sums: one serial chain would wait on the FMA
+/// latency at every element (the compiler may not reorder an f64 sum), and k-means spends its
+/// time here.
 fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    let mut acc = [0.0f64; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for j in 0..8 {
+            let t = x[j] - y[j];
+            acc[j] += t * t;
+        }
+    }
+    let pairs = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (pairs[0] + pairs[2]) + (pairs[1] + pairs[3]) + tail
 }
 
 /// k-means++ seeding over row-major `points` (`n` rows of `dim`). Returns `[k, dim]` centres.
