@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use super::{build_model, fit_all, FitSettings, PipelineError, Progress, Training};
 use crate::data::{scores_of, DetectionType, Detections};
 use crate::eval::auroc;
+use crate::kernel::Kernel;
 use crate::model::{Model, SelectionRow};
 
 /// The selection table and the model at the chosen k.
@@ -17,8 +18,10 @@ pub struct Selection {
     pub model: Model,
 }
 
-/// Validation AUROC of a model: type 0 positives, type 1 negatives, f64 scores (the reference
-/// likelihood, batched: one GEMM per component over the rows that count, classes in parallel).
+/// Validation AUROC of a model: type 0 positives, type 1 negatives, scored by the f32 kernel
+/// `serve` uses (so k is chosen on the scores that will be deployed; within 1e-3 + 1e-5 |ll| of
+/// the f64 reference), rows in parallel. Models the kernel cannot take fall back to the batched
+/// f64 reference.
 pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, PipelineError> {
     let types = val.require_types()?;
     let rows: Vec<usize> = (0..val.len())
@@ -29,21 +32,10 @@ pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, Pipeline
             )
         })
         .collect();
-    let x = DMatrix::from_fn(rows.len(), val.dim, |r, j| val.row(rows[r])[j]);
-    let per_class: Vec<Option<Vec<f64>>> = model
-        .gmms()
-        .par_iter()
-        .map(|g| g.as_ref().map(|g| g.log_likelihood_rows(&x)))
-        .collect();
-    // The max over classes, as Model::max_log_likelihood takes it.
-    let mut scores = vec![f64::NEG_INFINITY; rows.len()];
-    for ll in per_class.iter().flatten() {
-        for (s, &v) in scores.iter_mut().zip(ll) {
-            if v > *s || *s == f64::NEG_INFINITY {
-                *s = v;
-            }
-        }
-    }
+    let scores = match Kernel::new(model) {
+        Ok(kernel) => kernel_scores(kernel, val, &rows),
+        Err(_) => reference_scores(model, val, &rows),
+    };
     let row_types: Vec<DetectionType> = rows.iter().map(|&i| types[i]).collect();
     let pick = |t| scores_of(&scores, &row_types, t);
     auroc(
@@ -54,6 +46,48 @@ pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, Pipeline
         file: val.file.clone(),
         message: format!("type 0 against type 1: {e}"),
     })
+}
+
+/// Max log-likelihood of each row by the f32 kernel, chunks of rows in parallel.
+fn kernel_scores(kernel: Kernel, val: &Detections, rows: &[usize]) -> Vec<f64> {
+    const ROWS: usize = 512;
+    let mut scores = vec![0.0; rows.len()];
+    scores
+        .par_chunks_mut(ROWS)
+        .zip(rows.par_chunks(ROWS))
+        .for_each_init(
+            || (kernel.clone(), Vec::new(), Vec::new()),
+            |(kernel, x, out), (scores, rows)| {
+                x.clear();
+                x.extend(rows.iter().flat_map(|&i| val.row(i)).map(|&v| v as f32));
+                out.resize(rows.len(), (0.0, 0, false));
+                kernel.score(x, out, None);
+                for (s, o) in scores.iter_mut().zip(out.iter()) {
+                    *s = o.0 as f64;
+                }
+            },
+        );
+    scores
+}
+
+/// Max log-likelihood of each row by the f64 reference, batched (one GEMM per component over
+/// all rows), classes in parallel; first class on ties, as `Model::max_log_likelihood`.
+fn reference_scores(model: &Model, val: &Detections, rows: &[usize]) -> Vec<f64> {
+    let x = DMatrix::from_fn(rows.len(), val.dim, |r, j| val.row(rows[r])[j]);
+    let per_class: Vec<Option<Vec<f64>>> = model
+        .gmms()
+        .par_iter()
+        .map(|g| g.as_ref().map(|g| g.log_likelihood_rows(&x)))
+        .collect();
+    let mut scores = vec![f64::NEG_INFINITY; rows.len()];
+    for ll in per_class.iter().flatten() {
+        for (s, &v) in scores.iter_mut().zip(ll) {
+            if v > *s || *s == f64::NEG_INFINITY {
+                *s = v;
+            }
+        }
+    }
+    scores
 }
 
 /// Fits all `ks` and keeps the best; ties go to the smaller k.

@@ -218,7 +218,25 @@ fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, F
 fn precision_cholesky(cov: DMatrix<f64>) -> Option<DMatrix<f64>> {
     let d = cov.nrows();
     let l = nalgebra::Cholesky::new(cov)?.unpack();
-    let inv = l.solve_lower_triangular(&DMatrix::identity(d, d))?;
+    // L^-1 column by column, forward substitution in axpy form over L's contiguous columns and
+    // only below the diagonal: nalgebra's general triangular solve divides at every element and
+    // works through the identity's zeros too, and was the M-step's largest cost.
+    let inv_diag: Vec<f64> = l.diagonal().iter().map(|v| 1.0 / v).collect();
+    let mut inv = DMatrix::zeros(d, d);
+    let ls = l.as_slice();
+    for (j, col) in inv.as_mut_slice().chunks_exact_mut(d).enumerate() {
+        // col holds b (the running sums) below the current row, then x.
+        col[j] = inv_diag[j];
+        for q in j..d {
+            if q > j {
+                col[q] = -col[q] * inv_diag[q];
+            }
+            let xq = col[q];
+            for (b, &lv) in col[q + 1..].iter_mut().zip(&ls[q * d + q + 1..(q + 1) * d]) {
+                *b += lv * xq;
+            }
+        }
+    }
     let p = inv.transpose();
     (p.iter().all(|v| v.is_finite()) && p.diagonal().iter().all(|&v| v > 0.0)).then_some(p)
 }
@@ -360,6 +378,24 @@ mod tests {
             let want = precision_cholesky(cov).unwrap();
             let err = (&p.precisions_chol[c] - &want).abs().max() / want.abs().max();
             assert!(err < 1e-12, "component {c}: relative error {err}");
+        }
+    }
+
+    #[test]
+    fn precision_cholesky_inverts_the_covariance() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for d in [1, 2, 7, 51] {
+            let a = DMatrix::from_fn(d, d, |_, _| rng.random_range(-1.0..1.0));
+            let cov = &a * a.transpose() + DMatrix::identity(d, d) * 0.1;
+            let p = precision_cholesky(cov.clone()).unwrap();
+            assert!(
+                (0..d).all(|i| (0..i).all(|j| p[(i, j)] == 0.0)),
+                "upper triangular"
+            );
+            let e = (p.transpose() * &cov * &p - DMatrix::identity(d, d))
+                .abs()
+                .max();
+            assert!(e < 1e-9, "d={d}: |P^T Sigma P - I| = {e}");
         }
     }
 

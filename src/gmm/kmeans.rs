@@ -3,6 +3,8 @@
 //! then Lloyd iterations until the labels stop changing or the squared centre shift falls below
 //! `tol * mean(var(X))`.
 
+use nalgebra::DMatrix;
+
 use super::numpy_random::NumpyRandomState;
 
 pub const MAX_ITER: usize = 300;
@@ -80,13 +82,14 @@ pub fn labels(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) 
     let n = points.len() / dim;
     let row = |i: usize| &points[i * dim..(i + 1) * dim];
     let mut centres = plus_plus(points, dim, k, rng);
+    let x = DMatrix::from_row_slice(n, dim, points);
     let tol = TOL * mean_variance(points, dim);
     let mut labels = vec![usize::MAX; n];
     let mut sums = vec![0.0; k * dim];
     let mut counts = vec![0usize; k];
     let mut strict = false;
     for _ in 0..MAX_ITER {
-        let changed = assign(points, dim, &centres, &mut labels);
+        let changed = assign(&x, &centres, &mut labels);
         sums.iter_mut().for_each(|s| *s = 0.0);
         counts.iter_mut().for_each(|c| *c = 0);
         for (i, &l) in labels.iter().enumerate() {
@@ -116,26 +119,32 @@ pub fn labels(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) 
         }
     }
     if !strict {
-        assign(points, dim, &centres, &mut labels);
+        assign(&x, &centres, &mut labels);
     }
     labels
 }
 
-/// Nearest centre for every row; returns whether any label changed.
-fn assign(points: &[f64], dim: usize, centres: &[f64], labels: &mut [usize]) -> bool {
+/// Nearest centre for every row (first on ties); returns whether any label changed. Distances as
+/// scikit-learn's Lloyd computes them, `|c|^2 - 2 x.c` (|x|^2 does not change the argmin), the
+/// products in one GEMM.
+fn assign(x: &DMatrix<f64>, centres: &[f64], labels: &mut [usize]) -> bool {
+    let (n, dim) = x.shape();
+    let k = centres.len() / dim;
+    let c = DMatrix::from_row_slice(k, dim, centres);
+    let norms: Vec<f64> = c.row_iter().map(|r| r.norm_squared()).collect();
+    let g = x * c.transpose(); // n x k, column-major
+    let gs = g.as_slice();
     let mut changed = false;
-    for (x, l) in points.chunks_exact(dim).zip(labels.iter_mut()) {
-        let best = centres
-            .chunks_exact(dim)
-            .map(|c| sq_dist(x, c))
-            .enumerate()
-            .fold(
-                (0, f64::INFINITY),
-                |b, (j, d)| if d < b.1 { (j, d) } else { b },
-            )
-            .0;
-        changed |= *l != best;
-        *l = best;
+    for (i, l) in labels.iter_mut().enumerate() {
+        let mut best = (0, f64::INFINITY);
+        for (j, &cn) in norms.iter().enumerate() {
+            let d = cn - 2.0 * gs[j * n + i];
+            if d < best.1 {
+                best = (j, d);
+            }
+        }
+        changed |= *l != best.0;
+        *l = best.0;
     }
     changed
 }
