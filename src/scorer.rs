@@ -310,6 +310,38 @@ mod tests {
     }
 
     #[test]
+    fn small_frames_score_as_they_do_inside_larger_ones() {
+        // Frames of up to 8 detections take the 8-lane path on AVX-512 machines; the same rows
+        // as the head of a 40-row frame take the 16-lane one.
+        let model = random_model(16, 5, 15, 4);
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let x: Vec<f32> = (0..40 * 16)
+            .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
+            .collect();
+        for isa in isas() {
+            let mut s = Scorer::with_isa(&model, isa).unwrap();
+            let mut all = vec![Verdict::default(); 40];
+            s.score(&x, &mut all, None).unwrap();
+            for n in 1..=8 {
+                let mut few = vec![Verdict::default(); n];
+                s.score(&x[..n * 16], &mut few, None).unwrap();
+                for (r, (a, b)) in all.iter().zip(&few).enumerate() {
+                    assert_eq!(
+                        (a.flags, a.best_class),
+                        (b.flags, b.best_class),
+                        "{isa:?} n={n} row {r}"
+                    );
+                    let (p, q) = (a.max_log_likelihood, b.max_log_likelihood);
+                    assert!(
+                        (p - q).abs() <= 1e-5 * p.abs().max(1.0),
+                        "{isa:?} n={n} row {r}: {p} vs {q}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn extreme_values_are_masked_not_propagated() {
         let model = random_model(5, 3, 4, 11);
         for isa in isas() {

@@ -93,6 +93,7 @@ fn score_chunk_avx2(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
 }
 
 pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
-    // SAFETY: this kernel was built by `Kernel::with_isa(.., Isa::Avx2)`, which checked the CPU.
+    // SAFETY: called for a kernel built by `Kernel::with_isa(.., Isa::Avx2)`, which checked the
+    // CPU, or through an AVX-512 kernel's `narrow` path, set only where `Isa::Avx2.supported()`.
     unsafe { score_chunk_avx2(k, rows, m, want_pc) }
 }

@@ -158,6 +158,10 @@ pub struct Kernel {
     pub(crate) k_max: usize,
     pub(crate) classes: Vec<ClassParams>,
     pub(crate) isa: Isa,
+    /// AVX2 for frames of at most 8 detections on an AVX-512 kernel: one 8-lane tile instead of a
+    /// 16-lane one, half the work (the choice depends on the frame size only). Set only where
+    /// `Isa::Avx2.supported()`.
+    pub(crate) narrow: Option<Isa>,
     pub(crate) scratch: Scratch,
 }
 
@@ -227,6 +231,7 @@ impl Kernel {
             valid: vec![0.0; tiles * l],
             class_ll: vec![0.0; tiles * classes.len() * l],
         };
+        let narrow = (isa == Isa::Avx512 && Isa::Avx2.supported()).then_some(Isa::Avx2);
         Ok(Self {
             dim: d,
             dp,
@@ -234,6 +239,7 @@ impl Kernel {
             k_max,
             classes,
             isa,
+            narrow,
             scratch,
         })
     }
@@ -274,8 +280,13 @@ impl Kernel {
             let m = CHUNK.min(n - start);
             let rows = &logits[start * self.dim..(start + m) * self.dim];
             let want_pc = per_class.is_some();
-            self.score_chunk(rows, m, want_pc);
+            let isa = match self.narrow {
+                Some(narrow) if m <= narrow.lanes() => narrow,
+                _ => self.isa,
+            };
+            self.score_chunk(isa, rows, m, want_pc);
             self.emit(
+                isa.lanes(),
                 start,
                 m,
                 &mut out[start..start + m],
@@ -285,8 +296,8 @@ impl Kernel {
         }
     }
 
-    fn score_chunk(&mut self, rows: &[f32], m: usize, want_pc: bool) {
-        match self.isa {
+    fn score_chunk(&mut self, isa: Isa, rows: &[f32], m: usize, want_pc: bool) {
+        match isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => avx512::score_chunk(self, rows, m, want_pc),
             #[cfg(target_arch = "x86_64")]
@@ -298,12 +309,12 @@ impl Kernel {
     /// Copies the chunk's lane results out, row order restored.
     fn emit(
         &self,
+        l: usize,
         start: usize,
         m: usize,
         out: &mut [(f32, u32, bool)],
         per_class: Option<&mut [f32]>,
     ) {
-        let l = self.isa.lanes();
         let s = &self.scratch;
         for (r, o) in out.iter_mut().enumerate() {
             let (t, lane) = (r / l, r % l);
