@@ -184,8 +184,23 @@ fn main() {
                     .sum();
                 std::hint::black_box(s);
             });
-            for &isa in &isas {
+            // The best instruction set on one core each, then on two for the largest frames
+            // (`Scorer::with_second_core`; its % of peak is of ONE core's peak).
+            let runs: Vec<(Isa, bool)> = isas
+                .iter()
+                .map(|&i| (i, false))
+                .chain((n >= 1000).then_some((best, true)))
+                .collect();
+            for &(isa, two_cores) in &runs {
                 let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
+                if two_cores {
+                    scorer = scorer.with_second_core(256);
+                }
+                let label = if two_cores {
+                    format!("{} x 2 cores", isa.name())
+                } else {
+                    isa.name().to_string()
+                };
                 let st = time_frames(budget, 10, || {
                     scorer.score(logits, &mut out, None).expect("shapes match")
                 });
@@ -193,8 +208,7 @@ fn main() {
                 let pct = peak.map(|p| 100.0 * gflops / p);
                 let speedup = reference.median_us / st.median_us;
                 md += &format!(
-                    "| {name} | {n} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
-                    isa.name(),
+                    "| {name} | {n} | {label} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
                     st.median_us,
                     st.p99_us,
                     st.p999_us,
@@ -202,7 +216,7 @@ fn main() {
                     pct.map_or("-".into(), |p| format!("{p:.0}%"))
                 );
                 rows.push(json!({
-                    "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(),
+                    "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(), "cores": if two_cores { 2 } else { 1 },
                     "median_us": st.median_us, "p99_us": st.p99_us, "p999_us": st.p999_us, "frames": st.frames,
                     "gflops": gflops, "percent_of_peak": pct, "fma_limit_us": peak.map(|p| flops / p / 1e3),
                     "reference_f64_median_us": reference.median_us, "speedup_vs_f64_scalar": speedup,
@@ -219,7 +233,7 @@ fn main() {
     )
     .expect("writing kernel.json");
     let header = format!(
-        "Kernel benchmark on {cpu}, one thread; FMA peak ({}) measured in the same run: {}.\n\n",
+        "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two); FMA peak ({}) of one core measured in the same run: {}.\n\n",
         best.name(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );

@@ -80,6 +80,8 @@ pub struct Scorer {
     kernel: Kernel,
     threshold: f32,
     has_threshold: bool,
+    /// The second core's own kernel scratch and the smallest frame it takes part in.
+    second_core: Option<(Box<Kernel>, usize)>,
 }
 
 impl Scorer {
@@ -93,7 +95,18 @@ impl Scorer {
             kernel: Kernel::with_isa(model, isa)?,
             threshold: model.threshold().map_or(f32::NEG_INFINITY, |t| t as f32),
             has_threshold: model.threshold().is_some(),
+            second_core: None,
         })
+    }
+
+    /// Frames of at least `min_batch` detections (and at least two kernel chunks) are split in
+    /// two at a chunk boundary and the second half is scored on a scoped thread: large frames
+    /// take about half the time. The rows' results are bit-identical to one core's. That path
+    /// spawns a thread per frame (an allocation and syscalls), so it is off by default and meant
+    /// for frames where the kernel's time dwarfs a thread start (tens of microseconds).
+    pub fn with_second_core(mut self, min_batch: usize) -> Self {
+        self.second_core = Some((Box::new(self.kernel.clone()), min_batch));
+        self
     }
 
     pub fn dim(&self) -> usize {
@@ -141,30 +154,60 @@ impl Scorer {
                 });
             }
         }
-        // The kernel's (ll, class, valid) triples are written over the verdicts' first fields,
-        // then turned into verdicts in place: no second buffer.
-        let mut start = 0;
-        let mut triples = [(0f32, 0u32, false); crate::kernel::CHUNK];
-        let mut per_class = per_class;
-        while start < n {
-            let m = triples.len().min(n - start);
-            let pc = per_class
-                .as_deref_mut()
-                .map(|pc| &mut pc[start * c..(start + m) * c]);
-            self.kernel
-                .score(&logits[start * d..(start + m) * d], &mut triples[..m], pc);
-            for ((ll, best, valid), v) in triples[..m].iter().zip(&mut out[start..start + m]) {
-                let accept = *valid & (*ll >= self.threshold);
-                *v = Verdict {
-                    max_log_likelihood: if *valid { *ll } else { f32::NAN },
-                    best_class: *best,
-                    predicted_class: u32::MAX,
-                    flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
+        let threshold = self.threshold;
+        const CHUNK: usize = crate::kernel::CHUNK;
+        match self.second_core.as_mut() {
+            Some((helper, min)) if n >= (*min).max(2 * CHUNK) => {
+                let mid = (n / 2).div_ceil(CHUNK) * CHUNK;
+                let (la, lb) = logits.split_at(mid * d);
+                let (oa, ob) = out.split_at_mut(mid);
+                let (pa, pb) = match per_class {
+                    Some(pc) => {
+                        let (a, b) = pc.split_at_mut(mid * c);
+                        (Some(a), Some(b))
+                    }
+                    None => (None, None),
                 };
+                let kernel = &mut self.kernel;
+                std::thread::scope(|s| {
+                    s.spawn(|| score_rows(helper, threshold, lb, ob, pb));
+                    score_rows(kernel, threshold, la, oa, pa);
+                });
             }
-            start += m;
+            _ => score_rows(&mut self.kernel, threshold, logits, out, per_class),
         }
         Ok(())
+    }
+}
+
+/// The kernel's (ll, class, valid) triples, written over the verdicts' first fields, then
+/// turned into verdicts in place: no second buffer.
+fn score_rows(
+    kernel: &mut Kernel,
+    threshold: f32,
+    logits: &[f32],
+    out: &mut [Verdict],
+    mut per_class: Option<&mut [f32]>,
+) {
+    let (d, c, n) = (kernel.dim(), kernel.num_classes(), out.len());
+    let mut start = 0;
+    let mut triples = [(0f32, 0u32, false); crate::kernel::CHUNK];
+    while start < n {
+        let m = triples.len().min(n - start);
+        let pc = per_class
+            .as_deref_mut()
+            .map(|pc| &mut pc[start * c..(start + m) * c]);
+        kernel.score(&logits[start * d..(start + m) * d], &mut triples[..m], pc);
+        for ((ll, best, valid), v) in triples[..m].iter().zip(&mut out[start..start + m]) {
+            let accept = *valid & (*ll >= threshold);
+            *v = Verdict {
+                max_log_likelihood: if *valid { *ll } else { f32::NAN },
+                best_class: *best,
+                predicted_class: u32::MAX,
+                flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
+            };
+        }
+        start += m;
     }
 }
 
@@ -338,6 +381,35 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_second_core_gives_the_same_results() {
+        let model = random_model(16, 5, 15, 8);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for n in [300, 1000, 1001] {
+            let mut x: Vec<f32> = (0..n * 16)
+                .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
+                .collect();
+            x[16 * (n - 1)] = f32::NAN; // in the second half
+            let mut one = Scorer::new(&model).unwrap();
+            let mut two = Scorer::new(&model).unwrap().with_second_core(256);
+            let (mut a, mut b) = (vec![Verdict::default(); n], vec![Verdict::default(); n]);
+            let (mut pa, mut pb) = (vec![0f32; n * 15], vec![0f32; n * 15]);
+            one.score(&x, &mut a, Some(&mut pa)).unwrap();
+            two.score(&x, &mut b, Some(&mut pb)).unwrap();
+            let bits = |v: &[Verdict]| -> Vec<(u32, u32, u32)> {
+                v.iter()
+                    .map(|v| (v.max_log_likelihood.to_bits(), v.best_class, v.flags))
+                    .collect()
+            };
+            assert_eq!(bits(&a), bits(&b), "n={n}");
+            assert_eq!(
+                pa.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                pb.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            assert!(!b[n - 1].valid() && b[0].valid());
         }
     }
 

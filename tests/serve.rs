@@ -365,3 +365,47 @@ fn bad_input_is_flagged_and_the_stream_goes_on() {
     );
     assert_eq!(stderr.matches("detector=3").count(), 1);
 }
+
+#[test]
+fn large_frames_on_two_cores_get_the_one_core_verdicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, model) = model_with_threshold(dir.path());
+    let service = unique_service("two-cores");
+    let serve = ServeProcess::start(&model_path, &service, &["--second-core-from", "256"]);
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    assert!(wait_until(10.0, || det.scorers() >= 1 && sub.scorers() >= 1));
+    let (x, _) = frames(1);
+    let d = 7;
+    let mut scorer = Scorer::new(&model).unwrap();
+    for (f, n) in [700usize, 1000, 100].into_iter().enumerate() {
+        // n rows, cycling through the test set.
+        let logits: Vec<f32> = (0..n * d).map(|i| x[i % x.len()]).collect();
+        let o = frame_data(&logits, d, f as u32);
+        assert_eq!(publish(&det, f as u64, &o), 1);
+        let b = next(&mut sub);
+        assert_eq!(
+            (b.header().frame_id, b.header().num_detections),
+            (f as u64, n as u32)
+        );
+        let mut want = vec![gmmdet::Verdict::default(); n];
+        scorer.score(&logits, &mut want, None).unwrap();
+        for (r, (got, want)) in b.verdicts().iter().zip(&want).enumerate() {
+            assert_eq!(
+                (
+                    got.max_log_likelihood.to_bits(),
+                    got.best_class,
+                    got.flags & !CLASS_DISAGREES
+                ),
+                (
+                    want.max_log_likelihood.to_bits(),
+                    want.best_class,
+                    want.flags
+                ),
+                "frame {f} row {r}"
+            );
+        }
+    }
+    let out = serve.stop();
+    assert!(out.contains("batches 3 detections 1800 "), "{out}");
+}

@@ -64,6 +64,7 @@ fn processing_a_batch_allocates_nothing() {
             qos: Qos::default(),
             report_every: Duration::from_secs(3600),
             transport_only: false,
+            second_core_from: None,
         };
         let mut server = Server::new(&model, 1, opts.clone()).unwrap();
         let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();

@@ -62,6 +62,10 @@ pub struct Args {
     /// Do not score: answer every batch with zeroed verdict records (measures the transport floor).
     #[arg(long)]
     pub transport_only: bool,
+    /// Score frames of at least N detections on two cores (a scoped thread per such frame:
+    /// about half the time for large frames; off by default, one core).
+    #[arg(long, value_name = "N")]
+    pub second_core_from: Option<usize>,
     #[command(flatten)]
     pub qos: QosArgs,
 }
@@ -81,6 +85,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         qos: a.qos.qos(),
         report_every: Duration::from_secs_f64(a.report_every.max(0.01)),
         transport_only: a.transport_only,
+        second_core_from: a.second_core_from,
     };
     let mut server =
         Server::new(&model, fnv1a(&bytes), opts).context("starting the scorer service")?;

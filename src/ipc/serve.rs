@@ -40,6 +40,9 @@ pub struct ServeOptions {
     /// Publish empty verdict records without scoring: the transport's own round trip, for
     /// benchmarks (the floor under every scored round trip).
     pub transport_only: bool,
+    /// Frames of at least this many detections are scored on two cores
+    /// ([`Scorer::with_second_core`]); `None`, the default, keeps to one.
+    pub second_core_from: Option<usize>,
 }
 
 /// What the scorer did, printed on exit and in the periodic report.
@@ -166,7 +169,10 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
-        let scorer = Scorer::new(model).map_err(|e| IpcError::Frame(e.to_string()))?;
+        let mut scorer = Scorer::new(model).map_err(|e| IpcError::Frame(e.to_string()))?;
+        if let Some(min) = opts.second_core_from {
+            scorer = scorer.with_second_core(min);
+        }
         Ok(Self {
             node,
             _services: (logits, logit_events, verdicts, verdict_events),
