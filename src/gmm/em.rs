@@ -144,7 +144,8 @@ fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
     (total / x.nrows() as f64, w)
 }
 
-/// Responsibilities at or below this are left out of a component's covariance.
+/// Responsibilities at or below this fraction of a component's largest are left out of its
+/// covariance.
 const NEGLIGIBLE: f64 = 1e-20;
 
 /// M-step: weights, means and regularised covariances from responsibilities, then the
@@ -172,11 +173,14 @@ fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, F
     for (c, &nk_c) in nk.iter().enumerate() {
         let r = &resp.as_slice()[c * n..(c + 1) * n];
         let mu: Vec<f64> = means.row(c).iter().copied().collect();
-        // Only the points this component owns a share of: below NEGLIGIBLE a point changes the
-        // covariance by less than 1e-12 of itself (tested against the dense sum), and with
-        // separated components most points are far below it.
+        // Only the points this component owns a share of: a point whose responsibility is at
+        // most NEGLIGIBLE times the component's largest weighs at most that much in the
+        // weighted covariance (tested against the dense sum), and with separated components
+        // most points are far below it. Relative, so a dying component (all responsibilities
+        // tiny) keeps the points that still shape it, as scikit-learn's sum does.
+        let cut = NEGLIGIBLE * r.iter().copied().fold(0.0, f64::max);
         rows.clear();
-        rows.extend((0..n).filter(|&i| r[i] > NEGLIGIBLE));
+        rows.extend((0..n).filter(|&i| r[i] > cut));
         let m = rows.len();
         // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point: both
         // written contiguously.
@@ -361,8 +365,16 @@ mod tests {
             resp[(i, own)] = 1.0 - far;
             resp[(i, 1 - own)] = far;
         }
+        // A third, dying component: every responsibility tiny, but their relative sizes shape it.
+        let resp = DMatrix::from_fn(400, 3, |i, c| {
+            if c < 2 {
+                resp[(i, c)]
+            } else {
+                1e-25 * (1.0 + (i % 5) as f64)
+            }
+        });
         let p = m_step(&Points::new(x.clone()), &resp, 1e-6).unwrap();
-        for c in 0..2 {
+        for c in 0..3 {
             let nk: f64 = resp.column(c).sum() + 10.0 * f64::EPSILON;
             let mu: Vec<f64> = (0..2)
                 .map(|j| (0..400).map(|i| resp[(i, c)] * x[(i, j)]).sum::<f64>() / nk)
