@@ -128,8 +128,9 @@ impl Scorer {
     }
 
     /// Scores `out.len()` detections whose logits are `logits` (row-major, `dim` per row), and
-    /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing; the work depends
-    /// only on the batch size and the model, never on the values.
+    /// fills `per_class` (`[rows, num_classes]`) when given. Allocates nothing (on one core, the
+    /// default; see [`Scorer::with_second_core`]); the work depends only on the batch size and
+    /// the model, never on the values.
     pub fn score(
         &mut self,
         logits: &[f32],
@@ -169,9 +170,25 @@ impl Scorer {
                     None => (None, None),
                 };
                 let kernel = &mut self.kernel;
+                // The second half waits in a slot: whichever side takes it scores it, so a thread
+                // that cannot be started (resource limits) costs time, not verdicts.
+                let slot = std::sync::Mutex::new(Some((ob, pb)));
+                let take = || slot.lock().map_or(None, |mut s| s.take());
                 std::thread::scope(|s| {
-                    s.spawn(|| score_rows(helper, threshold, lb, ob, pb));
+                    let second = std::thread::Builder::new()
+                        .name("gmmdet-score-2".into())
+                        .spawn_scoped(s, || {
+                            if let Some((ob, pb)) = take() {
+                                score_rows(helper, threshold, lb, ob, pb);
+                            }
+                        });
                     score_rows(kernel, threshold, la, oa, pa);
+                    if let Err(e) = second {
+                        tracing::warn!("second scoring core unavailable: {e}");
+                        if let Some((ob, pb)) = take() {
+                            score_rows(kernel, threshold, lb, ob, pb);
+                        }
+                    }
                 });
             }
             _ => score_rows(&mut self.kernel, threshold, logits, out, per_class),
