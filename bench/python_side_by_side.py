@@ -189,6 +189,40 @@ def fitting(coco, quick):
     return rows
 
 
+def large_class(quick):
+    """One class with many points (D = 51, COCO-sized head), where EM's iterations, not its
+    initialisation, take the time: scikit-learn vs `gmmdet fit` at k = 5 and 15."""
+    binary = os.path.join(ROOT, "target", "release", "gmmdet")
+    n, d = (2000 if quick else 20000), 51
+    rng = np.random.default_rng(2)
+    centres = rng.normal(0, 3, (6, d))
+    x = centres[rng.integers(0, 6, n)] + rng.normal(0, 1.0, (n, d)) @ (np.eye(d) + 0.2 * rng.normal(0, 1, (d, d)))
+    tmp = tempfile.mkdtemp()
+    train = os.path.join(tmp, "train.npz")
+    np.savez(train, logits=x, labels=np.zeros(n, dtype=np.int64), scores=np.full(n, 0.9), ious=np.full(n, 0.9))
+    rows = []
+    for k in (5, 15):
+        t = time.perf_counter()
+        g = GaussianMixture(k, covariance_type="full", max_iter=200, n_init=2, random_state=0).fit(x)
+        t_sk = time.perf_counter() - t
+        times = []
+        for threads in (1, 2):
+            env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
+            out = os.path.join(tmp, "m.safetensors")
+            t = time.perf_counter()
+            subprocess.run([binary, "fit", "--train", train, "--out", out, "--components", str(k)], check=True, env=env,
+                           capture_output=True)
+            times.append(time.perf_counter() - t)
+        m = model_file.load(out)
+        dll = float(model_file.score_samples(m, x)[:, 0].mean()) - g.score(x)
+        rows.append({"data": f"one class, {n} points", "fit": f"k={k}", "sklearn_s": t_sk, "sklearn_n_iter": int(g.n_iter_),
+                     "gmmdet_1_thread_s": times[0], "gmmdet_2_threads_s": times[1], "speedup_1_thread": t_sk / times[0],
+                     "speedup_2_threads": t_sk / times[1], "chosen_k": k, "worst_class_ll_minus_sklearn": dll})
+        print(f"one class of {n} points, k={k}: sklearn {t_sk:.2f} s ({g.n_iter_} iterations), gmmdet {times[0]:.2f} s / "
+              f"{times[1]:.2f} s -> {t_sk / times[0]:.1f}x / {t_sk / times[1]:.1f}x; ll gmmdet - sklearn = {dll:+.2e}", flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="short timings (CI smoke)")
@@ -198,7 +232,7 @@ def main():
     a = ap.parse_args()
     result = {"scoring": scoring(a.quick)}
     if a.fit or a.fit_coco:
-        result["fitting"] = fitting(a.fit_coco, a.quick)
+        result["fitting"] = fitting(a.fit_coco, a.quick) + large_class(a.quick)
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "python_side_by_side.json"), "w") as f:
         json.dump(result, f, indent=2)

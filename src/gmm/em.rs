@@ -4,6 +4,7 @@
 //! `n_init` starts. All in f64, with Cholesky factors rather than inverses.
 
 use nalgebra::DMatrix;
+use rayon::prelude::*;
 
 use super::numpy_random::NumpyRandomState;
 use super::{batch, kmeans, Gmm};
@@ -91,35 +92,24 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
         return Err(FitError::TooFewSamples { n, k });
     }
     let pts = Points::new(DMatrix::from_row_slice(n, dim, points));
-    // One generator across all starts, as scikit-learn shares one RandomState.
+    // One generator across all starts, as scikit-learn shares one RandomState: only k-means
+    // draws from it, so the starts are drawn in order and their EM runs go in parallel.
     let mut rng = NumpyRandomState::new(s.seed);
-    let mut best: Option<(Params, f64, usize, bool)> = None;
-    for _ in 0..s.n_init {
-        let labels = kmeans::labels(points, dim, k, &mut rng);
-        let mut resp = DMatrix::<f64>::zeros(n, k);
-        for (i, &l) in labels.iter().enumerate() {
-            resp[(i, l)] = 1.0;
-        }
-        let mut params = m_step(&pts, &resp, s.reg_covar)?;
-        let mut lower_bound = f64::NEG_INFINITY;
-        let mut converged = false;
-        let mut n_iter = 0;
-        for it in 1..=s.max_iter {
-            n_iter = it;
-            let prev = lower_bound;
-            let (log_prob_norm, resp) = e_step(&pts.x, &params);
-            params = m_step(&pts, &resp, s.reg_covar)?;
-            lower_bound = log_prob_norm;
-            if (lower_bound - prev).abs() < s.tol {
-                converged = true;
-                break;
-            }
-        }
+    let starts: Vec<Vec<usize>> = (0..s.n_init)
+        .map(|_| kmeans::labels(points, dim, k, &mut rng))
+        .collect();
+    let runs: Vec<Result<Run, FitError>> = starts
+        .par_iter()
+        .map(|labels| run_em(&pts, labels, k, s))
+        .collect();
+    let mut best: Option<Run> = None;
+    for run in runs {
+        let run = run?; // the first start's error first, as in a sequential loop
         if best
             .as_ref()
-            .is_none_or(|b| lower_bound > b.1 || b.1 == f64::NEG_INFINITY)
+            .is_none_or(|b| run.1 > b.1 || b.1 == f64::NEG_INFINITY)
         {
-            best = Some((params, lower_bound, n_iter, converged));
+            best = Some(run);
         }
     }
     let (params, lower_bound, n_iter, converged) = best.expect("n_init >= 1");
@@ -129,6 +119,29 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
         n_iter,
         converged,
     })
+}
+
+/// One EM run's parameters, lower bound, iterations and whether it converged.
+type Run = (Params, f64, usize, bool);
+
+/// EM from one k-means start until the lower bound changes by less than `tol`.
+fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Run, FitError> {
+    let mut resp = DMatrix::<f64>::zeros(pts.x.nrows(), k);
+    for (i, &l) in labels.iter().enumerate() {
+        resp[(i, l)] = 1.0;
+    }
+    let mut params = m_step(pts, &resp, s.reg_covar)?;
+    let mut lower_bound = f64::NEG_INFINITY;
+    for it in 1..=s.max_iter {
+        let prev = lower_bound;
+        let (log_prob_norm, resp) = e_step(&pts.x, &params);
+        params = m_step(pts, &resp, s.reg_covar)?;
+        lower_bound = log_prob_norm;
+        if (lower_bound - prev).abs() < s.tol {
+            return Ok((params, lower_bound, it, true));
+        }
+    }
+    Ok((params, lower_bound, s.max_iter, false))
 }
 
 /// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
