@@ -20,8 +20,9 @@ background):
 
 `frame()` moves to gmmdet's layout: softmax logits become [known..., background] (D = C), sigmoid
 logits drop the background column (D = C - 1), labels become 0..N-1, and a detection labelled
-with the background index (a sigmoid head can emit one at a low threshold) is left out. `background_index=None`
-says the model has no background class (a sigmoid head trained with num_classes = N).
+with the background index (a sigmoid head can emit one at a low threshold) is left out.
+`background_index=None` says the model has no background class (a sigmoid head trained with
+num_classes = N).
 """
 
 from __future__ import annotations
