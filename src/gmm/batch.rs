@@ -8,6 +8,11 @@ use nalgebra::DMatrix;
 
 use super::Gmm;
 
+/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays a few megabytes, so
+/// it is reused from the heap instead of being a fresh mapping (page faults) on every E-step, and
+/// stays in cache while its norms are taken.
+const BLOCK: usize = 512;
+
 /// `ln pi_c + ln N(x_i; mu_c, Sigma_c)` for the rows of `x` (n x d): n x k.
 /// `means` is k x d; each precision-Cholesky factor d x d, upper triangular.
 pub(crate) fn weighted_log_prob(
@@ -19,30 +24,54 @@ pub(crate) fn weighted_log_prob(
     let (n, d) = x.shape();
     let k = weights.len();
     let norm = -0.5 * d as f64 * (2.0 * PI).ln();
-    // y = x [P_1 .. P_k] in one GEMM (x is packed once), minus mu_c P_c per column block.
+    // y = x [P_1 .. P_k] - [mu_1 P_1 .. mu_k P_k], one GEMM per block of rows.
     let mut stacked = DMatrix::zeros(d, k * d);
     for (c, pc) in precisions_chol.iter().enumerate() {
         stacked.columns_mut(c * d, d).copy_from(pc);
     }
-    let y = x * &stacked;
-    let ys = y.as_slice(); // column-major: column c*d + j is n contiguous values
+    let shifts: Vec<Vec<f64>> = precisions_chol
+        .iter()
+        .enumerate()
+        .map(|(c, pc)| (means.row(c) * pc).iter().copied().collect())
+        .collect();
+    let bases: Vec<f64> = precisions_chol
+        .iter()
+        .zip(weights)
+        .map(|(pc, w)| w.ln() + norm + pc.diagonal().iter().map(|v| v.ln()).sum::<f64>())
+        .collect();
+    let rows = BLOCK.min(n);
+    // Owned, contiguous blocks (a partial last block is zero-padded): nalgebra's small-matrix
+    // product mis-indexes strided views.
+    let mut xb = DMatrix::zeros(rows, d);
+    let mut yb = DMatrix::zeros(rows, k * d);
     let mut out = DMatrix::zeros(n, k);
-    let mut maha = vec![0.0; n];
-    for (c, pc) in precisions_chol.iter().enumerate() {
-        let log_det: f64 = pc.diagonal().iter().map(|v| v.ln()).sum();
-        let shift = means.row(c) * pc;
-        maha.fill(0.0);
-        for j in 0..d {
-            let col = &ys[(c * d + j) * n..(c * d + j + 1) * n];
-            let sj = shift[j];
-            for (m, &v) in maha.iter_mut().zip(col) {
-                let t = v - sj;
-                *m += t * t;
-            }
+    let mut maha = vec![0.0; rows];
+    for r0 in (0..n).step_by(rows) {
+        let b = rows.min(n - r0);
+        if b < rows {
+            xb.fill(0.0);
         }
-        let base = weights[c].ln() + norm + log_det;
-        for (o, m) in out.column_mut(c).iter_mut().zip(&maha) {
-            *o = base - 0.5 * m;
+        for j in 0..d {
+            xb.column_mut(j).as_mut_slice()[..b]
+                .copy_from_slice(&x.column(j).as_slice()[r0..r0 + b]);
+        }
+        xb.mul_to(&stacked, &mut yb);
+        let ys = yb.as_slice(); // column-major: column c*d + j is `rows` contiguous values
+        for c in 0..k {
+            maha.fill(0.0);
+            for (j, &sj) in shifts[c].iter().enumerate() {
+                let col = &ys[(c * d + j) * rows..(c * d + j) * rows + b];
+                for (m, &v) in maha.iter_mut().zip(col) {
+                    let t = v - sj;
+                    *m += t * t;
+                }
+            }
+            for (o, m) in out.column_mut(c).as_mut_slice()[r0..r0 + b]
+                .iter_mut()
+                .zip(&maha)
+            {
+                *o = bases[c] - 0.5 * m;
+            }
         }
     }
     out
