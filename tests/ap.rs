@@ -1,6 +1,6 @@
 //! AP at IoU 0.5 against pycocotools' COCOeval on a generated dataset with crowds and ties.
 
-use std::path::PathBuf;
+mod common;
 
 use gmmdet::dataset::coco;
 use gmmdet::eval::ap::{ap50, ApDetection};
@@ -8,16 +8,7 @@ use serde_json::Value;
 
 #[test]
 fn ap50_equals_cocoeval() {
-    let dir = std::env::var_os("GMMDET_COCO_AP_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/coco_ap")
-        });
-    assert!(
-        dir.join("expected_ap.json").exists(),
-        "no fixtures in {}: run scripts/test (tests/fixtures/gen_coco_ap.py)",
-        dir.display()
-    );
+    let dir = common::coco_ap_fixtures();
     let gt = coco::load(&dir.join("gt.json")).unwrap();
     let read = |f: &str| -> Value {
         serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap()

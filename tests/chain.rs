@@ -1,28 +1,17 @@
 //! The whole offline chain on generated data: dataset split -> (synthetic detections with
 //! logits) -> associate -> fit -> calibrate -> eval, every file and figure written.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
+use std::path::Path;
+
+use common::gmmdet_ok;
 use gmmdet::data::DetectionType;
 use gmmdet::synthetic::World;
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
 const KNOWN: usize = 8; // classes 1..=8 known, class 9 unknown; softmax head: D = 9
-
-fn gmmdet(args: &[&str]) -> String {
-    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "gmmdet {args:?}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 /// COCO ground truth for images `ids` and the detector's results with logits on them.
 fn dataset(
@@ -98,7 +87,7 @@ fn generated_dataset_to_evaluation() {
     let test_gt = write(d, "instances_test.json", &test_gt);
     let test_dets = write(d, "dets_test.json", &test_dets);
 
-    let report = gmmdet(&[
+    let report = gmmdet_ok(&[
         "dataset",
         "split",
         "--annotations",
@@ -117,7 +106,7 @@ fn generated_dataset_to_evaluation() {
     assert!(report["kept_images"].as_u64().unwrap() < 400);
     let split = |f: &str| d.join("split").join(f).to_str().unwrap().to_string();
 
-    gmmdet(&[
+    gmmdet_ok(&[
         "associate",
         "--gt",
         &split("train.json"),
@@ -130,7 +119,7 @@ fn generated_dataset_to_evaluation() {
         "--out",
         &p("train.json"),
     ]);
-    gmmdet(&[
+    gmmdet_ok(&[
         "associate",
         "--gt",
         &split("val.json"),
@@ -143,7 +132,7 @@ fn generated_dataset_to_evaluation() {
         "--out",
         &p("val.json"),
     ]);
-    let types = gmmdet(&[
+    let types = gmmdet_ok(&[
         "associate",
         "--gt",
         &test_gt,
@@ -158,7 +147,7 @@ fn generated_dataset_to_evaluation() {
     ]);
     assert!(!types.contains(" 0 open-set"), "{types}");
 
-    let fit = gmmdet(&[
+    let fit = gmmdet_ok(&[
         "fit",
         "--train",
         &p("train.json"),
@@ -170,7 +159,7 @@ fn generated_dataset_to_evaluation() {
         &p("model.safetensors"),
     ]);
     assert!(fit.contains("<- chosen"), "{fit}");
-    let cal = gmmdet(&[
+    let cal = gmmdet_ok(&[
         "calibrate",
         "--model",
         &p("model.safetensors"),
@@ -184,7 +173,7 @@ fn generated_dataset_to_evaluation() {
         "the split's validation set has no open-set errors: {cal}"
     );
 
-    let out = gmmdet(&[
+    let out = gmmdet_ok(&[
         "eval",
         "--model",
         &p("model.safetensors"),

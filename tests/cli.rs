@@ -3,30 +3,11 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-use common::sklearn_fixtures;
+use common::{gmmdet, sklearn_fixtures, Run};
 use gmmdet::data::Detections;
 use gmmdet::{Model, Scorer, Verdict};
 use serde_json::Value;
-
-struct Run {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
-
-fn gmmdet(args: &[&str]) -> Run {
-    let out = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(args)
-        .output()
-        .unwrap();
-    Run {
-        code: out.status.code().unwrap_or(-1),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
-}
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()

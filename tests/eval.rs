@@ -2,23 +2,14 @@
 
 mod common;
 
-use std::process::Command;
-
 use common::{expected, sklearn_fixtures};
 use gmmdet::data::{DetectionType, Detections};
 use gmmdet::{Model, Scorer, Verdict};
 use serde_json::Value;
 
 fn gmmdet(args: &[&str]) -> (bool, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        o.status.success(),
-        String::from_utf8_lossy(&o.stdout).into(),
-        String::from_utf8_lossy(&o.stderr).into(),
-    )
+    let r = common::gmmdet(args);
+    (r.ok(), r.stdout, r.stderr)
 }
 
 fn f(p: &str) -> String {
