@@ -112,34 +112,24 @@ mod tests {
 
     #[test]
     fn batched_equals_the_reference() {
+        // Whole blocks, a partial last block, and fewer rows than a block.
+        let g = crate::synthetic::random_model(5, 4, 7)
+            .gmm(0)
+            .unwrap()
+            .clone();
+        let d = g.dim();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let (k, d, n) = (4, 6, 50);
-        let mut w: Vec<f64> = (0..k).map(|_| rng.random_range(0.1..1.0)).collect();
-        let s: f64 = w.iter().sum();
-        w.iter_mut().for_each(|v| *v /= s);
-        let means: Vec<f64> = (0..k * d).map(|_| rng.random_range(-3.0..3.0)).collect();
-        let mut prec = vec![0.0; k * d * d];
-        for c in 0..k {
-            for i in 0..d {
-                for j in i..d {
-                    prec[c * d * d + i * d + j] = if i == j {
-                        rng.random_range(0.5..2.0)
-                    } else {
-                        rng.random_range(-0.5..0.5)
-                    };
-                }
+        for n in [3, BLOCK, 2 * BLOCK + 76] {
+            let pts: Vec<f64> = (0..n * d).map(|_| rng.random_range(-6.0..6.0)).collect();
+            let got = g.log_likelihood_rows(&DMatrix::from_row_slice(n, d, &pts));
+            for (i, x) in pts.chunks(d).enumerate() {
+                let want = g.log_likelihood(x);
+                assert!(
+                    (got[i] - want).abs() <= 1e-12 * want.abs().max(1.0),
+                    "n={n} row {i}: {} vs {want}",
+                    got[i]
+                );
             }
-        }
-        let g = Gmm::new(d, w, means, prec).unwrap();
-        let pts: Vec<f64> = (0..n * d).map(|_| rng.random_range(-6.0..6.0)).collect();
-        let got = g.log_likelihood_rows(&DMatrix::from_row_slice(n, d, &pts));
-        for (i, x) in pts.chunks(d).enumerate() {
-            let want = g.log_likelihood(x);
-            assert!(
-                (got[i] - want).abs() <= 1e-12 * want.abs().max(1.0),
-                "{i}: {} vs {want}",
-                got[i]
-            );
         }
     }
 }
