@@ -83,7 +83,7 @@ pub(crate) fn ln<S: Simd>(s: S, x: S::V) -> S::V {
 #[inline(always)]
 pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
     let l = S::L;
-    let (d, dp) = (k.dim, k.dp);
+    let (dim, dp) = (k.dim, k.dp);
     let tiles = m.div_ceil(l);
     let Kernel {
         classes,
@@ -91,7 +91,6 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         k_max,
         ..
     } = k;
-    let plen = packed_len(dp);
     let nc = classes.len();
 
     // Transpose to [tile][dim][lane]; non-finite values become 0 and clear the lane's valid flag.
@@ -100,7 +99,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         for lane in 0..l {
             let r = t * l + lane;
             let row = if r < m {
-                &rows[r * d..(r + 1) * d]
+                &rows[r * dim..(r + 1) * dim]
             } else {
                 &[][..]
             };
@@ -120,40 +119,37 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         );
     }
 
+    // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two: more
+    // tiles per group amortise the broadcasts and loop overhead over more FMAs.
+    let widest = if S::L == 16 { 4 } else { 2 };
+    let span = dp * l;
+    let plen = packed_len(dp);
     for (slot, cls) in classes.iter().enumerate() {
-        for c in 0..cls.k {
-            let mu = &cls.means[c * dp..(c + 1) * dp];
-            let p = &cls.chol[c * plen..(c + 1) * plen];
-            let cst = s.splat(cls.consts[c]);
-            // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two:
-            // more tiles per group amortise the broadcasts and loop overhead over more FMAs.
-            let wide = S::L == 16;
-            let mut t = 0;
-            while t < tiles {
-                let left = tiles - t;
-                let (norms, g): ([S::V; 4], usize) = if wide && left >= 4 {
-                    (
-                        component_group::<S, 4>(s, &sc.xt, &mut sc.d, t, dp, mu, p),
-                        4,
-                    )
-                } else if wide && left == 3 {
-                    let [a, b, c] = component_group::<S, 3>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                    ([a, b, c, c], 3)
-                } else if left >= 2 {
-                    let [a, b] = component_group::<S, 2>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                    ([a, b, b, b], 2)
-                } else {
-                    let [a] = component_group::<S, 1>(s, &sc.xt, &mut sc.d, t, dp, mu, p);
-                    ([a, a, a, a], 1)
-                };
-                for (j, n) in norms.iter().take(g).enumerate() {
-                    s.store(
-                        s.fma(*n, s.splat(-0.5), cst),
-                        &mut sc.comp[((t + j) * *k_max + c) * l..],
-                    );
+        let mut first = 0;
+        for (centre, &end) in cls.centres.chunks_exact(dp).zip(&cls.centre_ends) {
+            centre_tiles(s, &sc.xt, &mut sc.d, tiles, widest, dp, centre);
+            // Component-major, so a component's factor stays in L1 while every group streams.
+            for c in first..end {
+                let p = &cls.chol[c * plen..(c + 1) * plen];
+                let shift = &cls.shifts[c * dp..(c + 1) * dp];
+                let cst = s.splat(cls.consts[c]);
+                for (t, g) in groups(tiles, widest) {
+                    let d = &sc.d[t * span..(t + g) * span];
+                    let norms: [S::V; 4] = match g {
+                        4 => squared_norms::<S, 4>(s, d, p, shift, dim),
+                        3 => pad(squared_norms::<S, 3>(s, d, p, shift, dim)),
+                        2 => pad(squared_norms::<S, 2>(s, d, p, shift, dim)),
+                        _ => pad(squared_norms::<S, 1>(s, d, p, shift, dim)),
+                    };
+                    for (j, n) in norms.iter().take(g).enumerate() {
+                        s.store(
+                            s.fma(*n, s.splat(-0.5), cst),
+                            &mut sc.comp[((t + j) * *k_max + c) * l..],
+                        );
+                    }
                 }
-                t += g;
             }
+            first = end;
         }
         // Log-sum-exp over components, then the running argmax over classes.
         let class_id = s.splat(cls.class as f32);
@@ -182,54 +178,108 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     }
 }
 
-/// Centres tiles `t..t + T` on `mu` and returns their squared norms `|d P|^2`. Per row of a
-/// column block, T vector loads and four broadcasts feed 4T independent FMA chains: with T = 3
-/// (AVX-512) that is 12 chains, more than FMA latency x ports needs, and the loop is FMA-bound.
+/// `(first tile, tiles)` of each group: whole groups of `widest`, then the rest as one.
+fn groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..tiles)
+        .step_by(widest)
+        .map(move |t| (t, widest.min(tiles - t)))
+}
+
+fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 4] {
+    std::array::from_fn(|j| v[j.min(T - 1)])
+}
+
+/// `x - centre` for every tile, interleaved by row within each group (`[row][tile][lane]`), so
+/// one row slice feeds every tile of the group.
 #[inline(always)]
-fn component_group<S: Simd, const T: usize>(
+fn centre_tiles<S: Simd>(
     s: S,
     xt: &[f32],
     dbuf: &mut [f32],
-    t: usize,
+    tiles: usize,
+    widest: usize,
     dp: usize,
-    mu: &[f32],
-    p: &[f32],
-) -> [S::V; T] {
+    centre: &[f32],
+) {
     let l = S::L;
     let span = dp * l;
-    // Centred values interleaved by row, `[row][tile][lane]`: one row slice feeds every tile.
-    let dbuf = &mut dbuf[..span * T];
-    for (i, (row, &u)) in dbuf.chunks_exact_mut(T * l).zip(mu).enumerate() {
-        let u = s.splat(u);
-        for (g, d) in row.chunks_exact_mut(l).enumerate() {
-            s.store(s.sub(s.load(&xt[(t + g) * span + i * l..]), u), d);
+    for (t, g) in groups(tiles, widest) {
+        let group = &mut dbuf[t * span..(t + g) * span];
+        for (i, (row, &m)) in group.chunks_exact_mut(g * l).zip(centre).enumerate() {
+            let m = s.splat(m);
+            for (j, d) in row.chunks_exact_mut(l).enumerate() {
+                s.store(s.sub(s.load(&xt[(t + j) * span + i * l..]), m), d);
+            }
         }
     }
-    let dbuf = &*dbuf;
-    let z = s.splat(0.0);
-    let mut norm = [z; T];
+}
+
+/// `|d P - shift|^2` for the T centred tiles in `dbuf`, column block by column block.
+#[inline(always)]
+fn squared_norms<S: Simd, const T: usize>(
+    s: S,
+    dbuf: &[f32],
+    p: &[f32],
+    shift: &[f32],
+    dim: usize,
+) -> [S::V; T] {
+    let mut norm = [s.splat(0.0); T];
+    let blocks = shift.len() / 4;
     let mut off = 0;
-    for b in 0..dp / 4 {
-        let rows = 4 * b + 4;
-        let mut acc = [[z; 4]; T];
-        for (q, drow) in p[off..off + 4 * rows]
-            .chunks_exact(4)
-            .zip(dbuf.chunks_exact(T * l))
-        {
-            let q = [s.splat(q[0]), s.splat(q[1]), s.splat(q[2]), s.splat(q[3])];
-            for (g, a) in acc.iter_mut().enumerate() {
-                let v = s.load(&drow[g * l..]);
-                for (ac, qc) in a.iter_mut().zip(q) {
-                    *ac = s.fma(v, qc, *ac);
-                }
-            }
+    for b in 0..blocks {
+        let p = &p[off..off + 16 * (b + 1)];
+        // The last block's columns past D are padding: its width is what is left of D.
+        match dim - 4 * b {
+            1 => column_block::<S, T, 1>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
+            2 => column_block::<S, T, 2>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
+            3 => column_block::<S, T, 3>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
+            _ => column_block::<S, T, 4>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
         }
-        off += 4 * rows;
-        for (n, a) in norm.iter_mut().zip(&acc) {
-            for &y in a {
-                *n = s.fma(y, y, *n);
-            }
-        }
+        off += 16 * (b + 1);
     }
     norm
+}
+
+/// Columns `4b..4b + W` of `y = d P - shift`, added squared into `norm`. Above the diagonal
+/// block, per row T vector loads and W broadcasts feed W T independent FMA chains (16 with
+/// T = W = 4, more than FMA latency x ports needs); in the diagonal block row 4b + r meets only
+/// columns r.. (P is upper-triangular), so no FMA multiplies a stored zero.
+#[inline(always)]
+fn column_block<S: Simd, const T: usize, const W: usize>(
+    s: S,
+    dbuf: &[f32],
+    p: &[f32],
+    shift: &[f32],
+    b: usize,
+    norm: &mut [S::V; T],
+) {
+    let l = S::L;
+    let start: [S::V; W] = std::array::from_fn(|c| s.splat(-shift[c]));
+    let mut acc = [start; T];
+    let (above, diagonal) = p.split_at(16 * b);
+    for (q, drow) in above.chunks_exact(4).zip(dbuf.chunks_exact(T * l)) {
+        let q: [S::V; W] = std::array::from_fn(|c| s.splat(q[c]));
+        for (g, a) in acc.iter_mut().enumerate() {
+            let v = s.load(&drow[g * l..]);
+            for (ac, qc) in a.iter_mut().zip(q) {
+                *ac = s.fma(v, qc, *ac);
+            }
+        }
+    }
+    let rows = &dbuf[4 * b * T * l..];
+    for r in 0..W {
+        let q = &diagonal[4 * r..4 * r + 4];
+        let drow = &rows[r * T * l..(r + 1) * T * l];
+        for (g, a) in acc.iter_mut().enumerate() {
+            let v = s.load(&drow[g * l..]);
+            for c in r..W {
+                a[c] = s.fma(v, s.splat(q[c]), a[c]);
+            }
+        }
+    }
+    for (n, a) in norm.iter_mut().zip(&acc) {
+        for &y in a {
+            *n = s.fma(y, y, *n);
+        }
+    }
 }
