@@ -3,6 +3,7 @@
 //!
 //! - the transport floor: `serve --transport-only` (same payloads, no scoring), spin and event;
 //! - the scored round trip, `--wait spin` and `--wait event`;
+//! - both event round trips again with client and `serve` on one CPU;
 //! - a conventional baseline: the same scorer behind a Unix domain socket, postcard-encoded;
 //! - the in-process kernel time of the same frames (the target: spin p50 within floor + kernel + 2 us).
 //!
@@ -148,6 +149,23 @@ fn over_iceoryx(
     assert_eq!(sub.lost(), 0);
     stop(child);
     h
+}
+
+/// Runs `f` with this thread, and the processes it starts (affinity is inherited), on the first
+/// CPU it may use: the event round trip with both sides on one CPU. On this VM waking a process
+/// on the other vCPU costs far more than a context switch on the same one.
+fn on_one_cpu<T>(f: impl FnOnce() -> T) -> T {
+    use rustix::thread::{sched_getaffinity, sched_setaffinity, CpuSet};
+    let all = sched_getaffinity(None).expect("affinity");
+    let first = (0..CpuSet::MAX_CPU)
+        .find(|&c| all.is_set(c))
+        .expect("a CPU");
+    let mut one = CpuSet::new();
+    one.set(first);
+    sched_setaffinity(None, &one).expect("pinning to one CPU");
+    let r = f();
+    sched_setaffinity(None, &all).expect("restoring the affinity");
+    r
 }
 
 /// The conventional design: the same scorer behind a Unix domain socket, postcard frames.
@@ -357,6 +375,14 @@ fn main() {
                 over_iceoryx(&path, &f, n, &[], false),
             ),
             ("Unix socket + postcard", over_uds(&path, &f, n)),
+            (
+                "transport floor, event, one CPU",
+                on_one_cpu(|| over_iceoryx(&path, &f, n, &["--transport-only"], false)),
+            ),
+            (
+                "gmmdet serve, event, one CPU",
+                on_one_cpu(|| over_iceoryx(&path, &f, n, &[], false)),
+            ),
         ];
         for (label, h) in &runs {
             md += &format!(
@@ -369,17 +395,19 @@ fn main() {
             rows.push(json!({"model": name, "path": label, "p50_us": q(h, 0.5), "p99_us": q(h, 0.99), "p999_us": q(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
             curves.push((format!("{name}: {label}"), h.clone()));
         }
-        let (floor, spin, event, uds) = (
+        let (floor, spin, event, uds, event_one) = (
             q(&runs[0].1, 0.5),
             q(&runs[2].1, 0.5),
             q(&runs[3].1, 0.5),
             q(&runs[4].1, 0.5),
+            q(&runs[6].1, 0.5),
         );
         summary.push(json!({"model": name, "kernel_median_us": kernel, "spin_p50_minus_floor_minus_kernel_us": spin - floor - kernel,
-                            "event_p50_minus_spin_p50_us": event - spin, "uds_over_iceoryx_spin": uds / spin}));
+                            "event_p50_minus_spin_p50_us": event - spin, "event_one_cpu_p50_minus_spin_p50_us": event_one - spin,
+                            "uds_over_iceoryx_spin": uds / spin}));
         md += &format!("| {name} | kernel alone (in process) | {kernel:.1} | | | |\n");
-        println!("{name}: floor {floor:.1} us, kernel {kernel:.1} us, spin {spin:.1} us (floor + kernel + {:.1}), event {event:.1} us (spin + {:.1}), UDS {uds:.1} us ({:.2}x spin)",
-                 spin - floor - kernel, event - spin, uds / spin);
+        println!("{name}: floor {floor:.1} us, kernel {kernel:.1} us, spin {spin:.1} us (floor + kernel + {:.1}), event {event:.1} us (spin + {:.1}), event on one CPU {event_one:.1} us (spin + {:.1}), UDS {uds:.1} us ({:.2}x spin)",
+                 spin - floor - kernel, event - spin, event_one - spin, uds / spin);
     }
     std::fs::create_dir_all(&out_dir).expect("results dir");
     std::fs::write(

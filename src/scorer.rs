@@ -119,6 +119,11 @@ impl Scorer {
         self.has_threshold
     }
 
+    /// See [`Kernel::keep_warm`]: for busy-polling loops between frames.
+    pub fn keep_warm(&self) {
+        self.kernel.keep_warm();
+    }
+
     pub fn isa(&self) -> Isa {
         self.kernel.isa()
     }

@@ -253,6 +253,7 @@ impl Server {
                 }
                 self.maybe_report();
             }
+            self.scorer.keep_warm();
             std::hint::spin_loop();
         }
     }

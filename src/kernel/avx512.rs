@@ -96,3 +96,15 @@ pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool)
     // SAFETY: this kernel was built by `Kernel::with_isa(.., Isa::Avx512)`, which checked the CPU.
     unsafe { score_chunk_avx512(k, rows, m, want_pc) }
 }
+
+#[target_feature(enable = "avx512f")]
+fn keep_warm_avx512() {
+    let v = std::hint::black_box(_mm512_set1_ps(1.0));
+    std::hint::black_box(_mm512_fmadd_ps(v, v, v));
+}
+
+pub(super) fn keep_warm() {
+    // SAFETY: called only for a kernel built by `Kernel::with_isa(.., Isa::Avx512)`, which
+    // checked the CPU.
+    unsafe { keep_warm_avx512() }
+}

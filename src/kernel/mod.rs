@@ -373,6 +373,16 @@ impl Kernel {
         }
     }
 
+    /// One 512-bit FMA on an AVX-512 kernel, nothing otherwise. A busy-polling caller runs it
+    /// while idle: a core that has not run 512-bit instructions for a while powers their upper
+    /// lanes down and runs the next frame's first microseconds at reduced width.
+    pub fn keep_warm(&self) {
+        #[cfg(target_arch = "x86_64")]
+        if self.isa == Isa::Avx512 {
+            avx512::keep_warm();
+        }
+    }
+
     fn score_chunk(&mut self, isa: Isa, rows: &[f32], m: usize, want_pc: bool) {
         match isa {
             #[cfg(target_arch = "x86_64")]
