@@ -125,31 +125,28 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let span = dp * l;
     let plen = packed_len(dp);
     for (slot, cls) in classes.iter().enumerate() {
-        let mut first = 0;
-        for (centre, &end) in cls.centres.chunks_exact(dp).zip(&cls.centre_ends) {
-            centre_tiles(s, &sc.xt, &mut sc.d, tiles, widest, dp, centre);
-            // Component-major, so a component's factor stays in L1 while every group streams.
-            for c in first..end {
-                let p = &cls.chol[c * plen..(c + 1) * plen];
-                let shift = &cls.shifts[c * dp..(c + 1) * dp];
-                let cst = s.splat(cls.consts[c]);
-                for (t, g) in groups(tiles, widest) {
-                    let d = &sc.d[t * span..(t + g) * span];
-                    let norms: [S::V; 4] = match g {
-                        4 => squared_norms::<S, 4>(s, d, p, shift, dim),
-                        3 => pad(squared_norms::<S, 3>(s, d, p, shift, dim)),
-                        2 => pad(squared_norms::<S, 2>(s, d, p, shift, dim)),
-                        _ => pad(squared_norms::<S, 1>(s, d, p, shift, dim)),
-                    };
-                    for (j, n) in norms.iter().take(g).enumerate() {
-                        s.store(
-                            s.fma(*n, s.splat(-0.5), cst),
-                            &mut sc.comp[((t + j) * *k_max + c) * l..],
-                        );
-                    }
+        // Component-major: the component's factor stays in L1 while every group streams.
+        for c in 0..cls.k {
+            let mu = &cls.means[c * dp..(c + 1) * dp];
+            let p = &cls.chol[c * plen..(c + 1) * plen];
+            let cst = s.splat(cls.consts[c]);
+            for (t, g) in groups(tiles, widest) {
+                let d = &mut sc.d[..g * span];
+                centre_group(s, &sc.xt[t * span..(t + g) * span], d, mu);
+                let d = &*d;
+                let norms: [S::V; 4] = match g {
+                    4 => squared_norms::<S, 4>(s, d, p, dim),
+                    3 => pad(squared_norms::<S, 3>(s, d, p, dim)),
+                    2 => pad(squared_norms::<S, 2>(s, d, p, dim)),
+                    _ => pad(squared_norms::<S, 1>(s, d, p, dim)),
+                };
+                for (j, n) in norms.iter().take(g).enumerate() {
+                    s.store(
+                        s.fma(*n, s.splat(-0.5), cst),
+                        &mut sc.comp[((t + j) * *k_max + c) * l..],
+                    );
                 }
             }
-            first = end;
         }
         // Log-sum-exp over components, then the running argmax over classes.
         let class_id = s.splat(cls.class as f32);
@@ -189,58 +186,43 @@ fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 4] {
     std::array::from_fn(|j| v[j.min(T - 1)])
 }
 
-/// `x - centre` for every tile, interleaved by row within each group (`[row][tile][lane]`), so
-/// one row slice feeds every tile of the group.
+/// The group's tiles (`xt`, `[tile][dp][lane]`) centred on `mu` into `dbuf`, interleaved by row
+/// (`[row][tile][lane]`) so one row slice feeds every tile. Per group rather than per chunk: the
+/// centred group and the factor fit in L1 together.
 #[inline(always)]
-fn centre_tiles<S: Simd>(
-    s: S,
-    xt: &[f32],
-    dbuf: &mut [f32],
-    tiles: usize,
-    widest: usize,
-    dp: usize,
-    centre: &[f32],
-) {
+fn centre_group<S: Simd>(s: S, xt: &[f32], dbuf: &mut [f32], mu: &[f32]) {
     let l = S::L;
-    let span = dp * l;
-    for (t, g) in groups(tiles, widest) {
-        let group = &mut dbuf[t * span..(t + g) * span];
-        for (i, (row, &m)) in group.chunks_exact_mut(g * l).zip(centre).enumerate() {
-            let m = s.splat(m);
-            for (j, d) in row.chunks_exact_mut(l).enumerate() {
-                s.store(s.sub(s.load(&xt[(t + j) * span + i * l..]), m), d);
-            }
+    let span = mu.len() * l;
+    let g = dbuf.len() / span;
+    for (i, (row, &u)) in dbuf.chunks_exact_mut(g * l).zip(mu).enumerate() {
+        let u = s.splat(u);
+        for (j, d) in row.chunks_exact_mut(l).enumerate() {
+            s.store(s.sub(s.load(&xt[j * span + i * l..]), u), d);
         }
     }
 }
 
-/// `|d P - shift|^2` for the T centred tiles in `dbuf`, column block by column block.
+/// `|d P|^2` for the T centred tiles in `dbuf`, column block by column block.
 #[inline(always)]
-fn squared_norms<S: Simd, const T: usize>(
-    s: S,
-    dbuf: &[f32],
-    p: &[f32],
-    shift: &[f32],
-    dim: usize,
-) -> [S::V; T] {
+fn squared_norms<S: Simd, const T: usize>(s: S, dbuf: &[f32], p: &[f32], dim: usize) -> [S::V; T] {
     let mut norm = [s.splat(0.0); T];
-    let blocks = shift.len() / 4;
+    let blocks = dim.div_ceil(4);
     let mut off = 0;
     for b in 0..blocks {
         let p = &p[off..off + 16 * (b + 1)];
         // The last block's columns past D are padding: its width is what is left of D.
         match dim - 4 * b {
-            1 => column_block::<S, T, 1>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
-            2 => column_block::<S, T, 2>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
-            3 => column_block::<S, T, 3>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
-            _ => column_block::<S, T, 4>(s, dbuf, p, &shift[4 * b..], b, &mut norm),
+            1 => column_block::<S, T, 1>(s, dbuf, p, b, &mut norm),
+            2 => column_block::<S, T, 2>(s, dbuf, p, b, &mut norm),
+            3 => column_block::<S, T, 3>(s, dbuf, p, b, &mut norm),
+            _ => column_block::<S, T, 4>(s, dbuf, p, b, &mut norm),
         }
         off += 16 * (b + 1);
     }
     norm
 }
 
-/// Columns `4b..4b + W` of `y = d P - shift`, added squared into `norm`. Above the diagonal
+/// Columns `4b..4b + W` of `y = d P`, added squared into `norm`. Above the diagonal
 /// block, per row T vector loads and W broadcasts feed W T independent FMA chains (16 with
 /// T = W = 4, more than FMA latency x ports needs); in the diagonal block row 4b + r meets only
 /// columns r.. (P is upper-triangular), so no FMA multiplies a stored zero.
@@ -249,13 +231,11 @@ fn column_block<S: Simd, const T: usize, const W: usize>(
     s: S,
     dbuf: &[f32],
     p: &[f32],
-    shift: &[f32],
     b: usize,
     norm: &mut [S::V; T],
 ) {
     let l = S::L;
-    let start: [S::V; W] = std::array::from_fn(|c| s.splat(-shift[c]));
-    let mut acc = [start; T];
+    let mut acc = [[s.splat(0.0); W]; T];
     let (above, diagonal) = p.split_at(16 * b);
     for (q, drow) in above.chunks_exact(4).zip(dbuf.chunks_exact(T * l)) {
         let q: [S::V; W] = std::array::from_fn(|c| s.splat(q[c]));

@@ -3,10 +3,10 @@
 //!
 //! Detections are the SIMD lanes. A batch is cut into chunks of up to [`CHUNK`] detections,
 //! transposed once into tiles of `L` lanes (dimension-major), and every component streams all
-//! tiles of the chunk while its parameters stay in L1. Per class and group of tiles: centre once
-//! on the mixture mean m (`d = x - m`); per component the upper-triangular product
-//! `y = d P - (mu - m) P` in column blocks of 4 (P stored block-packed, zero-padded to a multiple
-//! of 4, so the work depends only on D, k and the batch size; the shift precomputed in f64),
+//! tiles of the chunk while its parameters stay in L1. Per component and group of tiles: centre
+//! (`d_i = x_i - mu_i`), the upper-triangular product `y = d P` in column blocks of 4 (P stored
+//! block-packed and zero-padded, the FMAs only where P can be non-zero: none on the diagonal
+//! blocks' lower halves or past D, so the work depends only on D, k and the batch size),
 //! `maha = |y|^2`; then a branch-free log-sum-exp over components and an argmax over
 //! classes by compare-and-blend. Non-finite logits are replaced by 0 in the transpose and their
 //! lanes marked invalid, so NaN never reaches the arithmetic and nothing branches on values.
@@ -30,12 +30,6 @@ use crate::model::Model;
 pub const MAX_COMPONENTS: usize = 64;
 /// Largest logit dimension (LVIS has 1204 with background).
 pub const MAX_DIM: usize = 4096;
-/// Largest coordinate of `(mu_c - m) P_c` (component c's mean seen from the mixture mean m, in
-/// c's own whitened units) for which c is centred on m. The product then cancels `shift_c` of
-/// that size in f32, which adds about `sqrt(D) 2^-24 x` this limit to each coordinate of y: at 8,
-/// under 1e-5 for D = 51, far inside the kernel's bound. Typical logit classes are well inside
-/// it; components farther out get their own centre and the cancellation never arises.
-pub const SHARED_CENTRE_LIMIT: f64 = 8.0;
 /// Detections per chunk: the transposed chunk and its partial results live in scratch memory
 /// owned by the kernel.
 pub const CHUNK: usize = 128;
@@ -118,16 +112,8 @@ pub enum KernelError {
 pub(crate) struct ClassParams {
     pub class: u32,
     pub k: usize,
-    /// Centres, `[n, dp]` zero-padded, each shared by a run of components: tiles are centred
-    /// once per centre instead of once per component. The first is the mixture mean
-    /// `m = sum_c pi_c mu_c`; a component whose mean is far from it (see [`SHARED_CENTRE_LIMIT`])
-    /// is centred on its own mean.
-    pub centres: Vec<f32>,
-    /// End (exclusive) of each centre's run of components; components are stored in this order.
-    pub centre_ends: Vec<usize>,
-    /// Per component `(mu_c - centre) P_c`, computed in f64 and rounded once, `[k, dp]`: the
-    /// component's product is `(x - centre) P_c - shift_c`.
-    pub shifts: Vec<f32>,
+    /// `[k, dp]`, zero-padded.
+    pub means: Vec<f32>,
     /// Per component, [`packed_len`] floats: for column block b (columns 4b..4b+4), rows
     /// 0..4b+4, four values `P[i][4b..4b+4]` each (zero below the diagonal and past D).
     pub chol: Vec<f32>,
@@ -181,7 +167,7 @@ impl std::ops::DerefMut for Lines {
 pub(crate) struct Scratch {
     /// Transposed chunk: `[tile][dp][L]`.
     pub xt: Lines,
-    /// The chunk centred on one centre, by tile group: `[group][dp][tile in group][L]`.
+    /// One tile group centred on a component's mean: `[dp][tile in group][L]`.
     pub d: Lines,
     /// Component values: `[tile][k_max][L]`.
     pub comp: Lines,
@@ -233,42 +219,12 @@ impl Kernel {
             if k > MAX_COMPONENTS {
                 return Err(KernelError::TooManyComponents { class, k });
             }
-            let shift = |c: usize, centre: &[f32]| -> Vec<f64> {
-                let p = g.precision_cholesky(c);
-                let offset: Vec<f64> = (0..d).map(|i| g.mean(c)[i] - centre[i] as f64).collect();
-                (0..d)
-                    .map(|j| (0..=j).map(|i| offset[i] * p[i * d + j]).sum())
-                    .collect()
-            };
-            let mean: Vec<f32> = (0..d)
-                .map(|j| (0..k).map(|c| g.weights()[c] * g.mean(c)[j]).sum::<f64>() as f32)
-                .collect();
-            let near = |c: &usize| {
-                let far = shift(*c, &mean).iter().fold(0f64, |a, v| a.max(v.abs()));
-                far <= SHARED_CENTRE_LIMIT
-            };
-            let (shared, own): (Vec<usize>, Vec<usize>) = (0..k).partition(near);
-            let mut centres = Vec::new();
-            let mut centre_ends = Vec::new();
-            let mut centre_of = Vec::new();
-            let padded_f32 = |v: Vec<f32>| v.into_iter().chain(std::iter::repeat(0.0)).take(dp);
-            if !shared.is_empty() {
-                centres.extend(padded_f32(mean.clone()));
-                centre_ends.push(shared.len());
-                centre_of.extend(shared.iter().map(|&c| (c, mean.clone())));
-            }
-            for &c in &own {
-                let mu: Vec<f32> = g.mean(c).iter().map(|&v| v as f32).collect();
-                centres.extend(padded_f32(mu.clone()));
-                centre_ends.push(centre_of.len() + 1);
-                centre_of.push((c, mu));
-            }
-            let mut shifts = vec![0f32; k * dp];
+            let mut means = vec![0f32; k * dp];
             let mut chol = Vec::with_capacity(k * packed_len(dp));
             let mut consts = Vec::with_capacity(k);
-            for (slot, (c, centre)) in centre_of.into_iter().enumerate() {
-                for (sh, v) in shifts[slot * dp..].iter_mut().zip(shift(c, &centre)) {
-                    *sh = v as f32;
+            for c in 0..k {
+                for (m, &v) in means[c * dp..c * dp + d].iter_mut().zip(g.mean(c)) {
+                    *m = v as f32;
                 }
                 let p = g.precision_cholesky(c);
                 let at = |i: usize, j: usize| {
@@ -289,9 +245,7 @@ impl Kernel {
             classes.push(ClassParams {
                 class: class as u32,
                 k,
-                centres,
-                centre_ends,
-                shifts,
+                means,
                 chol,
                 consts,
             });
@@ -301,7 +255,7 @@ impl Kernel {
         let tiles = CHUNK / l;
         let scratch = Scratch {
             xt: Lines::zeroed(tiles * dp * l),
-            d: Lines::zeroed(tiles * dp * l),
+            d: Lines::zeroed(4 * dp * l),
             comp: Lines::zeroed(tiles * k_max * l),
             best: Lines::zeroed(tiles * l),
             best_class: Lines::zeroed(tiles * l),
@@ -421,80 +375,6 @@ impl Kernel {
                     row[cls.class as usize] = s.class_ll[(t * nc + slot) * l + lane];
                 }
             }
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::gmm::Gmm;
-    use crate::model::Model;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    /// One class of dimension `d` with three components: two close to the mixture mean and one
-    /// `far` whitened units away from it in every coordinate (a tight component: precision 4).
-    fn three_components(d: usize, far: f64) -> Model {
-        let mut means = vec![0.0; 3 * d];
-        let mut prec = vec![0.0; 3 * d * d];
-        for j in 0..d {
-            means[j] = 0.5;
-            means[d + j] = -0.5;
-            means[2 * d + j] = far / 4.0;
-            for c in 0..3 {
-                prec[c * d * d + j * d + j] = if c == 2 { 4.0 } else { 1.0 };
-            }
-        }
-        let gmm = Gmm::new(d, vec![0.4, 0.4, 0.2], means, prec).unwrap();
-        let base = crate::synthetic::random_model(d - 1, 3, 0);
-        let mut meta = base.meta().clone();
-        let mut gmms = vec![None; d - 1];
-        gmms[0] = Some(gmm);
-        for (i, info) in meta.classes.iter_mut().enumerate() {
-            info.has_gmm = i == 0;
-        }
-        Model::new(meta, gmms).unwrap()
-    }
-
-    /// Worst |kernel - f64 reference| / bound over points around every component.
-    fn worst_error(model: &Model, isa: Isa) -> f64 {
-        let d = model.dim();
-        let gmm = model.gmms()[0].as_ref().unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let n = 96;
-        let x: Vec<f32> = (0..n * d)
-            .map(|i| (gmm.mean((i / d) % 3)[i % d] + rng.random_range(-1.0..1.0)) as f32)
-            .collect();
-        let mut kernel = Kernel::with_isa(model, isa).unwrap();
-        let mut out = vec![(0.0, 0, false); n];
-        kernel.score(&x, &mut out, None);
-        out.iter()
-            .enumerate()
-            .map(|(r, o)| {
-                let row: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
-                let want = gmm.log_likelihood(&row);
-                (o.0 as f64 - want).abs() / (1e-3 + 1e-5 * want.abs())
-            })
-            .fold(0.0, f64::max)
-    }
-
-    #[test]
-    fn far_components_get_their_own_centre() {
-        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-            if !isa.supported() {
-                continue;
-            }
-            // Both kinds of centre, and a shared centre near the limit, stay well inside the
-            // bound.
-            for far in [4.0, 7.0, 60.0, 1000.0] {
-                let worst = worst_error(&three_components(51, far), isa);
-                assert!(worst < 0.2, "{isa:?} far {far}: {worst} of the bound");
-            }
-            let near = Kernel::with_isa(&three_components(51, 4.0), isa).unwrap();
-            assert_eq!(near.classes[0].centre_ends, vec![3]);
-            let far = Kernel::with_isa(&three_components(51, 60.0), isa).unwrap();
-            assert_eq!(far.classes[0].centre_ends, vec![2, 3]);
         }
     }
 }
