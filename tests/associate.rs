@@ -1,8 +1,9 @@
 //! `gmmdet associate` on a small hand-built COCO dataset, then the output read back as the
 //! authors' files.
 
-use std::process::Command;
+mod common;
 
+use common::gmmdet;
 use gmmdet::data::{DetectionType, Detections};
 use serde_json::json;
 
@@ -36,23 +37,20 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
     std::fs::write(&g, gt.to_string()).unwrap();
     std::fs::write(&d, dets.to_string()).unwrap();
     let run = |mode: &str, out: &std::path::Path| {
-        let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-            .args([
-                "associate",
-                "--gt",
-                g.to_str().unwrap(),
-                "--detections",
-                d.to_str().unwrap(),
-                "--known",
-                "2",
-                "--mode",
-                mode,
-                "--out",
-                out.to_str().unwrap(),
-            ])
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let o = gmmdet(&[
+            "associate",
+            "--gt",
+            g.to_str().unwrap(),
+            "--detections",
+            d.to_str().unwrap(),
+            "--known",
+            "2",
+            "--mode",
+            mode,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.ok(), "{}", o.stderr);
         Detections::load(out).unwrap()
     };
     let eval = run("eval", &dir.path().join("eval.json"));
@@ -77,25 +75,22 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
 
     // A detection naming a category the dataset does not have: an error naming it.
     std::fs::write(&d, json!([{"image_id": 1, "category_id": 99, "bbox": [0, 0, 1, 1], "score": 0.9, "logits": [0.0]}]).to_string()).unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "associate",
-            "--gt",
-            g.to_str().unwrap(),
-            "--detections",
-            d.to_str().unwrap(),
-            "--known",
-            "2",
-            "--mode",
-            "eval",
-            "--out",
-            "/dev/null",
-        ])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
+    let o = gmmdet(&[
+        "associate",
+        "--gt",
+        g.to_str().unwrap(),
+        "--detections",
+        d.to_str().unwrap(),
+        "--known",
+        "2",
+        "--mode",
+        "eval",
+        "--out",
+        "/dev/null",
+    ]);
+    let err = &o.stderr;
     assert!(
-        !o.status.success() && err.contains("detection 0: unknown category_id 99"),
+        !o.ok() && err.contains("detection 0: unknown category_id 99"),
         "{err}"
     );
 }
@@ -119,26 +114,23 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
     let ann = dir.path().join("instances.json");
     std::fs::write(&ann, coco.to_string()).unwrap();
     let out = dir.path().join("split");
-    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "dataset",
-            "split",
-            "--annotations",
-            ann.to_str().unwrap(),
-            "--known",
-            "2",
-            "--val-fraction",
-            "0.25",
-            "--seed",
-            "3",
-            "--out",
-            out.to_str().unwrap(),
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = gmmdet(&[
+        "dataset",
+        "split",
+        "--annotations",
+        ann.to_str().unwrap(),
+        "--known",
+        "2",
+        "--val-fraction",
+        "0.25",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.ok(), "{}", o.stderr);
+    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
     assert_eq!(report["kept_images"], 8);
     assert_eq!(report["classes"][0]["instances"], 4);
     assert_eq!(report["classes"][0]["kept"], 3);
@@ -171,21 +163,18 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
         .all(|a| t.contains(&a["image_id"].as_u64().unwrap())));
     assert_eq!(train["info"]["description"], "kept as it is");
     // The same by name, with c known and a not: the remap puts c first.
-    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "dataset",
-            "split",
-            "--annotations",
-            ann.to_str().unwrap(),
-            "--known-classes",
-            "c,b",
-            "--out",
-            out.to_str().unwrap(),
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = gmmdet(&[
+        "dataset",
+        "split",
+        "--annotations",
+        ann.to_str().unwrap(),
+        "--known-classes",
+        "c,b",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
     assert_eq!(report["classes"][0]["class"], "c");
     assert_eq!(
         report["kept_images"], 6,

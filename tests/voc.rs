@@ -1,9 +1,11 @@
 //! Pascal VOC inputs: the split over two roots, and association of the authors' raw form, on a
 //! generated VOC layout with known answers.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
+use std::path::Path;
+
+use common::gmmdet;
 use gmmdet::data::{DetectionType, Detections};
 use serde_json::json;
 
@@ -28,13 +30,6 @@ fn voc_root(root: &Path, images: &[(&str, &[Obj])]) {
     }
     std::fs::write(root.join("ImageSets/Main/trainval.txt"), &ids).unwrap();
     std::fs::write(root.join("ImageSets/Main/test.txt"), &ids).unwrap();
-}
-
-fn gmmdet(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(args)
-        .output()
-        .unwrap()
 }
 
 #[test]
@@ -72,7 +67,7 @@ fn voc_split_and_raw_form_association() {
         out.to_str().unwrap(),
         "--json",
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(o.ok(), "{}", o.stderr);
     // 15 known by default: pottedplant (15) and sofa (17) are unknown, difficult or not.
     assert_eq!(
         std::fs::read_to_string(out.join("VOC2007/trainval.txt")).unwrap(),
@@ -82,7 +77,7 @@ fn voc_split_and_raw_form_association() {
         std::fs::read_to_string(out.join("VOC2012/trainval.txt")).unwrap(),
         "2008_000001\n"
     );
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
     assert_eq!(
         (report["images"].as_u64(), report["kept_images"].as_u64()),
         (Some(4), Some(2))
@@ -130,8 +125,8 @@ fn voc_split_and_raw_form_association() {
         "--out",
         eval.to_str().unwrap(),
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("1 detections on images not in"));
+    assert!(o.ok(), "{}", o.stderr);
+    assert!(o.stdout.contains("1 detections on images not in"));
     let e = Detections::load(&eval).unwrap();
     use DetectionType::*;
     assert_eq!(
@@ -157,7 +152,7 @@ fn voc_split_and_raw_form_association() {
         eval.to_str().unwrap(),
         "--iou-plus-one",
     ]);
-    assert!(o.status.success());
+    assert!(o.ok(), "{}", o.stderr);
     let t = Detections::load(&eval).unwrap();
     let ious = t.ious.as_deref().unwrap();
     assert!(
