@@ -350,10 +350,9 @@ mod tests {
             .into_iter()
             .map(|isa| {
                 let mut out = vec![Verdict::default(); n];
-                Scorer::with_isa(&model, isa)
-                    .unwrap()
-                    .score(&x, &mut out, None)
-                    .unwrap();
+                let mut scorer = Scorer::with_isa(&model, isa).unwrap();
+                scorer.keep_warm(); // what a polling service runs between frames
+                scorer.score(&x, &mut out, None).unwrap();
                 (isa, out)
             })
             .collect();

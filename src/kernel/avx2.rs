@@ -97,3 +97,15 @@ pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool)
     // CPU, or through an AVX-512 kernel's `narrow` path, set only where `Isa::Avx2.supported()`.
     unsafe { score_chunk_avx2(k, rows, m, want_pc) }
 }
+
+#[target_feature(enable = "avx2,fma")]
+fn keep_warm_avx2() {
+    let v = std::hint::black_box(_mm256_set1_ps(1.0));
+    std::hint::black_box(_mm256_fmadd_ps(v, v, v));
+}
+
+pub(super) fn keep_warm() {
+    // SAFETY: called only for a kernel built by `Kernel::with_isa(.., Isa::Avx2)`, which checked
+    // the CPU.
+    unsafe { keep_warm_avx2() }
+}

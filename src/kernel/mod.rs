@@ -327,13 +327,16 @@ impl Kernel {
         }
     }
 
-    /// One 512-bit FMA on an AVX-512 kernel, nothing otherwise. A busy-polling caller runs it
-    /// while idle: a core that has not run 512-bit instructions for a while powers their upper
-    /// lanes down and runs the next frame's first microseconds at reduced width.
+    /// One FMA at the kernel's vector width (none on the portable path). A busy-polling caller
+    /// runs it while idle: a core that has not run wide vector instructions for a while powers
+    /// their upper lanes down and runs the next frame's first microseconds slowly.
     pub fn keep_warm(&self) {
-        #[cfg(target_arch = "x86_64")]
-        if self.isa == Isa::Avx512 {
-            avx512::keep_warm();
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512::keep_warm(),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2::keep_warm(),
+            _ => {}
         }
     }
 
