@@ -36,8 +36,8 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
     let (g, d) = (dir.path().join("gt.json"), dir.path().join("dets.json"));
     std::fs::write(&g, gt.to_string()).unwrap();
     std::fs::write(&d, dets.to_string()).unwrap();
-    let run = |mode: &str, out: &std::path::Path| {
-        let o = gmmdet(&[
+    let associate = |mode: &str, out: &std::path::Path| {
+        gmmdet(&[
             "associate",
             "--gt",
             g.to_str().unwrap(),
@@ -49,7 +49,10 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
             mode,
             "--out",
             out.to_str().unwrap(),
-        ]);
+        ])
+    };
+    let run = |mode: &str, out: &std::path::Path| {
+        let o = associate(mode, out);
         assert!(o.ok(), "{}", o.stderr);
         Detections::load(out).unwrap()
     };
@@ -75,19 +78,7 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
 
     // A detection naming a category the dataset does not have: an error naming it.
     std::fs::write(&d, json!([{"image_id": 1, "category_id": 99, "bbox": [0, 0, 1, 1], "score": 0.9, "logits": [0.0]}]).to_string()).unwrap();
-    let o = gmmdet(&[
-        "associate",
-        "--gt",
-        g.to_str().unwrap(),
-        "--detections",
-        d.to_str().unwrap(),
-        "--known",
-        "2",
-        "--mode",
-        "eval",
-        "--out",
-        "/dev/null",
-    ]);
+    let o = associate("eval", std::path::Path::new("/dev/null"));
     let err = &o.stderr;
     assert!(
         !o.ok() && err.contains("detection 0: unknown category_id 99"),

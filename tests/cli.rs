@@ -263,63 +263,43 @@ fn bad_validation_and_settings_are_reported() {
         "3..4",
     ]);
     assert_error(&r, &["needs --val"]);
-    let val = write(
-        d,
-        "v.json",
-        r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [4]}"#,
-    );
-    let r = gmmdet(&[
-        "fit",
-        "--train",
-        s(&train),
-        "--val",
-        s(&val),
-        "--out",
-        s(&out),
-        "--components",
-        "3..4",
-    ]);
-    assert_error(
-        &r,
-        &["v.json", "\"type\", row 0", "unknown detection type 4"],
-    );
-    let val = write(d, "v2.json", r#"{"logits": [[1, 2, 3]], "type": [0]}"#);
-    let r = gmmdet(&[
-        "fit",
-        "--train",
-        s(&train),
-        "--val",
-        s(&val),
-        "--out",
-        s(&out),
-        "--components",
-        "3..4",
-    ]);
-    assert_error(&r, &["v2.json", "logit dimension 3", "has 7"]);
-    let val = write(
-        d,
-        "v3.json",
-        r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [0]}"#,
-    );
-    let r = gmmdet(&[
-        "fit",
-        "--train",
-        s(&train),
-        "--val",
-        s(&val),
-        "--out",
-        s(&out),
-        "--components",
-        "3..4",
-    ]);
-    assert_error(
-        &r,
-        &[
+    let fit_with_val = |val: &std::path::Path| {
+        gmmdet(&[
+            "fit",
+            "--train",
+            s(&train),
+            "--val",
+            s(val),
+            "--out",
+            s(&out),
+            "--components",
+            "3..4",
+        ])
+    };
+    let cases = [
+        (
+            "v.json",
+            r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [4]}"#,
+            vec!["v.json", "\"type\", row 0", "unknown detection type 4"],
+        ),
+        (
+            "v2.json",
+            r#"{"logits": [[1, 2, 3]], "type": [0]}"#,
+            vec!["v2.json", "logit dimension 3", "has 7"],
+        ),
+        (
             "v3.json",
-            "type 0 against type 1",
-            "at least one positive and one negative",
-        ],
-    );
+            r#"{"logits": [[1, 2, 3, 4, 5, 6, 7]], "type": [0]}"#,
+            vec![
+                "v3.json",
+                "type 0 against type 1",
+                "at least one positive and one negative",
+            ],
+        ),
+    ];
+    for (name, text, needles) in cases {
+        assert_error(&fit_with_val(&write(d, name, text)), &needles);
+    }
     let r = gmmdet(&[
         "fit",
         "--train",

@@ -110,22 +110,25 @@ fn voc_split_and_raw_form_association() {
     let dets = dir.path().join("raw.json");
     std::fs::write(&dets, raw.to_string()).unwrap();
     let eval = dir.path().join("eval.json");
-    let o = gmmdet(&[
-        "associate",
-        "--voc-root",
-        v07.to_str().unwrap(),
-        "--image-set",
-        "test",
-        "--detections",
-        dets.to_str().unwrap(),
-        "--known",
-        "15",
-        "--mode",
-        "eval",
-        "--out",
-        eval.to_str().unwrap(),
-    ]);
-    assert!(o.ok(), "{}", o.stderr);
+    let associate = |extra: &[&str]| {
+        let base = [
+            "associate",
+            "--voc-root",
+            v07.to_str().unwrap(),
+            "--image-set",
+            "test",
+            "--detections",
+            dets.to_str().unwrap(),
+            "--known",
+            "15",
+            "--out",
+            eval.to_str().unwrap(),
+        ];
+        let o = gmmdet(&[&base[..], extra].concat());
+        assert!(o.ok(), "{}", o.stderr);
+        o
+    };
+    let o = associate(&["--mode", "eval"]);
     assert!(o.stdout.contains("1 detections on images not in"));
     let e = Detections::load(&eval).unwrap();
     use DetectionType::*;
@@ -136,23 +139,7 @@ fn voc_split_and_raw_form_association() {
     );
     assert_eq!(e.dim, 16);
     // With the +1 convention the IoUs change (integer pixel boxes).
-    let o = gmmdet(&[
-        "associate",
-        "--voc-root",
-        v07.to_str().unwrap(),
-        "--image-set",
-        "test",
-        "--detections",
-        dets.to_str().unwrap(),
-        "--known",
-        "15",
-        "--mode",
-        "train",
-        "--out",
-        eval.to_str().unwrap(),
-        "--iou-plus-one",
-    ]);
-    assert!(o.ok(), "{}", o.stderr);
+    associate(&["--mode", "train", "--iou-plus-one"]);
     let t = Detections::load(&eval).unwrap();
     let ious = t.ious.as_deref().unwrap();
     assert!(
