@@ -13,9 +13,43 @@ use super::Gmm;
 /// stays in cache while its norms are taken.
 const BLOCK: usize = 512;
 
+/// Buffers of the blocked E-step, kept across EM iterations: the product block is megabytes
+/// (512 x 765 at D = 51, k = 15), and allocating it zeroed every iteration cost page faults and
+/// memset (about 7% of a selection sweep).
+#[derive(Default)]
+pub(crate) struct Workspace {
+    stacked: Vec<f64>,
+    xb: Vec<f64>,
+    yb: Vec<f64>,
+}
+
+/// `buf` as an r x c matrix; its contents are left as they were where it already had the size.
+fn matrix(buf: &mut Vec<f64>, r: usize, c: usize) -> DMatrix<f64> {
+    let mut v = std::mem::take(buf);
+    v.resize(r * c, 0.0);
+    DMatrix::from_vec(r, c, v)
+}
+
 /// `ln pi_c + ln N(x_i; mu_c, Sigma_c)` for the rows of `x` (n x d): n x k.
 /// `means` is k x d; each precision-Cholesky factor d x d, upper triangular.
 pub(crate) fn weighted_log_prob(
+    x: &DMatrix<f64>,
+    weights: &[f64],
+    means: &DMatrix<f64>,
+    precisions_chol: &[DMatrix<f64>],
+) -> DMatrix<f64> {
+    weighted_log_prob_in(
+        &mut Workspace::default(),
+        x,
+        weights,
+        means,
+        precisions_chol,
+    )
+}
+
+/// [`weighted_log_prob`] with the buffers of `ws`.
+pub(crate) fn weighted_log_prob_in(
+    ws: &mut Workspace,
     x: &DMatrix<f64>,
     weights: &[f64],
     means: &DMatrix<f64>,
@@ -25,7 +59,7 @@ pub(crate) fn weighted_log_prob(
     let k = weights.len();
     let norm = -0.5 * d as f64 * (2.0 * PI).ln();
     // y = x [P_1 .. P_k] - [mu_1 P_1 .. mu_k P_k], one GEMM per block of rows.
-    let mut stacked = DMatrix::zeros(d, k * d);
+    let mut stacked = matrix(&mut ws.stacked, d, k * d);
     for (c, pc) in precisions_chol.iter().enumerate() {
         stacked.columns_mut(c * d, d).copy_from(pc);
     }
@@ -42,8 +76,8 @@ pub(crate) fn weighted_log_prob(
     let rows = BLOCK.min(n);
     // Owned, contiguous blocks (a partial last block is zero-padded): nalgebra's small-matrix
     // product mis-indexes strided views.
-    let mut xb = DMatrix::zeros(rows, d);
-    let mut yb = DMatrix::zeros(rows, k * d);
+    let mut xb = matrix(&mut ws.xb, rows, d);
+    let mut yb = matrix(&mut ws.yb, rows, k * d);
     let mut out = DMatrix::zeros(n, k);
     let mut maha = vec![0.0; rows];
     for r0 in (0..n).step_by(rows) {
@@ -74,6 +108,7 @@ pub(crate) fn weighted_log_prob(
             }
         }
     }
+    (ws.stacked, ws.xb, ws.yb) = (stacked.data.into(), xb.data.into(), yb.data.into());
     out
 }
 

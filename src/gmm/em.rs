@@ -130,12 +130,13 @@ fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Ru
     for (i, &l) in labels.iter().enumerate() {
         resp[(i, l)] = 1.0;
     }
-    let mut params = m_step(pts, &resp, s.reg_covar)?;
+    let mut ws = Workspace::default();
+    let mut params = m_step_in(&mut ws, pts, &resp, s.reg_covar)?;
     let mut lower_bound = f64::NEG_INFINITY;
     for it in 1..=s.max_iter {
         let prev = lower_bound;
-        let (log_prob_norm, resp) = e_step(&pts.x, &params);
-        params = m_step(pts, &resp, s.reg_covar)?;
+        let (log_prob_norm, resp) = e_step_in(&mut ws, &pts.x, &params);
+        params = m_step_in(&mut ws, pts, &resp, s.reg_covar)?;
         lower_bound = log_prob_norm;
         if (lower_bound - prev).abs() < s.tol {
             return Ok((params, lower_bound, it, true));
@@ -144,9 +145,24 @@ fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Ru
     Ok((params, lower_bound, s.max_iter, false))
 }
 
+/// Buffers of one EM run, reused by every iteration (no per-iteration allocation of the large
+/// temporaries: that was page faults and memset).
+#[derive(Default)]
+struct Workspace {
+    e_step: batch::Workspace,
+    diff: Vec<f64>,
+    weighted_t: Vec<f64>,
+}
+
 /// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
+#[cfg(test)]
 fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
-    let mut w = batch::weighted_log_prob(x, &p.weights, &p.means, &p.precisions_chol);
+    e_step_in(&mut Workspace::default(), x, p)
+}
+
+fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
+    let mut w =
+        batch::weighted_log_prob_in(&mut ws.e_step, x, &p.weights, &p.means, &p.precisions_chol);
     let mut total = 0.0;
     for mut row in w.row_iter_mut() {
         let m = row.max();
@@ -163,7 +179,17 @@ const NEGLIGIBLE: f64 = 1e-20;
 
 /// M-step: weights, means and regularised covariances from responsibilities, then the
 /// precision-Cholesky factors.
+#[cfg(test)]
 fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
+    m_step_in(&mut Workspace::default(), pts, resp, reg_covar)
+}
+
+fn m_step_in(
+    ws: &mut Workspace,
+    pts: &Points,
+    resp: &DMatrix<f64>,
+    reg_covar: f64,
+) -> Result<Params, FitError> {
     let x = &pts.x;
     let (n, d) = x.shape();
     let k = resp.ncols();
@@ -196,26 +222,22 @@ fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, F
         rows.extend((0..n).filter(|&i| r[i] > cut));
         let m = rows.len();
         // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point: both
-        // written contiguously.
-        let mut diff = DMatrix::zeros(m, d);
-        for ((dcol, xcol), &mu_j) in diff
-            .as_mut_slice()
-            .chunks_exact_mut(m.max(1))
-            .zip(x.as_slice().chunks_exact(n))
-            .zip(&mu)
-        {
-            for (dv, &i) in dcol.iter_mut().zip(&rows) {
-                *dv = xcol[i] - mu_j;
-            }
+        // written contiguously, into the run's reused buffers.
+        let mut buf = std::mem::take(&mut ws.diff);
+        buf.clear();
+        for (xcol, &mu_j) in x.as_slice().chunks_exact(n).zip(&mu) {
+            buf.extend(rows.iter().map(|&i| xcol[i] - mu_j));
         }
-        let mut weighted_t = DMatrix::zeros(d, m);
-        for (wcol, &i) in weighted_t.as_mut_slice().chunks_exact_mut(d).zip(&rows) {
+        let diff = DMatrix::from_vec(m, d, buf);
+        let mut buf = std::mem::take(&mut ws.weighted_t);
+        buf.clear();
+        for &i in &rows {
             let xcol = &pts.xt.as_slice()[i * d..(i + 1) * d];
-            for ((wv, &xv), &mu_j) in wcol.iter_mut().zip(xcol).zip(&mu) {
-                *wv = r[i] * (xv - mu_j);
-            }
+            buf.extend(xcol.iter().zip(&mu).map(|(&xv, &mu_j)| r[i] * (xv - mu_j)));
         }
+        let weighted_t = DMatrix::from_vec(d, m, buf);
         weighted_t.mul_to(&diff, &mut cov);
+        (ws.diff, ws.weighted_t) = (diff.data.into(), weighted_t.data.into());
         cov /= nk_c;
         for i in 0..d {
             cov[(i, i)] += reg_covar;
