@@ -94,23 +94,27 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let nc = classes.len();
 
     // Transpose to [tile][dim][lane]; non-finite values become 0 and clear the lane's valid flag.
+    // Dimension by dimension, so the stores are contiguous; the lanes past the frame (a count
+    // that depends on the frame size only) and the dimensions past D are zero.
     for t in 0..tiles {
         let xt = &mut sc.xt[t * dp * l..(t + 1) * dp * l];
-        for lane in 0..l {
-            let r = t * l + lane;
-            let row = if r < m {
-                &rows[r * dim..(r + 1) * dim]
-            } else {
-                &[][..]
-            };
-            let mut valid = 1.0f32;
-            for i in 0..dp {
-                let v = row.get(i).copied().unwrap_or(0.0);
-                let ok = v.is_finite();
-                xt[i * l + lane] = if ok { v } else { 0.0 };
-                valid = if ok { valid } else { 0.0 };
+        let lanes = l.min(m - t * l);
+        let tile_rows = &rows[t * l * dim..(t * l + lanes) * dim];
+        let valid = &mut sc.valid[t * l..(t + 1) * l];
+        valid.fill(1.0);
+        for (i, col) in xt.chunks_exact_mut(l).enumerate() {
+            let (real, pad) = col.split_at_mut(if i < dim { lanes } else { 0 });
+            for ((x, ok), row) in real
+                .iter_mut()
+                .zip(valid.iter_mut())
+                .zip(tile_rows.chunks_exact(dim))
+            {
+                let v = row[i];
+                let finite = v.is_finite();
+                *x = if finite { v } else { 0.0 };
+                *ok = if finite { *ok } else { 0.0 };
             }
-            sc.valid[t * l + lane] = valid;
+            pad.fill(0.0);
         }
         s.store(s.splat(f32::NEG_INFINITY), &mut sc.best[t * l..]);
         s.store(
