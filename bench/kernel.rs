@@ -1,6 +1,7 @@
 //! Kernel benchmark: time per frame (median, p99, p99.9) of every instruction set and of the
 //! plain f64 scalar reference, on VOC- and COCO-sized models at batch sizes 1, 10, 100, 1000;
-//! achieved GFLOP/s and the share of the FMA peak measured by `peak` in the same run.
+//! achieved GFLOP/s and the share of the FMA peak measured by `peak` in the same run; and the
+//! kernel's inner loop alone in several shapes (`loop_shape`), to show what bounds the kernel.
 //!
 //! `cargo bench --bench kernel [-- --quick] [--out DIR]` writes DIR/kernel.json and
 //! DIR/kernel.md (default bench/results). Its own harness: the targets are per-frame
@@ -78,6 +79,128 @@ mod peak {
         let iters = 2_000_000u64;
         let reps = ((seconds / 0.02).ceil() as usize).max(3);
         Some((0..reps).map(|_| run(iters)).fold(0.0, f64::max))
+    }
+}
+
+mod loop_shape {
+    //! The kernel's inner loop alone: the triangular product of one tile group (rows of column
+    //! blocks, W broadcasts and T loads feeding T x W FMA chains per row) at D = 51, its data in
+    //! L1. What the loop shape can reach, aligned or not, and with the factors streamed from L2.
+    use std::time::Instant;
+
+    const DP: usize = 52;
+
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    #[repr(C, align(64))]
+    struct Line([f32; 16]);
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn group<const T: usize, const W: usize>(d: &[f32], p: &[f32]) -> f32 {
+        use std::arch::x86_64::*;
+        let z = _mm512_setzero_ps();
+        let mut norm = [z; T];
+        let mut off = 0;
+        for b in 0..DP.div_ceil(W) {
+            let rows = (W * b + W).min(DP);
+            let mut acc = [[z; W]; T];
+            for (q, drow) in p[off..off + W * rows]
+                .chunks_exact(W)
+                .zip(d.chunks_exact(T * 16))
+            {
+                let q: [__m512; W] = std::array::from_fn(|c| _mm512_set1_ps(q[c]));
+                for (g, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: the slice holds the 16 floats loaded.
+                    let v = unsafe { _mm512_loadu_ps(drow[g * 16..g * 16 + 16].as_ptr()) };
+                    for (ac, qc) in a.iter_mut().zip(q) {
+                        *ac = _mm512_fmadd_ps(v, qc, *ac);
+                    }
+                }
+            }
+            off += W * rows;
+            for (n, a) in norm.iter_mut().zip(&acc) {
+                for &y in a {
+                    *n = _mm512_fmadd_ps(y, y, *n);
+                }
+            }
+        }
+        norm.iter().map(|v| _mm512_reduce_add_ps(*v)).sum()
+    }
+
+    fn fmas(t: usize, w: usize) -> usize {
+        (0..DP.div_ceil(w))
+            .map(|b| ((w * b + w).min(DP) + 1) * w * t)
+            .sum()
+    }
+
+    /// GFLOP/s of `reps` groups, cycling through `components` factors.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn run<const T: usize, const W: usize>(
+        d: &[f32],
+        p: &[f32],
+        components: usize,
+        reps: usize,
+    ) -> f64 {
+        let stride = p.len() / components;
+        let t = Instant::now();
+        let mut sink = 0.0;
+        for r in 0..reps {
+            let c = r % components;
+            sink += group::<T, W>(d, &p[c * stride..(c + 1) * stride]);
+        }
+        std::hint::black_box(sink);
+        (fmas(T, W) * 32 * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
+    }
+
+    /// `(shape, GFLOP/s)`, best of three runs each; empty without AVX-512.
+    pub fn measure(seconds: f64) -> Vec<(String, f64)> {
+        let mut out = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        if gmmdet::kernel::Isa::Avx512.supported() {
+            // Room for six tiles of DP rows, plus the offset of the misaligned case.
+            let mut lines = vec![Line([0.0; 16]); 6 * DP + 1];
+            let flat: &mut [f32] = bytemuck::cast_slice_mut(&mut lines);
+            for (i, v) in flat.iter_mut().enumerate() {
+                *v = (i % 7) as f32 * 0.01;
+            }
+            let flat = &*flat;
+            let per = 8 * DP * DP;
+            let p: Vec<f32> = (0..per * 250).map(|i| (i % 5) as f32 * 0.01).collect();
+            let reps = ((seconds * 2e5) as usize).max(100);
+            let best = |f: &dyn Fn() -> f64| (0..3).map(|_| f()).fold(0.0, f64::max);
+            // SAFETY (every call below): AVX-512F was checked above.
+            let cases: [(&str, &dyn Fn() -> f64); 7] = [
+                ("4 tiles x 4 columns (the kernel's)", &|| unsafe {
+                    run::<4, 4>(flat, &p[..per], 1, reps)
+                }),
+                (
+                    "4 x 4, lane vectors 32 bytes off a cache line",
+                    &|| unsafe { run::<4, 4>(&flat[8..], &p[..per], 1, reps) },
+                ),
+                (
+                    "4 x 4, factors of 250 components streamed from L2",
+                    &|| unsafe { run::<4, 4>(flat, &p, 250, reps) },
+                ),
+                ("3 tiles x 4 columns", &|| unsafe {
+                    run::<3, 4>(flat, &p[..per], 1, reps)
+                }),
+                ("4 tiles x 6 columns", &|| unsafe {
+                    run::<4, 6>(flat, &p[..per], 1, reps)
+                }),
+                ("3 tiles x 8 columns", &|| unsafe {
+                    run::<3, 8>(flat, &p[..per], 1, reps)
+                }),
+                ("6 tiles x 4 columns", &|| unsafe {
+                    run::<6, 4>(flat, &p[..per], 1, reps)
+                }),
+            ];
+            for (name, f) in cases {
+                out.push((name.to_string(), best(f)));
+            }
+        }
+        out
     }
 }
 
@@ -225,8 +348,21 @@ fn main() {
             println!("{name}, batch {n}: done");
         }
     }
+    let shapes = loop_shape::measure(if quick { 0.02 } else { 0.3 });
+    let mut shape_rows = Vec::new();
+    if !shapes.is_empty() {
+        md += "\nThe inner loop alone (`loop_shape`: one tile group's triangular product at D = 51, data in L1 unless said, all FMAs counted):\n\n| loop shape | GFLOP/s | % of peak |\n|---|---|---|\n";
+        for (shape, gflops) in &shapes {
+            let pct = peak.map(|p| 100.0 * gflops / p);
+            md += &format!(
+                "| {shape} | {gflops:.1} | {} |\n",
+                pct.map_or("-".into(), |p| format!("{p:.0}%"))
+            );
+            shape_rows.push(json!({"shape": shape, "gflops": gflops, "percent_of_peak": pct}));
+        }
+    }
     std::fs::create_dir_all(&out_dir).expect("creating the results directory");
-    let result = json!({ "cpu": cpu, "best_kernel": best.name(), "fma_peak_gflops": peak, "quick": quick, "results": rows });
+    let result = json!({ "cpu": cpu, "best_kernel": best.name(), "fma_peak_gflops": peak, "quick": quick, "results": rows, "loop_shape": shape_rows });
     std::fs::write(
         format!("{out_dir}/kernel.json"),
         serde_json::to_string_pretty(&result).expect("json"),

@@ -139,7 +139,8 @@ struct Line([f32; 16]);
 
 /// Zeroed f32 memory starting on a cache line. Every lane vector of the scratch starts at a
 /// multiple of its width, so no vector load splits a line: with `Vec<f32>`'s 16-byte alignment
-/// they did, and the triangular product ran at 60% of its aligned speed.
+/// they did, and the triangular product's loop ran about 15% slower (the kernel bench's
+/// `loop_shape` rows).
 #[derive(Debug, Clone)]
 pub(crate) struct Lines(Vec<Line>);
 
