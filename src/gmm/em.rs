@@ -154,12 +154,13 @@ struct Workspace {
     weighted_t: Vec<f64>,
 }
 
-/// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
+/// [`e_step_in`] with buffers of its own.
 #[cfg(test)]
 fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
     e_step_in(&mut Workspace::default(), x, p)
 }
 
+/// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
 fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
     let mut w =
         batch::weighted_log_prob_in(&mut ws.e_step, x, &p.weights, &p.means, &p.precisions_chol);
@@ -177,13 +178,14 @@ fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<
 /// covariance.
 const NEGLIGIBLE: f64 = 1e-20;
 
-/// M-step: weights, means and regularised covariances from responsibilities, then the
-/// precision-Cholesky factors.
+/// [`m_step_in`] with buffers of its own.
 #[cfg(test)]
 fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
     m_step_in(&mut Workspace::default(), pts, resp, reg_covar)
 }
 
+/// M-step: weights, means and regularised covariances from responsibilities, then the
+/// precision-Cholesky factors.
 fn m_step_in(
     ws: &mut Workspace,
     pts: &Points,
