@@ -81,7 +81,7 @@ pub struct Scorer {
     threshold: f32,
     has_threshold: bool,
     /// The second core's own kernel scratch and the smallest frame it takes part in.
-    second_core: Option<(Box<Kernel>, usize)>,
+    second_core: Option<(Kernel, usize)>,
 }
 
 impl Scorer {
@@ -105,7 +105,7 @@ impl Scorer {
     /// spawns a thread per frame (an allocation and syscalls), so it is off by default and meant
     /// for frames where the kernel's time dwarfs a thread start (tens of microseconds).
     pub fn with_second_core(mut self, min_batch: usize) -> Self {
-        self.second_core = Some((Box::new(self.kernel.clone()), min_batch));
+        self.second_core = Some((self.kernel.clone(), min_batch));
         self
     }
 
@@ -258,6 +258,31 @@ mod tests {
         Model::new(meta, gmms).unwrap()
     }
 
+    /// `n` rows of D = 16 near the anchors of a 15-class model (row r's class is r % 15).
+    fn near_anchors(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+        (0..n * 16)
+            .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
+            .collect()
+    }
+
+    /// Same flags and class row by row, log-likelihoods within 1e-5 relative (both NaN where
+    /// invalid).
+    fn assert_same_verdicts(a: &[Verdict], b: &[Verdict], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (r, (a, b)) in a.iter().zip(b).enumerate() {
+            assert_eq!(
+                (a.flags, a.best_class),
+                (b.flags, b.best_class),
+                "{what} row {r}"
+            );
+            let (p, q) = (a.max_log_likelihood, b.max_log_likelihood);
+            assert!(
+                (p.is_nan() && q.is_nan()) || (p - q).abs() <= 1e-5 * p.abs().max(1.0),
+                "{what} row {r}: {p} vs {q}"
+            );
+        }
+    }
+
     fn isas() -> Vec<Isa> {
         [Isa::Avx512, Isa::Avx2, Isa::Portable]
             .into_iter()
@@ -339,11 +364,8 @@ mod tests {
     #[test]
     fn every_instruction_set_gives_the_same_verdicts() {
         let model = random_model(16, 5, 15, 3);
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n = 250;
-        let mut x: Vec<f32> = (0..n * 16)
-            .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
-            .collect();
+        let mut x = near_anchors(n, &mut ChaCha8Rng::seed_from_u64(5));
         x[16 * 7 + 3] = f32::NAN;
         x[16 * 100] = f32::NEG_INFINITY;
         let runs: Vec<(Isa, Vec<Verdict>)> = isas()
@@ -358,18 +380,7 @@ mod tests {
             .collect();
         let (_, first) = &runs[0];
         for (isa, out) in &runs[1..] {
-            for (r, (a, b)) in first.iter().zip(out).enumerate() {
-                assert_eq!(
-                    (a.flags, a.best_class),
-                    (b.flags, b.best_class),
-                    "{isa:?} row {r}"
-                );
-                let (p, q) = (a.max_log_likelihood, b.max_log_likelihood);
-                assert!(
-                    (p.is_nan() && q.is_nan()) || (p - q).abs() <= 1e-5 * p.abs().max(1.0),
-                    "{isa:?} row {r}: {p} vs {q}"
-                );
-            }
+            assert_same_verdicts(first, out, &format!("{isa:?}"));
         }
         assert!(!first[7].valid() && !first[100].valid() && first[8].valid());
     }
@@ -379,10 +390,7 @@ mod tests {
         // Frames of up to 8 detections take the 8-lane path on AVX-512 machines; the same rows
         // as the head of a 40-row frame take the 16-lane one.
         let model = random_model(16, 5, 15, 4);
-        let mut rng = ChaCha8Rng::seed_from_u64(6);
-        let x: Vec<f32> = (0..40 * 16)
-            .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
-            .collect();
+        let x = near_anchors(40, &mut ChaCha8Rng::seed_from_u64(6));
         for isa in isas() {
             let mut s = Scorer::with_isa(&model, isa).unwrap();
             let mut all = vec![Verdict::default(); 40];
@@ -390,18 +398,8 @@ mod tests {
             for n in 1..=8 {
                 let mut few = vec![Verdict::default(); n];
                 s.score(&x[..n * 16], &mut few, None).unwrap();
-                for (r, (a, b)) in all.iter().zip(&few).enumerate() {
-                    assert_eq!(
-                        (a.flags, a.best_class),
-                        (b.flags, b.best_class),
-                        "{isa:?} n={n} row {r}"
-                    );
-                    let (p, q) = (a.max_log_likelihood, b.max_log_likelihood);
-                    assert!(
-                        (p - q).abs() <= 1e-5 * p.abs().max(1.0),
-                        "{isa:?} n={n} row {r}: {p} vs {q}"
-                    );
-                }
+                assert!(few.iter().all(|v| v.valid()));
+                assert_same_verdicts(&all[..n], &few, &format!("{isa:?} n={n}"));
             }
         }
     }
@@ -411,9 +409,7 @@ mod tests {
         let model = random_model(16, 5, 15, 8);
         let mut rng = ChaCha8Rng::seed_from_u64(8);
         for n in [300, 1000, 1001] {
-            let mut x: Vec<f32> = (0..n * 16)
-                .map(|i| if i % 16 == (i / 16) % 15 { 5.0 } else { -5.0 } + rng.random_range(-3.0..3.0))
-                .collect();
+            let mut x = near_anchors(n, &mut rng);
             x[16 * (n - 1)] = f32::NAN; // in the second half
             let mut one = Scorer::new(&model).unwrap();
             let mut two = Scorer::new(&model).unwrap().with_second_core(256);
