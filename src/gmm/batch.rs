@@ -8,26 +8,36 @@ use nalgebra::DMatrix;
 
 use super::Gmm;
 
-/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays a few megabytes, so
-/// it is reused from the heap instead of being a fresh mapping (page faults) on every E-step, and
-/// stays in cache while its norms are taken.
+/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays a few megabytes and
+/// in cache while its norms are taken (the whole product of a 20000-point class was 122 MB).
 const BLOCK: usize = 512;
 
-/// Buffers of the blocked E-step, kept across EM iterations: the product block is megabytes
-/// (512 x 765 at D = 51, k = 15), and allocating it zeroed every iteration cost page faults and
-/// memset (about 7% of a selection sweep).
-#[derive(Default)]
+/// Matrices of the blocked E-step, kept across EM iterations (their shapes do not change within
+/// a run): allocating the product block zeroed every iteration cost page faults and memset
+/// (about 7% of a selection sweep). Every use overwrites what it reads.
 pub(crate) struct Workspace {
-    stacked: Vec<f64>,
-    xb: Vec<f64>,
-    yb: Vec<f64>,
+    stacked: DMatrix<f64>,
+    xb: DMatrix<f64>,
+    yb: DMatrix<f64>,
 }
 
-/// `buf` as an r x c matrix; its contents are left as they were where it already had the size.
-fn matrix(buf: &mut Vec<f64>, r: usize, c: usize) -> DMatrix<f64> {
-    let mut v = std::mem::take(buf);
-    v.resize(r * c, 0.0);
-    DMatrix::from_vec(r, c, v)
+impl Default for Workspace {
+    fn default() -> Self {
+        let empty = || DMatrix::zeros(0, 0);
+        Self {
+            stacked: empty(),
+            xb: empty(),
+            yb: empty(),
+        }
+    }
+}
+
+/// `m`, reallocated only when it is not `r x c` already.
+fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) -> &mut DMatrix<f64> {
+    if m.shape() != (r, c) {
+        *m = DMatrix::zeros(r, c);
+    }
+    m
 }
 
 /// `ln pi_c + ln N(x_i; mu_c, Sigma_c)` for the rows of `x` (n x d): n x k.
@@ -59,7 +69,8 @@ pub(crate) fn weighted_log_prob_in(
     let k = weights.len();
     let norm = -0.5 * d as f64 * (2.0 * PI).ln();
     // y = x [P_1 .. P_k] - [mu_1 P_1 .. mu_k P_k], one GEMM per block of rows.
-    let mut stacked = matrix(&mut ws.stacked, d, k * d);
+    let Workspace { stacked, xb, yb } = ws;
+    let stacked = sized(stacked, d, k * d);
     for (c, pc) in precisions_chol.iter().enumerate() {
         stacked.columns_mut(c * d, d).copy_from(pc);
     }
@@ -76,8 +87,8 @@ pub(crate) fn weighted_log_prob_in(
     let rows = BLOCK.min(n);
     // Owned, contiguous blocks (a partial last block is zero-padded): nalgebra's small-matrix
     // product mis-indexes strided views.
-    let mut xb = matrix(&mut ws.xb, rows, d);
-    let mut yb = matrix(&mut ws.yb, rows, k * d);
+    let xb = sized(xb, rows, d);
+    let yb = sized(yb, rows, k * d);
     let mut out = DMatrix::zeros(n, k);
     let mut maha = vec![0.0; rows];
     for r0 in (0..n).step_by(rows) {
@@ -89,7 +100,7 @@ pub(crate) fn weighted_log_prob_in(
             xb.column_mut(j).as_mut_slice()[..b]
                 .copy_from_slice(&x.column(j).as_slice()[r0..r0 + b]);
         }
-        xb.mul_to(&stacked, &mut yb);
+        xb.mul_to(stacked, yb);
         let ys = yb.as_slice(); // column-major: column c*d + j is `rows` contiguous values
         for c in 0..k {
             maha.fill(0.0);
@@ -108,7 +119,6 @@ pub(crate) fn weighted_log_prob_in(
             }
         }
     }
-    (ws.stacked, ws.xb, ws.yb) = (stacked.data.into(), xb.data.into(), yb.data.into());
     out
 }
 
