@@ -2,15 +2,10 @@
 
 mod common;
 
-use common::{expected, sklearn_fixtures};
+use common::{expected, gmmdet, gmmdet_ok, sklearn_fixtures};
 use gmmdet::data::{DetectionType, Detections};
 use gmmdet::{Model, Scorer, Verdict};
 use serde_json::Value;
-
-fn gmmdet(args: &[&str]) -> (bool, String, String) {
-    let r = common::gmmdet(args);
-    (r.ok(), r.stdout, r.stderr)
-}
 
 fn f(p: &str) -> String {
     sklearn_fixtures().join(p).to_str().unwrap().to_string()
@@ -20,7 +15,7 @@ fn f(p: &str) -> String {
 fn every_measure_equals_sklearn_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("e.json");
-    let (ok, out, err) = gmmdet(&[
+    let out = gmmdet_ok(&[
         "eval",
         "--model",
         &f("sk_k5.safetensors"),
@@ -31,7 +26,6 @@ fn every_measure_equals_sklearn_metrics() {
         "--json",
         json.to_str().unwrap(),
     ]);
-    assert!(ok, "{err}");
     for m in ["gmm", "score", "entropy", "simple", "energy", "max-logit"] {
         assert!(
             out.lines().any(|l| l.starts_with(m)),
@@ -75,14 +69,18 @@ fn every_measure_equals_sklearn_metrics() {
             (tpr * g["positives"].as_f64().unwrap()).round() as u64
         );
     }
-    let (ok, _, err) = gmmdet(&[
+    let r = gmmdet(&[
         "eval",
         "--model",
         &f("sk_k5.safetensors"),
         "--test",
         &f("val.json"),
     ]);
-    assert!(!ok && err.contains("no open-set errors (type 2)"), "{err}");
+    assert!(
+        !r.ok() && r.stderr.contains("no open-set errors (type 2)"),
+        "{}",
+        r.stderr
+    );
 }
 
 fn scores(model: &Model, set: &Detections, t: DetectionType) -> Vec<f64> {
@@ -101,7 +99,7 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("m.safetensors");
     // Validation without open-set errors: misclassified ones are the proxy.
-    let (ok, text, err) = gmmdet(&[
+    let text = gmmdet_ok(&[
         "calibrate",
         "--model",
         &f("sk_k5.safetensors"),
@@ -112,7 +110,6 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(ok, "{err}");
     assert!(
         text.contains("misclassified detections (type 1) as the proxy"),
         "{text}"
@@ -133,7 +130,7 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         .fold(f64::NEG_INFINITY, f64::max);
     assert!(rate(&neg, next) > 0.05 || rate(&pos, next) == rate(&pos, t));
     // With open-set errors present they are used; a TPR target is met exactly or just above.
-    let (ok, text, err) = gmmdet(&[
+    let text = gmmdet_ok(&[
         "calibrate",
         "--model",
         out.to_str().unwrap(),
@@ -142,7 +139,6 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         "--target-tpr",
         "0.95",
     ]);
-    assert!(ok, "{err}");
     assert!(text.contains("open-set errors (type 2)"), "{text}");
     let m = Model::load(&out).unwrap();
     let test = Detections::load(&sklearn_fixtures().join("test.json")).unwrap();
@@ -151,7 +147,7 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         m.threshold().unwrap(),
     );
     assert!((0.95..0.955).contains(&r), "TPR {r}");
-    let (ok, _, err) = gmmdet(&[
+    let r = gmmdet(&[
         "calibrate",
         "--model",
         out.to_str().unwrap(),
@@ -159,8 +155,9 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
         &f("val.json"),
     ]);
     assert!(
-        !ok && err.contains("--target-osr"),
-        "one target is required: {err}"
+        !r.ok() && r.stderr.contains("--target-osr"),
+        "one target is required: {}",
+        r.stderr
     );
 }
 
@@ -168,7 +165,7 @@ fn calibrate_hits_its_target_and_says_what_it_used() {
 fn plots_are_written_as_png_figures() {
     let dir = tempfile::tempdir().unwrap();
     let plots = dir.path().join("figs");
-    let (ok, out, err) = gmmdet(&[
+    let out = gmmdet_ok(&[
         "eval",
         "--model",
         &f("sk_k5.safetensors"),
@@ -177,7 +174,6 @@ fn plots_are_written_as_png_figures() {
         "--plots",
         plots.to_str().unwrap(),
     ]);
-    assert!(ok, "{err}");
     assert!(out.contains("roc.png"), "{out}");
     for name in ["roc.png", "accepted.png"] {
         let bytes = std::fs::read(plots.join(name)).unwrap();

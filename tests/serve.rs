@@ -148,19 +148,15 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
     let input = dir.path().join("in.json");
     std::fs::write(&input, serde_json::json!({ "logits": rows }).to_string()).unwrap();
     let out = dir.path().join("out.json");
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "score",
-            "--model",
-            model_path.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .status()
-        .unwrap();
-    assert!(st.success());
+    common::gmmdet_ok(&[
+        "score",
+        "--model",
+        model_path.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let cli: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     for (i, ll) in all_ll.iter().enumerate() {
@@ -388,22 +384,13 @@ fn large_frames_on_two_cores_get_the_one_core_verdicts() {
             (b.header().frame_id, b.header().num_detections),
             (f as u64, n as u32)
         );
-        let mut want = vec![gmmdet::Verdict::default(); n];
+        // One core's verdicts with the detector's labels, as `serve` sets them: equal to the bit.
+        let mut want = vec![Verdict::default(); n];
         scorer.score(&logits, &mut want, None).unwrap();
-        for (r, (got, want)) in b.verdicts().iter().zip(&want).enumerate() {
-            assert_eq!(
-                (
-                    got.max_log_likelihood.to_bits(),
-                    got.best_class,
-                    got.flags & !CLASS_DISAGREES
-                ),
-                (
-                    want.max_log_likelihood.to_bits(),
-                    want.best_class,
-                    want.flags
-                ),
-                "frame {f} row {r}"
-            );
+        for (r, (got, w)) in b.verdicts().iter().zip(&mut want).enumerate() {
+            w.set_predicted(o.labels[r]);
+            let bits = |v: &Verdict| v.max_log_likelihood.to_bits();
+            assert_eq!((got, bits(got)), (&*w, bits(w)), "frame {f} row {r}");
         }
     }
     let out = serve.stop();
