@@ -291,13 +291,13 @@ fn main() {
             .iter()
             .flat_map(|x| x.logits.clone())
             .collect();
+        let flops_per_detection = Scorer::new(&model)
+            .expect("model fits the kernel")
+            .flops_per_detection();
         for &n in &batches {
             let logits = &pool[..n * d];
             let mut out = vec![Verdict::default(); n];
-            let flops = Scorer::new(&model)
-                .expect("model fits the kernel")
-                .flops_per_detection()
-                * n as f64;
+            let flops = flops_per_detection * n as f64;
             // The plain scalar reference (f64, one detection at a time).
             let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
             let reference = time_frames(budget / 2, 3, || {

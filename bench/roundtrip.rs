@@ -395,12 +395,19 @@ fn main() {
             rows.push(json!({"model": name, "path": label, "p50_us": q(h, 0.5), "p99_us": q(h, 0.99), "p999_us": q(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
             curves.push((format!("{name}: {label}"), h.clone()));
         }
+        let p50 = |label: &str| {
+            let (_, h) = runs
+                .iter()
+                .find(|r| r.0 == label)
+                .expect("a row of this run");
+            q(h, 0.5)
+        };
         let (floor, spin, event, uds, event_one) = (
-            q(&runs[0].1, 0.5),
-            q(&runs[2].1, 0.5),
-            q(&runs[3].1, 0.5),
-            q(&runs[4].1, 0.5),
-            q(&runs[6].1, 0.5),
+            p50("transport floor, spin"),
+            p50("gmmdet serve, spin"),
+            p50("gmmdet serve, event"),
+            p50("Unix socket + postcard"),
+            p50("gmmdet serve, event, one CPU"),
         );
         summary.push(json!({"model": name, "kernel_median_us": kernel, "spin_p50_minus_floor_minus_kernel_us": spin - floor - kernel,
                             "event_p50_minus_spin_p50_us": event - spin, "event_one_cpu_p50_minus_spin_p50_us": event_one - spin,
