@@ -386,16 +386,19 @@ mod tests {
     }
 
     #[test]
-    fn small_frames_score_as_they_do_inside_larger_ones() {
-        // Frames of up to 8 detections take the 8-lane path on AVX-512 machines; the same rows
-        // as the head of a 40-row frame take the 16-lane one.
+    fn partial_tiles_score_as_they_do_inside_whole_ones() {
+        // A 128-row frame is whole tiles on every instruction set; the heads of it (1..40 rows)
+        // end in a partial tile, which takes the component-lane path up to the kernel's
+        // limits (asserted to be taken here) and the detection-lane path above them.
         let model = random_model(16, 5, 15, 4);
-        let x = near_anchors(40, &mut ChaCha8Rng::seed_from_u64(6));
+        let x = near_anchors(128, &mut ChaCha8Rng::seed_from_u64(6));
         for isa in isas() {
             let mut s = Scorer::with_isa(&model, isa).unwrap();
-            let mut all = vec![Verdict::default(); 40];
+            let across = &s.kernel.leftover;
+            assert!(across.small_max >= 4 && across.mixed_max >= 4, "{isa:?}");
+            let mut all = vec![Verdict::default(); 128];
             s.score(&x, &mut all, None).unwrap();
-            for n in 1..=8 {
+            for n in 1..=40 {
                 let mut few = vec![Verdict::default(); n];
                 s.score(&x[..n * 16], &mut few, None).unwrap();
                 assert!(few.iter().all(|v| v.valid()));

@@ -140,7 +140,9 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
         "both verdicts occur"
     );
 
-    // `gmmdet score` on the same logits gives the same numbers.
+    // `gmmdet score` on the same logits gives the same numbers, up to f32 rounding: its one
+    // batch puts in whole tiles rows that the 20-row frames leave in a partial tile, which the
+    // kernel scores with components as lanes (another summation order).
     let rows: Vec<Vec<f64>> = x
         .chunks(d)
         .map(|r| r.iter().map(|&v| v as f64).collect())
@@ -159,11 +161,11 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
     ]);
     let cli: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    for (i, ll) in all_ll.iter().enumerate() {
-        assert_eq!(
-            cli["max_log_likelihood"][i].as_f64().unwrap(),
-            *ll as f64,
-            "row {i}"
+    for (i, &ll) in all_ll.iter().enumerate() {
+        let batch = cli["max_log_likelihood"][i].as_f64().unwrap() as f32;
+        assert!(
+            (batch - ll).abs() <= 1e-6 * ll.abs().max(1.0),
+            "row {i}: {batch} vs {ll}"
         );
     }
     let totals = serve.stop();

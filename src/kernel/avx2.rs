@@ -85,6 +85,12 @@ impl Simd for Avx2 {
             (e, _mm256_castsi256_ps(m))
         }
     }
+    #[inline(always)]
+    fn splat_group(self, a: &[f32]) -> __m256 {
+        // Both floats as one 64-bit pattern, broadcast.
+        let pair = u64::from(a[0].to_bits()) | (u64::from(a[1].to_bits()) << 32);
+        unsafe { _mm256_castpd_ps(_mm256_set1_pd(f64::from_bits(pair))) }
+    }
 }
 
 #[target_feature(enable = "avx2,fma")]
@@ -94,7 +100,7 @@ fn score_chunk_avx2(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
 
 pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
     // SAFETY: called for a kernel built by `Kernel::with_isa(.., Isa::Avx2)`, which checked the
-    // CPU, or through an AVX-512 kernel's `narrow` path, set only where `Isa::Avx2.supported()`.
+    // CPU.
     unsafe { score_chunk_avx2(k, rows, m, want_pc) }
 }
 

@@ -85,6 +85,11 @@ impl Simd for Avx512 {
             (e, _mm512_castsi512_ps(m))
         }
     }
+    #[inline(always)]
+    fn splat_group(self, a: &[f32]) -> __m512 {
+        let a = &a[..4];
+        unsafe { _mm512_broadcast_f32x4(_mm_loadu_ps(a.as_ptr())) }
+    }
 }
 
 #[target_feature(enable = "avx512f")]

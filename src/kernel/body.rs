@@ -2,7 +2,7 @@
 //! token; its `#[target_feature]` entry point inlines this body so every primitive compiles to
 //! that instruction set. Nothing here branches on logit values.
 
-use super::{packed_len, Kernel};
+use super::{leftover, packed_len, Kernel};
 
 /// The primitives the body needs, on vectors of `L` f32 lanes.
 pub(crate) trait Simd: Copy {
@@ -28,6 +28,9 @@ pub(crate) trait Simd: Copy {
     fn pow2i(self, n: Self::V) -> Self::V;
     /// For positive normal `v`: `(e, m)` with `v = m 2^e`, `m` in [1, 2).
     fn frexp(self, v: Self::V) -> (Self::V, Self::V);
+    /// Lane `j` is `a[j % (L / 4)]`: one value per component of a group, for each of the
+    /// four columns a lane vector of `leftover::Params` holds.
+    fn splat_group(self, a: &[f32]) -> Self::V;
 }
 
 /// `e^x` (Cephes expf: |relative error| < 2e-7 on [-87, 88]); clamped, so no inf or denormal.
@@ -85,8 +88,22 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let l = S::L;
     let (dim, dp) = (k.dim, k.dp);
     let tiles = m.div_ceil(l);
+    // The partial tile goes to the component-lane path when that is cheaper (frame size and
+    // model only).
+    let cap = if m < l {
+        k.leftover.small_max
+    } else {
+        k.leftover.mixed_max
+    };
+    let partial = m % l;
+    let lane_tiles = if partial > 0 && partial <= cap {
+        m / l
+    } else {
+        tiles
+    };
     let Kernel {
         classes,
+        leftover: across,
         scratch: sc,
         k_max,
         ..
@@ -123,10 +140,15 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         );
     }
 
+    let span = dp * l;
+    if lane_tiles < tiles {
+        let tile = &sc.xt[lane_tiles * span..tiles * span];
+        leftover::score(s, across, tile, partial, dp, &mut sc.d, &mut sc.leftover);
+    }
+
     // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two: more
     // tiles per group amortise the broadcasts and loop overhead over more FMAs.
     let widest = if S::L == 16 { 4 } else { 2 };
-    let span = dp * l;
     let plen = packed_len(dp);
     for (slot, cls) in classes.iter().enumerate() {
         // Component-major: the component's factor stays in L1 while every group streams.
@@ -134,7 +156,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let mu = &cls.means[c * dp..(c + 1) * dp];
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
-            for (t, g) in groups(tiles, widest) {
+            for (t, g) in groups(lane_tiles, widest) {
                 let d = &mut sc.d[..g * span];
                 centre_group(s, &sc.xt[t * span..(t + g) * span], d, mu);
                 let d = &*d;
@@ -155,7 +177,11 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         // Log-sum-exp over components, then the running argmax over classes.
         let class_id = s.splat(cls.class as f32);
         for t in 0..tiles {
-            let comp = &sc.comp[t * *k_max * l..];
+            let comp = if t < lane_tiles {
+                &sc.comp[t * *k_max * l..]
+            } else {
+                &sc.leftover[slot * *k_max * l..]
+            };
             let mut mx = s.load(comp);
             for c in 1..cls.k {
                 mx = s.max(mx, s.load(&comp[c * l..]));
@@ -180,7 +206,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
 }
 
 /// `(first tile, tiles)` of each group: whole groups of `widest`, then the rest as one.
-fn groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usize)> {
+pub(crate) fn groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usize)> {
     (0..tiles)
         .step_by(widest)
         .map(move |t| (t, widest.min(tiles - t)))

@@ -11,6 +11,13 @@
 //! classes by compare-and-blend. Non-finite logits are replaced by 0 in the transpose and their
 //! lanes marked invalid, so NaN never reaches the arithmetic and nothing branches on values.
 //!
+//! A chunk's last, partial tile (a whole 1-detection frame, or the 4 left over from 100) would
+//! pay for `L` lanes; when it is cheaper (a choice that depends on the frame size and the model
+//! only) its detections are scored with components as the lanes instead (`leftover.rs`). The
+//! two sum in different orders, so a row's result can differ in its last bits between a frame
+//! where it falls in a partial tile and one where it does not (well inside the bound below);
+//! the same frame always scores bit-identically.
+//!
 //! Error bound against the f64 reference (`Gmm::log_likelihood`): at most
 //! 1e-3 + 1e-5 |log-likelihood| (tested on every path).
 //!
@@ -22,6 +29,7 @@ mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 mod body;
+mod leftover;
 mod portable;
 
 use crate::model::Model;
@@ -145,7 +153,7 @@ struct Line([f32; 16]);
 pub(crate) struct Lines(Vec<Line>);
 
 impl Lines {
-    fn zeroed(len: usize) -> Self {
+    pub(crate) fn zeroed(len: usize) -> Self {
         Self(vec![Line([0.0; 16]); len.div_ceil(16)])
     }
 }
@@ -168,10 +176,14 @@ impl std::ops::DerefMut for Lines {
 pub(crate) struct Scratch {
     /// Transposed chunk: `[tile][dp][L]`.
     pub xt: Lines,
-    /// One tile group centred on a component's mean: `[dp][tile in group][L]`.
+    /// One tile group centred on a component's mean: `[dp][tile in group][L]`; on the
+    /// component-lane path up to eight detections centred on a group's means, `[dp][det][L]`.
     pub d: Lines,
     /// Component values: `[tile][k_max][L]`.
     pub comp: Lines,
+    /// Component values of a partial tile scored with components as lanes:
+    /// `[class slot][k_max][L]`.
+    pub leftover: Lines,
     /// Best log-likelihood and class (as f32) per lane: `[tile][L]`.
     pub best: Lines,
     pub best_class: Lines,
@@ -190,10 +202,8 @@ pub struct Kernel {
     pub(crate) k_max: usize,
     pub(crate) classes: Vec<ClassParams>,
     pub(crate) isa: Isa,
-    /// AVX2 for frames of at most 8 detections on an AVX-512 kernel: one 8-lane tile instead of a
-    /// 16-lane one, half the work (the choice depends on the frame size only). Set only where
-    /// `Isa::Avx2.supported()`.
-    pub(crate) narrow: Option<Isa>,
+    /// The same components packed for the component-lane path.
+    pub(crate) leftover: leftover::Params,
     pub(crate) scratch: Scratch,
 }
 
@@ -253,17 +263,18 @@ impl Kernel {
         }
         let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
         let l = isa.lanes();
+        let leftover = leftover::Params::new(model, l, k_max);
         let tiles = CHUNK / l;
         let scratch = Scratch {
             xt: Lines::zeroed(tiles * dp * l),
-            d: Lines::zeroed(4 * dp * l),
+            d: Lines::zeroed(8 * dp * l),
             comp: Lines::zeroed(tiles * k_max * l),
+            leftover: Lines::zeroed(classes.len() * k_max * l),
             best: Lines::zeroed(tiles * l),
             best_class: Lines::zeroed(tiles * l),
             valid: Lines::zeroed(tiles * l),
             class_ll: Lines::zeroed(tiles * classes.len() * l),
         };
-        let narrow = (isa == Isa::Avx512 && Isa::Avx2.supported()).then_some(Isa::Avx2);
         Ok(Self {
             dim: d,
             dp,
@@ -271,7 +282,7 @@ impl Kernel {
             k_max,
             classes,
             isa,
-            narrow,
+            leftover,
             scratch,
         })
     }
@@ -312,13 +323,8 @@ impl Kernel {
             let m = CHUNK.min(n - start);
             let rows = &logits[start * self.dim..(start + m) * self.dim];
             let want_pc = per_class.is_some();
-            let isa = match self.narrow {
-                Some(narrow) if m <= narrow.lanes() => narrow,
-                _ => self.isa,
-            };
-            self.score_chunk(isa, rows, m, want_pc);
+            self.score_chunk(rows, m, want_pc);
             self.emit(
-                isa.lanes(),
                 start,
                 m,
                 &mut out[start..start + m],
@@ -341,8 +347,8 @@ impl Kernel {
         }
     }
 
-    fn score_chunk(&mut self, isa: Isa, rows: &[f32], m: usize, want_pc: bool) {
-        match isa {
+    fn score_chunk(&mut self, rows: &[f32], m: usize, want_pc: bool) {
+        match self.isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => avx512::score_chunk(self, rows, m, want_pc),
             #[cfg(target_arch = "x86_64")]
@@ -354,13 +360,13 @@ impl Kernel {
     /// Copies the chunk's lane results out, row order restored.
     fn emit(
         &self,
-        l: usize,
         start: usize,
         m: usize,
         out: &mut [(f32, u32, bool)],
         per_class: Option<&mut [f32]>,
     ) {
         let s = &self.scratch;
+        let l = self.isa.lanes();
         for (r, o) in out.iter_mut().enumerate() {
             let (t, lane) = (r / l, r % l);
             *o = (

@@ -77,6 +77,10 @@ impl Simd for Portable {
         });
         (e, m)
     }
+    #[inline(always)]
+    fn splat_group(self, a: &[f32]) -> V {
+        std::array::from_fn(|j| a[j % 2])
+    }
 }
 
 pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {

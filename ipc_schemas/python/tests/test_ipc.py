@@ -85,7 +85,9 @@ def test_python_detector_gets_scikit_learn_equal_verdicts(served, tmp_path):
             sent.append(logits.astype(np.float32))
             received.append(v["max_log_likelihood"].copy())
     assert sub.lost == 0
-    # Exactly what `gmmdet score` says for the same logits.
+    # What `gmmdet score` says for the same logits, up to f32 rounding: its one batch puts in
+    # whole tiles rows that the small frames leave in a partial tile, which the kernel scores with
+    # components as lanes (another summation order).
     rows = np.concatenate(sent).astype(np.float64)
     inp, out = tmp_path / "in.json", tmp_path / "out.json"
     inp.write_text(json.dumps({"logits": rows.tolist()}))
@@ -94,7 +96,7 @@ def test_python_detector_gets_scikit_learn_equal_verdicts(served, tmp_path):
     cli = json.loads(out.read_text())["max_log_likelihood"]
     got = np.concatenate(received)
     for g, c in zip(got, cli):
-        assert (c is None and np.isnan(g)) or float(g) == c
+        assert (c is None and np.isnan(g)) or abs(float(g) - c) <= 1e-6 * max(abs(c), 1.0)
 
 
 def test_python_wrong_dimension_is_flagged(served):

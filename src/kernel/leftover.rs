@@ -1,0 +1,219 @@
+//! A chunk's partial tile scored with components as the lanes.
+//!
+//! With detections as lanes a frame costs whole tiles: 1 detection pays for `L` lanes, 100 pay
+//! for 112 at 16 per vector. Here each detection instead streams every component once, from a
+//! second packing of the model: components in groups of `G = L / 4`, a group's factors
+//! interleaved so that one lane vector holds columns `4b..4b + 4` of one row for all `G`
+//! (lane `c G + q`: column `4b + c` of component `q`). One FMA then advances four columns of
+//! `G` components. The work depends on the number of detections and the model only; the
+//! stored zeros below each diagonal block are multiplied here (they share vectors with real
+//! values). The detection-lane path keeps its own per-component packing: interleaved, its
+//! broadcasts touch four times the cache lines, and it ran 12-19% slower on the COCO-sized
+//! models.
+
+use super::body::{groups, Simd};
+use super::{packed_len, padded, Lines};
+use crate::model::Model;
+
+/// The model's components for this path, numbered class by class (slots).
+#[derive(Debug, Clone)]
+pub(crate) struct Params {
+    /// Components per group, `L / 4`.
+    g: usize,
+    groups: usize,
+    /// `[group][dp][G]`, zero past D and past the last slot.
+    means: Vec<f32>,
+    /// `[group][packed row][L]`: column block b stores rows 0..4b + 4 of P (zero below the
+    /// diagonal, past D and past the last slot).
+    chol: Lines,
+    /// Per slot: `ln pi_c + sum ln diag P_c - D/2 ln 2pi` (as the detection-lane path's).
+    consts: Vec<f32>,
+    /// Per slot: its row `class slot * k_max + c` of the output.
+    home: Vec<usize>,
+    /// Partial tiles of at most this many detections take this path: in frames with no whole
+    /// tile, and in larger frames.
+    pub small_max: usize,
+    pub mixed_max: usize,
+}
+
+/// Both packings of the factors together at most this large let a frame's partial tile take
+/// this path after its whole tiles: the two passes then share the L2 cache (1-2 MiB per core
+/// on current x86) instead of streaming the model from L3 twice.
+const SHARED_CACHE: usize = 1 << 20;
+
+impl Params {
+    pub(crate) fn new(model: &Model, l: usize, k_max: usize) -> Self {
+        let d = model.dim();
+        let dp = padded(d);
+        let g = l / 4;
+        let rows = packed_len(dp) / 4;
+        let half_log_2pi = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
+        let mut fitted = Vec::new();
+        let mut home = Vec::new();
+        for (slot, gmm) in model.gmms().iter().flatten().enumerate() {
+            for c in 0..gmm.n_components() {
+                fitted.push((gmm, c));
+                home.push(slot * k_max + c);
+            }
+        }
+        let slots = fitted.len();
+        let groups = slots.div_ceil(g);
+        let mut means = vec![0f32; groups * dp * g];
+        let mut chol = Lines::zeroed(groups * rows * l);
+        let mut consts = Vec::with_capacity(slots);
+        for (slot, &(gmm, c)) in fitted.iter().enumerate() {
+            let (group, q) = (slot / g, slot % g);
+            for (i, &v) in gmm.mean(c).iter().enumerate() {
+                means[(group * dp + i) * g + q] = v as f32;
+            }
+            let p = gmm.precision_cholesky(c);
+            let mut row = group * rows;
+            for b in 0..dp / 4 {
+                for i in 0..4 * b + 4 {
+                    for cc in 0..4 {
+                        let j = 4 * b + cc;
+                        if i < d && j < d && i <= j {
+                            chol[row * l + cc * g + q] = p[i * d + j] as f32;
+                        }
+                    }
+                    row += 1;
+                }
+            }
+            let log_det: f64 = (0..d).map(|j| p[j * d + j].ln()).sum();
+            consts.push((gmm.weights()[c].ln() + log_det - half_log_2pi) as f32);
+        }
+        // Vector FMAs of a partial tile either way: a whole tile of detection lanes (above
+        // each diagonal block every row meets the block's columns, inside it the upper half),
+        // or per detection every group's packed rows. The margin covers this path's centring
+        // (one store per row, group and detection) and its share of loads per FMA.
+        let lane_fmas: usize = (0..d.div_ceil(4))
+            .map(|b| {
+                let w = 4.min(d - 4 * b);
+                4 * b * w + w * (w + 1) / 2
+            })
+            .sum();
+        let per_detection = (groups * rows * 5 / 4).max(1);
+        let small_max = (slots * lane_fmas / per_detection).min(l - 1);
+        let footprint = 2 * slots * packed_len(dp) * std::mem::size_of::<f32>();
+        let mixed_max = if footprint <= SHARED_CACHE {
+            small_max
+        } else {
+            0
+        };
+        Self {
+            g,
+            groups,
+            means,
+            chol,
+            consts,
+            home,
+            small_max,
+            mixed_max,
+        }
+    }
+}
+
+/// Component values of the first `r` lanes of `tile` (`[dp][L]`, transposed and masked) into
+/// `out` (`[class slot][k_max][L]`, lane = detection), using `dbuf` (at least `8 dp L`).
+#[inline(always)]
+pub(crate) fn score<S: Simd>(
+    s: S,
+    pm: &Params,
+    tile: &[f32],
+    r: usize,
+    dp: usize,
+    dbuf: &mut [f32],
+    out: &mut [f32],
+) {
+    // Up to eight detections share each pass over the model where the registers allow (32 on
+    // AVX-512: 8 x 2 accumulators), else four: a model larger than L2 is streamed once per
+    // pass.
+    let widest = if S::L == 16 { 8 } else { 4 };
+    for (first, n) in groups(r, widest) {
+        match n {
+            8 => detections::<S, 8, 2>(s, pm, tile, first, dp, dbuf, out),
+            7 => detections::<S, 7, 2>(s, pm, tile, first, dp, dbuf, out),
+            6 => detections::<S, 6, 2>(s, pm, tile, first, dp, dbuf, out),
+            5 => detections::<S, 5, 2>(s, pm, tile, first, dp, dbuf, out),
+            4 if S::L == 16 => detections::<S, 4, 4>(s, pm, tile, first, dp, dbuf, out),
+            4 => detections::<S, 4, 2>(s, pm, tile, first, dp, dbuf, out),
+            3 if S::L == 16 => detections::<S, 3, 4>(s, pm, tile, first, dp, dbuf, out),
+            3 => detections::<S, 3, 2>(s, pm, tile, first, dp, dbuf, out),
+            2 => detections::<S, 2, 4>(s, pm, tile, first, dp, dbuf, out),
+            _ => detections::<S, 1, 4>(s, pm, tile, first, dp, dbuf, out),
+        }
+    }
+}
+
+/// Lanes `first..first + R` of the tile against every component group. Per packed row one
+/// factor load feeds R FMAs; the `SPLIT` rows of a step accumulate apart (`R SPLIT` chains, at
+/// least 8), so a single detection is not bound by FMA latency alone. (Holding several column
+/// blocks per pass instead, so one loaded row of `d` feeds several FMAs, measured slower.)
+#[inline(always)]
+fn detections<S: Simd, const R: usize, const SPLIT: usize>(
+    s: S,
+    pm: &Params,
+    tile: &[f32],
+    first: usize,
+    dp: usize,
+    dbuf: &mut [f32],
+    out: &mut [f32],
+) {
+    let l = S::L;
+    let g = pm.g;
+    let rows = packed_len(dp) / 4;
+    let dbuf = &mut dbuf[..dp * R * l];
+    let zero = s.splat(0.0);
+    for group in 0..pm.groups {
+        // Each detection centred on the group's means: `[dp][R][L]`, lane c G + q = x_i - mu_qi.
+        let mu = &pm.means[group * dp * g..(group + 1) * dp * g];
+        for (i, (drow, u)) in dbuf
+            .chunks_exact_mut(R * l)
+            .zip(mu.chunks_exact(g))
+            .enumerate()
+        {
+            let u = s.splat_group(u);
+            for (j, d) in drow.chunks_exact_mut(l).enumerate() {
+                s.store(s.sub(s.splat(tile[i * l + first + j]), u), d);
+            }
+        }
+        let dbuf = &*dbuf;
+        let p = &pm.chol[group * rows * l..(group + 1) * rows * l];
+        let mut norm = [s.splat(0.0); R];
+        let mut off = 0;
+        for b in 0..dp / 4 {
+            // Rows 0..4b + 4, SPLIT at a time, each into its own accumulator.
+            let n = 4 * (b + 1);
+            let mut acc = [[zero; SPLIT]; R];
+            for (ps, ds) in p[off * l..(off + n) * l]
+                .chunks_exact(SPLIT * l)
+                .zip(dbuf.chunks_exact(SPLIT * R * l))
+            {
+                for a in 0..SPLIT {
+                    let pv = s.load(&ps[a * l..]);
+                    for (j, acc) in acc.iter_mut().enumerate() {
+                        acc[a] = s.fma(s.load(&ds[(a * R + j) * l..]), pv, acc[a]);
+                    }
+                }
+            }
+            for (nm, a) in norm.iter_mut().zip(&acc) {
+                let y = a.iter().fold(zero, |y, &v| s.add(y, v));
+                *nm = s.fma(y, y, *nm);
+            }
+            off += n;
+        }
+        // Lane c G + q holds column c's share of component q's squared norm.
+        for (j, nm) in norm.iter().enumerate() {
+            let mut lanes = [0f32; 16];
+            s.store(*nm, &mut lanes);
+            for q in 0..g {
+                let slot = group * g + q;
+                // Past the last component (a model property, not a value).
+                if slot < pm.consts.len() {
+                    let sq: f32 = (0..4).map(|c| lanes[c * g + q]).sum();
+                    out[pm.home[slot] * l + first + j] = pm.consts[slot] - 0.5 * sq;
+                }
+            }
+        }
+    }
+}
