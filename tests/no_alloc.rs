@@ -50,6 +50,8 @@ fn scoring_a_frame_allocates_nothing() {
             .score(&logits, &mut out, Some(&mut per_class))
             .unwrap();
         scorer.score(&logits, &mut out, None).unwrap();
+        // One detection: the whole frame scored with components as lanes.
+        scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);
     assert_eq!(after - before, 0, "the scoring path allocated");

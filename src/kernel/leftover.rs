@@ -146,8 +146,8 @@ pub(crate) fn score<S: Simd>(
 }
 
 /// Lanes `first..first + R` of the tile against every component group. Per packed row one
-/// factor load feeds R FMAs; the `SPLIT` rows of a step accumulate apart (`R SPLIT` chains, at
-/// least 8), so a single detection is not bound by FMA latency alone. (Holding several column
+/// factor load feeds R FMAs; the `SPLIT` rows of a step accumulate apart (`R SPLIT` chains),
+/// so a single detection is not bound by FMA latency alone. (Holding several column
 /// blocks per pass instead, so one loaded row of `d` feeds several FMAs, measured slower.)
 #[inline(always)]
 fn detections<S: Simd, const R: usize, const SPLIT: usize>(
