@@ -394,8 +394,14 @@ mod tests {
         let x = near_anchors(128, &mut ChaCha8Rng::seed_from_u64(6));
         for isa in isas() {
             let mut s = Scorer::with_isa(&model, isa).unwrap();
+            let lanes = isa.lanes();
             let across = &s.kernel.leftover;
-            assert!(across.small_max >= 4 && across.mixed_max >= 4, "{isa:?}");
+            assert!(
+                [1, 4, lanes + 1, lanes + 4]
+                    .iter()
+                    .all(|&m| across.takes(m)),
+                "{isa:?}"
+            );
             let mut all = vec![Verdict::default(); 128];
             s.score(&x, &mut all, None).unwrap();
             for n in 1..=40 {

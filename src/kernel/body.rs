@@ -88,19 +88,8 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let l = S::L;
     let (dim, dp) = (k.dim, k.dp);
     let tiles = m.div_ceil(l);
-    // The partial tile goes to the component-lane path when that is cheaper (frame size and
-    // model only).
-    let cap = if m < l {
-        k.leftover.small_max
-    } else {
-        k.leftover.mixed_max
-    };
-    let partial = m % l;
-    let lane_tiles = if partial > 0 && partial <= cap {
-        m / l
-    } else {
-        tiles
-    };
+    // The partial tile goes to the component-lane path when that is cheaper.
+    let lane_tiles = if k.leftover.takes(m) { m / l } else { tiles };
     let Kernel {
         classes,
         leftover: across,
@@ -143,7 +132,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let span = dp * l;
     if lane_tiles < tiles {
         let tile = &sc.xt[lane_tiles * span..tiles * span];
-        leftover::score(s, across, tile, partial, dp, &mut sc.d, &mut sc.leftover);
+        leftover::score(s, across, tile, m % l, &mut sc.d, &mut sc.leftover);
     }
 
     // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two: more
@@ -250,6 +239,17 @@ fn squared_norms<S: Simd, const T: usize>(s: S, dbuf: &[f32], p: &[f32], dim: us
         off += 16 * (b + 1);
     }
     norm
+}
+
+/// FMAs of [`squared_norms`] per component and tile: above each diagonal block every row meets
+/// the block's columns, inside it only the upper half, past D nothing.
+pub(crate) fn lane_fmas(dim: usize) -> usize {
+    (0..dim.div_ceil(4))
+        .map(|b| {
+            let w = 4.min(dim - 4 * b);
+            4 * b * w + w * (w + 1) / 2
+        })
+        .sum()
 }
 
 /// Columns `4b..4b + W` of `y = d P`, added squared into `norm`. Above the diagonal

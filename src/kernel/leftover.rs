@@ -11,9 +11,8 @@
 //! broadcasts touch four times the cache lines, and it ran 12-19% slower on the COCO-sized
 //! models.
 
-use super::body::{groups, Simd};
-use super::{packed_len, padded, Lines};
-use crate::model::Model;
+use super::body::{groups, lane_fmas, Simd};
+use super::{packed_len, ClassParams, Lines};
 
 /// The model's components for this path, numbered class by class (slots).
 #[derive(Debug, Clone)]
@@ -21,19 +20,19 @@ pub(crate) struct Params {
     /// Components per group, `L / 4`.
     g: usize,
     groups: usize,
-    /// `[group][dp][G]`, zero past D and past the last slot.
+    /// `[group][dp][G]`, zero past the last slot.
     means: Vec<f32>,
-    /// `[group][packed row][L]`: column block b stores rows 0..4b + 4 of P (zero below the
-    /// diagonal, past D and past the last slot).
+    /// `[group][packed row][L]`: the detection-lane path's packed rows, interleaved (zero past
+    /// the last slot).
     chol: Lines,
-    /// Per slot: `ln pi_c + sum ln diag P_c - D/2 ln 2pi` (as the detection-lane path's).
+    /// Per slot: the component's constant, as the detection-lane path's.
     consts: Vec<f32>,
     /// Per slot: its row `class slot * k_max + c` of the output.
     home: Vec<usize>,
-    /// Partial tiles of at most this many detections take this path: in frames with no whole
-    /// tile, and in larger frames.
-    pub small_max: usize,
-    pub mixed_max: usize,
+    /// Partial tiles of at most this many detections are cheaper here.
+    max: usize,
+    /// Also after a frame's whole tiles (else only in frames without one).
+    after_whole_tiles: bool,
 }
 
 /// Both packings of the factors together at most this large let a frame's partial tile take
@@ -42,74 +41,61 @@ pub(crate) struct Params {
 const SHARED_CACHE: usize = 1 << 20;
 
 impl Params {
-    pub(crate) fn new(model: &Model, l: usize, k_max: usize) -> Self {
-        let d = model.dim();
-        let dp = padded(d);
+    /// The detection-lane path's packed classes, interleaved for `l` lanes.
+    pub(crate) fn new(
+        classes: &[ClassParams],
+        dim: usize,
+        dp: usize,
+        l: usize,
+        k_max: usize,
+    ) -> Self {
         let g = l / 4;
-        let rows = packed_len(dp) / 4;
-        let half_log_2pi = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
-        let mut fitted = Vec::new();
-        let mut home = Vec::new();
-        for (slot, gmm) in model.gmms().iter().flatten().enumerate() {
-            for c in 0..gmm.n_components() {
-                fitted.push((gmm, c));
-                home.push(slot * k_max + c);
-            }
-        }
-        let slots = fitted.len();
-        let groups = slots.div_ceil(g);
+        let plen = packed_len(dp);
+        let rows = plen / 4;
+        let slots: Vec<(&ClassParams, usize, usize)> = classes
+            .iter()
+            .enumerate()
+            .flat_map(|(slot, cls)| (0..cls.k).map(move |c| (cls, c, slot * k_max + c)))
+            .collect();
+        let groups = slots.len().div_ceil(g);
         let mut means = vec![0f32; groups * dp * g];
         let mut chol = Lines::zeroed(groups * rows * l);
-        let mut consts = Vec::with_capacity(slots);
-        for (slot, &(gmm, c)) in fitted.iter().enumerate() {
+        for (slot, &(cls, c, _)) in slots.iter().enumerate() {
             let (group, q) = (slot / g, slot % g);
-            for (i, &v) in gmm.mean(c).iter().enumerate() {
-                means[(group * dp + i) * g + q] = v as f32;
+            for (i, &v) in cls.means[c * dp..(c + 1) * dp].iter().enumerate() {
+                means[(group * dp + i) * g + q] = v;
             }
-            let p = gmm.precision_cholesky(c);
-            let mut row = group * rows;
-            for b in 0..dp / 4 {
-                for i in 0..4 * b + 4 {
-                    for cc in 0..4 {
-                        let j = 4 * b + cc;
-                        if i < d && j < d && i <= j {
-                            chol[row * l + cc * g + q] = p[i * d + j] as f32;
-                        }
-                    }
-                    row += 1;
+            let packed = &cls.chol[c * plen..(c + 1) * plen];
+            for (r, row) in packed.chunks_exact(4).enumerate() {
+                for (cc, &v) in row.iter().enumerate() {
+                    chol[(group * rows + r) * l + cc * g + q] = v;
                 }
             }
-            let log_det: f64 = (0..d).map(|j| p[j * d + j].ln()).sum();
-            consts.push((gmm.weights()[c].ln() + log_det - half_log_2pi) as f32);
         }
-        // Vector FMAs of a partial tile either way: a whole tile of detection lanes (above
-        // each diagonal block every row meets the block's columns, inside it the upper half),
-        // or per detection every group's packed rows. The margin covers this path's centring
-        // (one store per row, group and detection) and its share of loads per FMA.
-        let lane_fmas: usize = (0..d.div_ceil(4))
-            .map(|b| {
-                let w = 4.min(d - 4 * b);
-                4 * b * w + w * (w + 1) / 2
-            })
-            .sum();
+        // Vector FMAs of a partial tile either way: a whole tile of detection lanes, or per
+        // detection every group's packed rows. The margin covers this path's centring (one
+        // store per row, group and detection) and its share of loads per FMA.
         let per_detection = (groups * rows * 5 / 4).max(1);
-        let small_max = (slots * lane_fmas / per_detection).min(l - 1);
-        let footprint = 2 * slots * packed_len(dp) * std::mem::size_of::<f32>();
-        let mixed_max = if footprint <= SHARED_CACHE {
-            small_max
-        } else {
-            0
-        };
+        let max = (slots.len() * lane_fmas(dim) / per_detection).min(l - 1);
+        let footprint = 2 * slots.len() * plen * std::mem::size_of::<f32>();
         Self {
             g,
             groups,
             means,
             chol,
-            consts,
-            home,
-            small_max,
-            mixed_max,
+            consts: slots.iter().map(|&(cls, c, _)| cls.consts[c]).collect(),
+            home: slots.iter().map(|&(_, _, home)| home).collect(),
+            max,
+            after_whole_tiles: footprint <= SHARED_CACHE,
         }
+    }
+
+    /// Whether a chunk of `m` detections scores its partial tile here (frame size and model
+    /// only).
+    pub(crate) fn takes(&self, m: usize) -> bool {
+        let l = 4 * self.g;
+        let partial = m % l;
+        partial > 0 && partial <= self.max && (m < l || self.after_whole_tiles)
     }
 }
 
@@ -121,7 +107,6 @@ pub(crate) fn score<S: Simd>(
     pm: &Params,
     tile: &[f32],
     r: usize,
-    dp: usize,
     dbuf: &mut [f32],
     out: &mut [f32],
 ) {
@@ -131,16 +116,16 @@ pub(crate) fn score<S: Simd>(
     let widest = if S::L == 16 { 8 } else { 4 };
     for (first, n) in groups(r, widest) {
         match n {
-            8 => detections::<S, 8, 2>(s, pm, tile, first, dp, dbuf, out),
-            7 => detections::<S, 7, 2>(s, pm, tile, first, dp, dbuf, out),
-            6 => detections::<S, 6, 2>(s, pm, tile, first, dp, dbuf, out),
-            5 => detections::<S, 5, 2>(s, pm, tile, first, dp, dbuf, out),
-            4 if S::L == 16 => detections::<S, 4, 4>(s, pm, tile, first, dp, dbuf, out),
-            4 => detections::<S, 4, 2>(s, pm, tile, first, dp, dbuf, out),
-            3 if S::L == 16 => detections::<S, 3, 4>(s, pm, tile, first, dp, dbuf, out),
-            3 => detections::<S, 3, 2>(s, pm, tile, first, dp, dbuf, out),
-            2 => detections::<S, 2, 4>(s, pm, tile, first, dp, dbuf, out),
-            _ => detections::<S, 1, 4>(s, pm, tile, first, dp, dbuf, out),
+            8 => detections::<S, 8, 2>(s, pm, tile, first, dbuf, out),
+            7 => detections::<S, 7, 2>(s, pm, tile, first, dbuf, out),
+            6 => detections::<S, 6, 2>(s, pm, tile, first, dbuf, out),
+            5 => detections::<S, 5, 2>(s, pm, tile, first, dbuf, out),
+            4 if S::L == 16 => detections::<S, 4, 4>(s, pm, tile, first, dbuf, out),
+            4 => detections::<S, 4, 2>(s, pm, tile, first, dbuf, out),
+            3 if S::L == 16 => detections::<S, 3, 4>(s, pm, tile, first, dbuf, out),
+            3 => detections::<S, 3, 2>(s, pm, tile, first, dbuf, out),
+            2 => detections::<S, 2, 4>(s, pm, tile, first, dbuf, out),
+            _ => detections::<S, 1, 4>(s, pm, tile, first, dbuf, out),
         }
     }
 }
@@ -155,11 +140,11 @@ fn detections<S: Simd, const R: usize, const SPLIT: usize>(
     pm: &Params,
     tile: &[f32],
     first: usize,
-    dp: usize,
     dbuf: &mut [f32],
     out: &mut [f32],
 ) {
     let l = S::L;
+    let dp = tile.len() / l;
     let g = pm.g;
     let rows = packed_len(dp) / 4;
     let dbuf = &mut dbuf[..dp * R * l];

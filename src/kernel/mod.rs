@@ -153,7 +153,7 @@ struct Line([f32; 16]);
 pub(crate) struct Lines(Vec<Line>);
 
 impl Lines {
-    pub(crate) fn zeroed(len: usize) -> Self {
+    fn zeroed(len: usize) -> Self {
         Self(vec![Line([0.0; 16]); len.div_ceil(16)])
     }
 }
@@ -263,7 +263,7 @@ impl Kernel {
         }
         let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
         let l = isa.lanes();
-        let leftover = leftover::Params::new(model, l, k_max);
+        let leftover = leftover::Params::new(&classes, d, dp, l, k_max);
         let tiles = CHUNK / l;
         let scratch = Scratch {
             xt: Lines::zeroed(tiles * dp * l),
