@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::gmmdet;
+use common::{gmmdet, gmmdet_ok};
 use gmmdet::data::{DetectionType, Detections};
 use serde_json::json;
 
@@ -105,7 +105,7 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
     let ann = dir.path().join("instances.json");
     std::fs::write(&ann, coco.to_string()).unwrap();
     let out = dir.path().join("split");
-    let o = gmmdet(&[
+    let stdout = gmmdet_ok(&[
         "dataset",
         "split",
         "--annotations",
@@ -120,8 +120,7 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
         out.to_str().unwrap(),
         "--json",
     ]);
-    assert!(o.ok(), "{}", o.stderr);
-    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(report["kept_images"], 8);
     assert_eq!(report["classes"][0]["instances"], 4);
     assert_eq!(report["classes"][0]["kept"], 3);
@@ -154,7 +153,7 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
         .all(|a| t.contains(&a["image_id"].as_u64().unwrap())));
     assert_eq!(train["info"]["description"], "kept as it is");
     // The same by name, with c known and a not: the remap puts c first.
-    let o = gmmdet(&[
+    let stdout = gmmdet_ok(&[
         "dataset",
         "split",
         "--annotations",
@@ -165,7 +164,7 @@ fn dataset_split_keeps_known_only_images_and_reports_ratios() {
         out.to_str().unwrap(),
         "--json",
     ]);
-    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(report["classes"][0]["class"], "c");
     assert_eq!(
         report["kept_images"], 6,

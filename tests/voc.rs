@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use common::gmmdet;
+use common::gmmdet_ok;
 use gmmdet::data::{DetectionType, Detections};
 use serde_json::json;
 
@@ -57,7 +57,7 @@ fn voc_split_and_raw_form_association() {
         ],
     );
     let out = dir.path().join("split");
-    let o = gmmdet(&[
+    let stdout = gmmdet_ok(&[
         "dataset",
         "split",
         "--voc-root",
@@ -67,7 +67,6 @@ fn voc_split_and_raw_form_association() {
         out.to_str().unwrap(),
         "--json",
     ]);
-    assert!(o.ok(), "{}", o.stderr);
     // 15 known by default: pottedplant (15) and sofa (17) are unknown, difficult or not.
     assert_eq!(
         std::fs::read_to_string(out.join("VOC2007/trainval.txt")).unwrap(),
@@ -77,7 +76,7 @@ fn voc_split_and_raw_form_association() {
         std::fs::read_to_string(out.join("VOC2012/trainval.txt")).unwrap(),
         "2008_000001\n"
     );
-    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(
         (report["images"].as_u64(), report["kept_images"].as_u64()),
         (Some(4), Some(2))
@@ -124,12 +123,10 @@ fn voc_split_and_raw_form_association() {
             "--out",
             eval.to_str().unwrap(),
         ];
-        let o = gmmdet(&[&base[..], extra].concat());
-        assert!(o.ok(), "{}", o.stderr);
-        o
+        gmmdet_ok(&[&base[..], extra].concat())
     };
-    let o = associate(&["--mode", "eval"]);
-    assert!(o.stdout.contains("1 detections on images not in"));
+    let stdout = associate(&["--mode", "eval"]);
+    assert!(stdout.contains("1 detections on images not in"));
     let e = Detections::load(&eval).unwrap();
     use DetectionType::*;
     assert_eq!(
