@@ -397,7 +397,7 @@ mod tests {
             let lanes = isa.lanes();
             let across = &s.kernel.leftover;
             assert!(
-                [1, 4, lanes + 1, lanes + 4]
+                [1, 3, lanes + 1, lanes + 3]
                     .iter()
                     .all(|&m| across.takes(m)),
                 "{isa:?}"

@@ -50,10 +50,6 @@ impl Simd for Avx2 {
         unsafe { _mm256_max_ps(a, b) }
     }
     #[inline(always)]
-    fn min(self, a: __m256, b: __m256) -> __m256 {
-        unsafe { _mm256_min_ps(a, b) }
-    }
-    #[inline(always)]
     fn select_gt(self, a: __m256, b: __m256, x: __m256, y: __m256) -> __m256 {
         unsafe { _mm256_blendv_ps(y, x, _mm256_cmp_ps::<_CMP_GT_OQ>(a, b)) }
     }
@@ -90,6 +86,19 @@ impl Simd for Avx2 {
         // Both floats as one 64-bit pattern, broadcast.
         let pair = u64::from(a[0].to_bits()) | (u64::from(a[1].to_bits()) << 32);
         unsafe { _mm256_castpd_ps(_mm256_set1_pd(f64::from_bits(pair))) }
+    }
+    #[inline(always)]
+    fn gather(self, a: &[f32], stride: usize, lanes: usize) -> __m256 {
+        // The last lane read is in `a`, and its offset fits the 32-bit indices.
+        assert!(lanes <= 8 && (lanes == 0 || (lanes - 1) * stride < a.len().min(1 << 30)));
+        unsafe {
+            let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            // All bits set in the lanes to load: the gather reads a lane where its sign bit is.
+            let mask =
+                _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32(lanes as i32), iota));
+            let offsets = _mm256_mullo_epi32(iota, _mm256_set1_epi32(stride as i32));
+            _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), a.as_ptr(), offsets, mask)
+        }
     }
 }
 

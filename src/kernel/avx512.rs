@@ -50,10 +50,6 @@ impl Simd for Avx512 {
         unsafe { _mm512_max_ps(a, b) }
     }
     #[inline(always)]
-    fn min(self, a: __m512, b: __m512) -> __m512 {
-        unsafe { _mm512_min_ps(a, b) }
-    }
-    #[inline(always)]
     fn select_gt(self, a: __m512, b: __m512, x: __m512, y: __m512) -> __m512 {
         unsafe { _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, b), y, x) }
     }
@@ -69,6 +65,10 @@ impl Simd for Avx512 {
                 _mm512_set1_epi32(127),
             )))
         }
+    }
+    #[inline(always)]
+    fn scale2(self, y: __m512, n: __m512) -> __m512 {
+        unsafe { _mm512_scalef_ps(y, n) }
     }
     #[inline(always)]
     fn frexp(self, v: __m512) -> (__m512, __m512) {
@@ -89,6 +89,17 @@ impl Simd for Avx512 {
     fn splat_group(self, a: &[f32]) -> __m512 {
         let a = &a[..4];
         unsafe { _mm512_broadcast_f32x4(_mm_loadu_ps(a.as_ptr())) }
+    }
+    #[inline(always)]
+    fn gather(self, a: &[f32], stride: usize, lanes: usize) -> __m512 {
+        // The last lane read is in `a`, and its offset fits the 32-bit indices.
+        assert!(lanes <= 16 && (lanes == 0 || (lanes - 1) * stride < a.len().min(1 << 30)));
+        let mask = ((1u32 << lanes) - 1) as u16;
+        unsafe {
+            let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+            let offsets = _mm512_mullo_epi32(iota, _mm512_set1_epi32(stride as i32));
+            _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, offsets, a.as_ptr())
+        }
     }
 }
 

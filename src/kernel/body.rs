@@ -19,24 +19,31 @@ pub(crate) trait Simd: Copy {
     /// `a * b + c`, fused where the hardware fuses.
     fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     fn max(self, a: Self::V, b: Self::V) -> Self::V;
-    fn min(self, a: Self::V, b: Self::V) -> Self::V;
     /// Lane-wise `if a > b { x } else { y }`.
     fn select_gt(self, a: Self::V, b: Self::V, x: Self::V, y: Self::V) -> Self::V;
     /// Round to the nearest integer (ties to even), as float.
     fn round(self, v: Self::V) -> Self::V;
     /// `2^n` for integer-valued `n` in [-126, 127].
     fn pow2i(self, n: Self::V) -> Self::V;
+    /// `y 2^n` for integer-valued `n` in [-126, 127], rounded once (exact unless subnormal).
+    #[inline(always)]
+    fn scale2(self, y: Self::V, n: Self::V) -> Self::V {
+        self.mul(y, self.pow2i(n))
+    }
     /// For positive normal `v`: `(e, m)` with `v = m 2^e`, `m` in [1, 2).
     fn frexp(self, v: Self::V) -> (Self::V, Self::V);
     /// Lane `j` is `a[j % (L / 4)]`: one value per component of a group, for each of the
     /// four columns a lane vector of `leftover::Params` holds.
     fn splat_group(self, a: &[f32]) -> Self::V;
+    /// Lane `j` is `a[j * stride]` for `j < lanes`, 0 past them: one column of `lanes` rows.
+    fn gather(self, a: &[f32], stride: usize, lanes: usize) -> Self::V;
 }
 
-/// `e^x` (Cephes expf: |relative error| < 2e-7 on [-87, 88]); clamped, so no inf or denormal.
+/// `e^x` for `x <= 0` (Cephes expf: |relative error| < 2e-7 on [-87, 0]); clamped below (a NaN
+/// becomes -87 too: `max` returns its second operand then), so no denormal and no NaN.
 #[inline(always)]
-pub(crate) fn exp<S: Simd>(s: S, x: S::V) -> S::V {
-    let x = s.min(s.max(x, s.splat(-87.0)), s.splat(88.0));
+pub(crate) fn exp_neg<S: Simd>(s: S, x: S::V) -> S::V {
+    let x = s.max(x, s.splat(-87.0));
     let n = s.round(s.mul(x, s.splat(std::f32::consts::LOG2_E)));
     let r = s.fma(n, s.splat(-0.693_359_4), x);
     let r = s.fma(n, s.splat(2.121_944_4e-4), r);
@@ -51,7 +58,7 @@ pub(crate) fn exp<S: Simd>(s: S, x: S::V) -> S::V {
         p = s.fma(p, r, s.splat(c));
     }
     let y = s.add(s.fma(p, s.mul(r, r), r), s.splat(1.0));
-    s.mul(y, s.pow2i(n))
+    s.scale2(y, n)
 }
 
 /// `ln x` for positive normal x (Cephes logf, |relative error| < 2e-7).
@@ -99,29 +106,28 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     } = k;
     let nc = classes.len();
 
-    // Transpose to [tile][dim][lane]; non-finite values become 0 and clear the lane's valid flag.
-    // Dimension by dimension, so the stores are contiguous; the lanes past the frame (a count
-    // that depends on the frame size only) and the dimensions past D are zero.
+    // Transpose to [tile][dim][lane], one gathered column per dimension; non-finite values
+    // become 0 and clear the lane's valid flag (x - x is 0 exactly when x is finite). The lanes
+    // past the frame (a count that depends on the frame size only) and the dimensions past D
+    // are zero.
+    let (zero, one) = (s.splat(0.0), s.splat(1.0));
     for t in 0..tiles {
         let xt = &mut sc.xt[t * dp * l..(t + 1) * dp * l];
         let lanes = l.min(m - t * l);
         let tile_rows = &rows[t * l * dim..(t * l + lanes) * dim];
-        let valid = &mut sc.valid[t * l..(t + 1) * l];
-        valid.fill(1.0);
+        let mut ok = one;
         for (i, col) in xt.chunks_exact_mut(l).enumerate() {
-            let (real, pad) = col.split_at_mut(if i < dim { lanes } else { 0 });
-            for ((x, ok), row) in real
-                .iter_mut()
-                .zip(valid.iter_mut())
-                .zip(tile_rows.chunks_exact(dim))
-            {
-                let v = row[i];
-                let finite = v.is_finite();
-                *x = if finite { v } else { 0.0 };
-                *ok = if finite { *ok } else { 0.0 };
-            }
-            pad.fill(0.0);
+            let x = if i < dim {
+                let v = s.gather(&tile_rows[i..], dim, lanes);
+                let finite = s.sub(v, v);
+                ok = s.select_gt(one, finite, ok, zero);
+                s.select_gt(one, finite, v, zero)
+            } else {
+                zero
+            };
+            s.store(x, col);
         }
+        s.store(ok, &mut sc.valid[t * l..]);
         s.store(s.splat(f32::NEG_INFINITY), &mut sc.best[t * l..]);
         s.store(
             s.splat(classes.first().map_or(0, |c| c.class) as f32),
@@ -145,15 +151,14 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let mu = &cls.means[c * dp..(c + 1) * dp];
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
-            for (t, g) in groups(lane_tiles, widest) {
+            for (t, g) in even_groups(lane_tiles, widest) {
+                let x = &sc.xt[t * span..(t + g) * span];
                 let d = &mut sc.d[..g * span];
-                centre_group(s, &sc.xt[t * span..(t + g) * span], d, mu);
-                let d = &*d;
                 let norms: [S::V; 4] = match g {
-                    4 => squared_norms::<S, 4>(s, d, p, dim),
-                    3 => pad(squared_norms::<S, 3>(s, d, p, dim)),
-                    2 => pad(squared_norms::<S, 2>(s, d, p, dim)),
-                    _ => pad(squared_norms::<S, 1>(s, d, p, dim)),
+                    4 => squared_norms::<S, 4>(s, x, mu, d, p, dim),
+                    3 => pad(squared_norms::<S, 3>(s, x, mu, d, p, dim)),
+                    2 => pad(squared_norms::<S, 2>(s, x, mu, d, p, dim)),
+                    _ => pad(squared_norms::<S, 1>(s, x, mu, d, p, dim)),
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(
@@ -177,7 +182,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             }
             let mut sum = s.splat(0.0);
             for c in 0..cls.k {
-                sum = s.add(sum, exp(s, s.sub(s.load(&comp[c * l..]), mx)));
+                sum = s.add(sum, exp_neg(s, s.sub(s.load(&comp[c * l..]), mx)));
             }
             let ll = s.add(mx, ln(s, sum));
             if want_pc {
@@ -201,29 +206,34 @@ pub(crate) fn groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize
         .map(move |t| (t, widest.min(tiles - t)))
 }
 
+/// `(first tile, tiles)` of each group: as few groups of at most `widest` as cover `tiles`, their
+/// sizes differing by at most one (6 tiles: 3 + 3, not 4 + 2; a narrow group feeds fewer FMAs
+/// per load).
+fn even_groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usize)> {
+    let n = tiles.div_ceil(widest);
+    (0..n).map(move |i| {
+        let first = i * tiles / n;
+        (first, (i + 1) * tiles / n - first)
+    })
+}
+
 fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 4] {
     std::array::from_fn(|j| v[j.min(T - 1)])
 }
 
-/// The group's tiles (`xt`, `[tile][dp][lane]`) centred on `mu` into `dbuf`, interleaved by row
-/// (`[row][tile][lane]`) so one row slice feeds every tile. Per group rather than per chunk: the
-/// centred group and the factor fit in L1 together.
+/// `|(x - mu) P|^2` for the T tiles of `xt` (`[tile][dp][lane]`), column block by column block.
+/// Each block centres the rows its diagonal block meets first into `dbuf`, interleaved by row
+/// (`[row][tile][lane]`, so one row slice feeds every tile) for the blocks after it: the
+/// centring overlaps the FMAs instead of running as a pass of its own.
 #[inline(always)]
-fn centre_group<S: Simd>(s: S, xt: &[f32], dbuf: &mut [f32], mu: &[f32]) {
-    let l = S::L;
-    let span = mu.len() * l;
-    let g = dbuf.len() / span;
-    for (i, (row, &u)) in dbuf.chunks_exact_mut(g * l).zip(mu).enumerate() {
-        let u = s.splat(u);
-        for (j, d) in row.chunks_exact_mut(l).enumerate() {
-            s.store(s.sub(s.load(&xt[j * span + i * l..]), u), d);
-        }
-    }
-}
-
-/// `|d P|^2` for the T centred tiles in `dbuf`, column block by column block.
-#[inline(always)]
-fn squared_norms<S: Simd, const T: usize>(s: S, dbuf: &[f32], p: &[f32], dim: usize) -> [S::V; T] {
+fn squared_norms<S: Simd, const T: usize>(
+    s: S,
+    xt: &[f32],
+    mu: &[f32],
+    dbuf: &mut [f32],
+    p: &[f32],
+    dim: usize,
+) -> [S::V; T] {
     let mut norm = [s.splat(0.0); T];
     let blocks = dim.div_ceil(4);
     let mut off = 0;
@@ -231,10 +241,10 @@ fn squared_norms<S: Simd, const T: usize>(s: S, dbuf: &[f32], p: &[f32], dim: us
         let p = &p[off..off + 16 * (b + 1)];
         // The last block's columns past D are padding: its width is what is left of D.
         match dim - 4 * b {
-            1 => column_block::<S, T, 1>(s, dbuf, p, b, &mut norm),
-            2 => column_block::<S, T, 2>(s, dbuf, p, b, &mut norm),
-            3 => column_block::<S, T, 3>(s, dbuf, p, b, &mut norm),
-            _ => column_block::<S, T, 4>(s, dbuf, p, b, &mut norm),
+            1 => column_block::<S, T, 1>(s, xt, mu, dbuf, p, b, &mut norm),
+            2 => column_block::<S, T, 2>(s, xt, mu, dbuf, p, b, &mut norm),
+            3 => column_block::<S, T, 3>(s, xt, mu, dbuf, p, b, &mut norm),
+            _ => column_block::<S, T, 4>(s, xt, mu, dbuf, p, b, &mut norm),
         }
         off += 16 * (b + 1);
     }
@@ -255,19 +265,25 @@ pub(crate) fn lane_fmas(dim: usize) -> usize {
 /// Columns `4b..4b + W` of `y = d P`, added squared into `norm`. Above the diagonal
 /// block, per row T vector loads and W broadcasts feed W T independent FMA chains (16 with
 /// T = W = 4, more than FMA latency x ports needs); in the diagonal block row 4b + r meets only
-/// columns r.. (P is upper-triangular), so no FMA multiplies a stored zero.
+/// columns r.. (P is upper-triangular), so no FMA multiplies a stored zero, and its rows are
+/// centred here, from `xt`, and kept in `dbuf` for the blocks to the right.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn column_block<S: Simd, const T: usize, const W: usize>(
     s: S,
-    dbuf: &[f32],
+    xt: &[f32],
+    mu: &[f32],
+    dbuf: &mut [f32],
     p: &[f32],
     b: usize,
     norm: &mut [S::V; T],
 ) {
     let l = S::L;
+    let span = mu.len() * l;
     let mut acc = [[s.splat(0.0); W]; T];
     let (above, diagonal) = p.split_at(16 * b);
-    for (q, drow) in above.chunks_exact(4).zip(dbuf.chunks_exact(T * l)) {
+    let (done, rows) = dbuf.split_at_mut(4 * b * T * l);
+    for (q, drow) in above.chunks_exact(4).zip(done.chunks_exact(T * l)) {
         let q: [S::V; W] = std::array::from_fn(|c| s.splat(q[c]));
         for (g, a) in acc.iter_mut().enumerate() {
             let v = s.load(&drow[g * l..]);
@@ -276,14 +292,20 @@ fn column_block<S: Simd, const T: usize, const W: usize>(
             }
         }
     }
-    let rows = &dbuf[4 * b * T * l..];
+    // Sliced to their fixed lengths once, so the unrolled rows below index them unchecked.
+    let x: [&[f32]; T] = std::array::from_fn(|g| &xt[g * span + 4 * b * l..][..W * l]);
+    let (u, q, rows) = (
+        &mu[4 * b..][..W],
+        &diagonal[..4 * W],
+        &mut rows[..W * T * l],
+    );
     for r in 0..W {
-        let q = &diagonal[4 * r..4 * r + 4];
-        let drow = &rows[r * T * l..(r + 1) * T * l];
+        let u = s.splat(u[r]);
         for (g, a) in acc.iter_mut().enumerate() {
-            let v = s.load(&drow[g * l..]);
+            let v = s.sub(s.load(&x[g][r * l..]), u);
+            s.store(v, &mut rows[(r * T + g) * l..]);
             for c in r..W {
-                a[c] = s.fma(v, s.splat(q[c]), a[c]);
+                a[c] = s.fma(v, s.splat(q[4 * r + c]), a[c]);
             }
         }
     }

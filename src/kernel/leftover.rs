@@ -74,8 +74,10 @@ impl Params {
         }
         // Vector FMAs of a partial tile either way: a whole tile of detection lanes, or per
         // detection every group's packed rows. The margin covers this path's centring (one
-        // store per row, group and detection) and its share of loads per FMA.
-        let per_detection = (groups * rows * 5 / 4).max(1);
+        // store per row, group and detection) and its share of loads per FMA: 9/5 puts the
+        // limit where the two paths were measured to cost about the same for the four benchmark
+        // models (7-8 detections of 16 on AVX-512, 3-4 of 8 on AVX2).
+        let per_detection = (groups * rows * 9 / 5).max(1);
         let max = (slots.len() * lane_fmas(dim) / per_detection).min(l - 1);
         let footprint = 2 * slots.len() * plen * std::mem::size_of::<f32>();
         Self {

@@ -54,10 +54,6 @@ impl Simd for Portable {
         zip(a, b, |x, y| if x > y { x } else { y })
     }
     #[inline(always)]
-    fn min(self, a: V, b: V) -> V {
-        zip(a, b, |x, y| if x < y { x } else { y })
-    }
-    #[inline(always)]
     fn select_gt(self, a: V, b: V, x: V, y: V) -> V {
         std::array::from_fn(|i| if a[i] > b[i] { x[i] } else { y[i] })
     }
@@ -80,6 +76,10 @@ impl Simd for Portable {
     #[inline(always)]
     fn splat_group(self, a: &[f32]) -> V {
         std::array::from_fn(|j| a[j % 2])
+    }
+    #[inline(always)]
+    fn gather(self, a: &[f32], stride: usize, lanes: usize) -> V {
+        std::array::from_fn(|j| if j < lanes { a[j * stride] } else { 0.0 })
     }
 }
 
