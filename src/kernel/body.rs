@@ -141,9 +141,10 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
         leftover::score(s, across, tile, m % l, &mut sc.d, &mut sc.leftover);
     }
 
-    // Groups of up to four tiles where the registers allow it (32 on AVX-512), else two: more
-    // tiles per group amortise the broadcasts and loop overhead over more FMAs.
-    let widest = if S::L == 16 { 4 } else { 2 };
+    // Groups of up to six tiles where the registers allow it (32 on AVX-512: 24 accumulators,
+    // the row's broadcasts and one load), else two: more tiles per group amortise the
+    // broadcasts, the column blocks' set-up and the factor's trip through L1 over more FMAs.
+    let widest = if S::L == 16 { 6 } else { 2 };
     let plen = packed_len(dp);
     for (slot, cls) in classes.iter().enumerate() {
         // Component-major: the component's factor stays in L1 while every group streams.
@@ -154,8 +155,10 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             for (t, g) in even_groups(lane_tiles, widest) {
                 let x = &sc.xt[t * span..(t + g) * span];
                 let d = &mut sc.d[..g * span];
-                let norms: [S::V; 4] = match g {
-                    4 => squared_norms::<S, 4>(s, x, mu, d, p, dim),
+                let norms: [S::V; 6] = match g {
+                    6 => squared_norms::<S, 6>(s, x, mu, d, p, dim),
+                    5 => pad(squared_norms::<S, 5>(s, x, mu, d, p, dim)),
+                    4 => pad(squared_norms::<S, 4>(s, x, mu, d, p, dim)),
                     3 => pad(squared_norms::<S, 3>(s, x, mu, d, p, dim)),
                     2 => pad(squared_norms::<S, 2>(s, x, mu, d, p, dim)),
                     _ => pad(squared_norms::<S, 1>(s, x, mu, d, p, dim)),
@@ -207,7 +210,7 @@ pub(crate) fn groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize
 }
 
 /// `(first tile, tiles)` of each group: as few groups of at most `widest` as cover `tiles`, their
-/// sizes differing by at most one (6 tiles: 3 + 3, not 4 + 2; a narrow group feeds fewer FMAs
+/// sizes differing by at most one (7 tiles: 3 + 4, not 6 + 1; a narrow group feeds fewer FMAs
 /// per load).
 fn even_groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usize)> {
     let n = tiles.div_ceil(widest);
@@ -217,7 +220,7 @@ fn even_groups(tiles: usize, widest: usize) -> impl Iterator<Item = (usize, usiz
     })
 }
 
-fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 4] {
+fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 6] {
     std::array::from_fn(|j| v[j.min(T - 1)])
 }
 
@@ -299,19 +302,40 @@ fn column_block<S: Simd, const T: usize, const W: usize>(
         &diagonal[..4 * W],
         &mut rows[..W * T * l],
     );
-    for r in 0..W {
-        let u = s.splat(u[r]);
-        for (g, a) in acc.iter_mut().enumerate() {
-            let v = s.sub(s.load(&x[g][r * l..]), u);
-            s.store(v, &mut rows[(r * T + g) * l..]);
-            for c in r..W {
-                a[c] = s.fma(v, s.splat(q[4 * r + c]), a[c]);
-            }
-        }
-    }
+    diagonal_row::<S, T, W, 0>(s, &x, u, q, rows, &mut acc);
+    diagonal_row::<S, T, W, 1>(s, &x, u, q, rows, &mut acc);
+    diagonal_row::<S, T, W, 2>(s, &x, u, q, rows, &mut acc);
+    diagonal_row::<S, T, W, 3>(s, &x, u, q, rows, &mut acc);
     for (n, a) in norm.iter_mut().zip(&acc) {
         for &y in a {
             *n = s.fma(y, y, *n);
+        }
+    }
+}
+
+/// Row `4b + R` of the diagonal block (none past the block's width `W`): centred from `x`, kept
+/// in `rows`, and multiplied into columns `R..W` only. `R` is a constant so that every loop
+/// here has a constant trip count and unrolls: with runtime rows the compiler left the
+/// accumulators of wide groups in memory.
+#[inline(always)]
+fn diagonal_row<S: Simd, const T: usize, const W: usize, const R: usize>(
+    s: S,
+    x: &[&[f32]; T],
+    u: &[f32],
+    q: &[f32],
+    rows: &mut [f32],
+    acc: &mut [[S::V; W]; T],
+) {
+    if R >= W {
+        return;
+    }
+    let l = S::L;
+    let u = s.splat(u[R]);
+    for (g, a) in acc.iter_mut().enumerate() {
+        let v = s.sub(s.load(&x[g][R * l..]), u);
+        s.store(v, &mut rows[(R * T + g) * l..]);
+        for c in R..W {
+            a[c] = s.fma(v, s.splat(q[4 * R + c]), a[c]);
         }
     }
 }

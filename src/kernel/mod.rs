@@ -4,7 +4,7 @@
 //! Detections are the SIMD lanes. A batch is cut into chunks of up to [`CHUNK`] detections,
 //! transposed once into tiles of `L` lanes (dimension-major, one gather per dimension), and every
 //! component streams all tiles of the chunk while its parameters stay in L1. Per component and
-//! group of up to four tiles: centre (`d_i = x_i - mu_i`, row by row inside the column block
+//! group of up to six tiles: centre (`d_i = x_i - mu_i`, row by row inside the column block
 //! that first needs it, so the centring overlaps the FMAs), the upper-triangular product
 //! `y = d P` in column blocks of 4 (P stored
 //! block-packed and zero-padded, the FMAs only where P can be non-zero: none on the diagonal
