@@ -88,6 +88,14 @@ impl Simd for Avx2 {
         unsafe { _mm256_castpd_ps(_mm256_set1_pd(f64::from_bits(pair))) }
     }
     #[inline(always)]
+    fn sum_quarters(self, v: __m256) -> __m256 {
+        unsafe {
+            // 64-bit quarters [a b c d] + [c d a b], then + the neighbouring quarter.
+            let h = _mm256_add_ps(v, _mm256_permute2f128_ps::<0x01>(v, v));
+            _mm256_add_ps(h, _mm256_permute_ps::<0b01_00_11_10>(h))
+        }
+    }
+    #[inline(always)]
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> __m256 {
         // The last lane read is in `a`, and its offset fits the 32-bit indices.
         assert!(lanes <= 8 && (lanes == 0 || (lanes - 1) * stride < a.len().min(1 << 30)));

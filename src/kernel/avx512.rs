@@ -91,6 +91,14 @@ impl Simd for Avx512 {
         unsafe { _mm512_broadcast_f32x4(_mm_loadu_ps(a.as_ptr())) }
     }
     #[inline(always)]
+    fn sum_quarters(self, v: __m512) -> __m512 {
+        unsafe {
+            // 128-bit quarters [a b c d] + [c d a b], then + the neighbouring quarter.
+            let h = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0b01_00_11_10>(v, v));
+            _mm512_add_ps(h, _mm512_shuffle_f32x4::<0b10_11_00_01>(h, h))
+        }
+    }
+    #[inline(always)]
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> __m512 {
         // The last lane read is in `a`, and its offset fits the 32-bit indices.
         assert!(lanes <= 16 && (lanes == 0 || (lanes - 1) * stride < a.len().min(1 << 30)));

@@ -35,6 +35,9 @@ pub(crate) trait Simd: Copy {
     /// Lane `j` is `a[j % (L / 4)]`: one value per component of a group, for each of the
     /// four columns a lane vector of `leftover::Params` holds.
     fn splat_group(self, a: &[f32]) -> Self::V;
+    /// Every lane `c (L / 4) + q` is the sum over the four `c` of those lanes: the four column
+    /// shares of each component of a `leftover::Params` group.
+    fn sum_quarters(self, v: Self::V) -> Self::V;
     /// Lane `j` is `a[j * stride]` for `j < lanes`, 0 past them: one column of `lanes` rows.
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> Self::V;
 }

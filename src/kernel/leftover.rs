@@ -25,8 +25,9 @@ pub(crate) struct Params {
     /// `[group][packed row][L]`: the detection-lane path's packed rows, interleaved (zero past
     /// the last slot).
     chol: Lines,
-    /// Per slot: the component's constant, as the detection-lane path's.
-    consts: Vec<f32>,
+    /// `[group][L]`, lane `c G + q`: the constant of the group's component `q` (as the
+    /// detection-lane path's), the same in all four columns; zero past the last slot.
+    consts: Lines,
     /// Per slot: its row `class slot * k_max + c` of the output.
     home: Vec<usize>,
     /// Partial tiles of at most this many detections are cheaper here.
@@ -61,8 +62,12 @@ impl Params {
         let groups = slots.len().div_ceil(g);
         let mut means = vec![0f32; groups * dp * g];
         let mut chol = Lines::zeroed(groups * rows * l);
+        let mut consts = Lines::zeroed(groups * l);
         for (slot, &(cls, c, _)) in slots.iter().enumerate() {
             let (group, q) = (slot / g, slot % g);
+            for col in 0..4 {
+                consts[group * l + col * g + q] = cls.consts[c];
+            }
             for (i, &v) in cls.means[c * dp..(c + 1) * dp].iter().enumerate() {
                 means[(group * dp + i) * g + q] = v;
             }
@@ -75,10 +80,11 @@ impl Params {
         }
         // Vector FMAs of a partial tile either way: a whole tile of detection lanes, or per
         // detection every group's packed rows. The margin covers this path's centring (one
-        // store per row, group and detection) and its share of loads per FMA: 9/5 puts the
+        // store per row, group and detection) and its share of loads per FMA: 33/20 puts the
         // limit where the two paths were measured to cost about the same for the four benchmark
-        // models (7-8 detections of 16 on AVX-512, 3-4 of 8 on AVX2).
-        let per_detection = (groups * rows * 9 / 5).max(1);
+        // models (8 detections of 16 on AVX-512, 4 of 8 on AVX2; for the COCO-sized k = 15
+        // model, streamed from L3, that is also one pass).
+        let per_detection = (groups * rows * 33 / 20).max(1);
         let max = (slots.len() * lane_fmas(dim) / per_detection).min(l - 1);
         let footprint = 2 * slots.len() * plen * std::mem::size_of::<f32>();
         Self {
@@ -86,7 +92,7 @@ impl Params {
             groups,
             means,
             chol,
-            consts: slots.iter().map(|&(cls, c, _)| cls.consts[c]).collect(),
+            consts,
             home: slots.iter().map(|&(_, _, home)| home).collect(),
             max,
             after_whole_tiles: footprint <= SHARED_CACHE,
@@ -190,17 +196,15 @@ fn detections<S: Simd, const R: usize, const SPLIT: usize>(
             }
             off += n;
         }
-        // Lane c G + q holds column c's share of component q's squared norm.
+        // Lane c G + q holds column c's share of component q's squared norm: summed over the
+        // four columns in registers, then one value per component written out.
+        let cst = s.load(&pm.consts[group * l..]);
+        let homes = &pm.home[group * g..pm.home.len().min((group + 1) * g)];
         for (j, nm) in norm.iter().enumerate() {
             let mut lanes = [0f32; 16];
-            s.store(*nm, &mut lanes);
-            for q in 0..g {
-                let slot = group * g + q;
-                // Past the last component (a model property, not a value).
-                if slot < pm.consts.len() {
-                    let sq: f32 = (0..4).map(|c| lanes[c * g + q]).sum();
-                    out[pm.home[slot] * l + first + j] = pm.consts[slot] - 0.5 * sq;
-                }
+            s.store(s.fma(s.sum_quarters(*nm), s.splat(-0.5), cst), &mut lanes);
+            for (&home, &v) in homes.iter().zip(&lanes) {
+                out[home * l + first + j] = v;
             }
         }
     }

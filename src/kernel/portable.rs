@@ -78,6 +78,12 @@ impl Simd for Portable {
         std::array::from_fn(|j| a[j % 2])
     }
     #[inline(always)]
+    fn sum_quarters(self, v: V) -> V {
+        // The same pairing as the SIMD paths: quarters [a b c d] + [c d a b], then neighbours.
+        let h: V = std::array::from_fn(|i| v[i] + v[(i + 4) % 8]);
+        std::array::from_fn(|i| h[i] + h[i ^ 2])
+    }
+    #[inline(always)]
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> V {
         std::array::from_fn(|j| if j < lanes { a[j * stride] } else { 0.0 })
     }
