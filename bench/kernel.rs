@@ -2,6 +2,8 @@
 //! plain f64 scalar reference, on VOC- and COCO-sized models at batch sizes 1, 10, 100, 1000;
 //! achieved GFLOP/s and the share of the FMA peak measured by `peak` in the same run; and the
 //! kernel's inner loop alone in several shapes (`loop_shape`), to show what bounds the kernel.
+//! The sweep runs three times (once with `--quick`); each configuration reports its round with
+//! the lowest median, and the peak is the best of its measurements across the run.
 //!
 //! `cargo bench --bench kernel [-- --quick] [--out DIR]` writes DIR/kernel.json and
 //! DIR/kernel.md (default bench/results). Its own harness: the targets are per-frame
@@ -172,9 +174,10 @@ mod loop_shape {
             let best = |f: &dyn Fn() -> f64| (0..3).map(|_| f()).fold(0.0, f64::max);
             // SAFETY (every call below): AVX-512F was checked above.
             let cases: [(&str, &dyn Fn() -> f64); 7] = [
-                ("4 tiles x 4 columns (the kernel's)", &|| unsafe {
-                    run::<4, 4>(flat, &p[..per], 1, reps)
-                }),
+                (
+                    "4 tiles x 4 columns (kernel: 8 tiles as 4 + 4)",
+                    &|| unsafe { run::<4, 4>(flat, &p[..per], 1, reps) },
+                ),
                 (
                     "4 x 4, lane vectors 32 bytes off a cache line",
                     &|| unsafe { run::<4, 4>(&flat[8..], &p[..per], 1, reps) },
@@ -183,16 +186,17 @@ mod loop_shape {
                     "4 x 4, factors of 250 components streamed from L2",
                     &|| unsafe { run::<4, 4>(flat, &p, 250, reps) },
                 ),
-                ("3 tiles x 4 columns", &|| unsafe {
-                    run::<3, 4>(flat, &p[..per], 1, reps)
-                }),
+                (
+                    "3 tiles x 4 columns (kernel: 7 tiles as 3 + 4)",
+                    &|| unsafe { run::<3, 4>(flat, &p[..per], 1, reps) },
+                ),
                 ("4 tiles x 6 columns", &|| unsafe {
                     run::<4, 6>(flat, &p[..per], 1, reps)
                 }),
                 ("3 tiles x 8 columns", &|| unsafe {
                     run::<3, 8>(flat, &p[..per], 1, reps)
                 }),
-                ("6 tiles x 4 columns", &|| unsafe {
+                ("6 tiles x 4 columns (kernel: 6 tiles)", &|| unsafe {
                     run::<6, 4>(flat, &p[..per], 1, reps)
                 }),
             ];
@@ -202,6 +206,20 @@ mod loop_shape {
         }
         out
     }
+}
+
+/// One configuration's timings: of the round whose median was lowest.
+struct Measured {
+    name: &'static str,
+    classes: usize,
+    d: usize,
+    k: usize,
+    n: usize,
+    isa: Isa,
+    two_cores: bool,
+    flops: f64,
+    st: Stats,
+    reference_us: f64,
 }
 
 struct Stats {
@@ -253,7 +271,14 @@ fn main() {
         .unwrap_or_default();
 
     let best = Isa::detect();
-    let peak = peak::gflops(best, if quick { 0.05 } else { 0.5 });
+    // The peak is measured before each model and at the end, and the best is kept: a
+    // neighbour on this shared VM can halve one measurement.
+    let peak_seconds = if quick { 0.05 } else { 0.5 };
+    let remeasure = |p: Option<f64>| match (p, peak::gflops(best, peak_seconds)) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b),
+    };
+    let mut peak = remeasure(None);
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|s| {
@@ -262,12 +287,7 @@ fn main() {
                 .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
         })
         .unwrap_or_default();
-    println!(
-        "cpu: {cpu}; best kernel: {}; measured {} FMA peak: {}",
-        best.name(),
-        best.name(),
-        peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
-    );
+    println!("cpu: {cpu}; best kernel: {}", best.name());
 
     let models = [
         ("VOC-sized (15 classes, D=16, k=5)", 15, 5),
@@ -280,75 +300,122 @@ fn main() {
         .into_iter()
         .filter(|i| i.supported())
         .collect();
-    let mut rows = Vec::new();
-    let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|\n");
-    for (name, classes, k) in models.into_iter().filter(|m| m.0.contains(&filter)) {
-        let model = random_model(classes, k, 1);
-        let d = model.dim();
-        let mut world = World::new(classes, 3);
-        let pool: Vec<f32> = world
-            .frame(1000)
-            .iter()
-            .flat_map(|x| x.logits.clone())
-            .collect();
-        let flops_per_detection = Scorer::new(&model)
-            .expect("model fits the kernel")
-            .flops_per_detection();
-        for &n in &batches {
-            let logits = &pool[..n * d];
-            let mut out = vec![Verdict::default(); n];
-            let flops = flops_per_detection * n as f64;
-            // The plain scalar reference (f64, one detection at a time).
-            let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
-            let reference = time_frames(budget / 2, 3, || {
-                let s: f64 = rows64
-                    .chunks_exact(d)
-                    .map(|x| model.max_log_likelihood(x).0)
-                    .sum();
-                std::hint::black_box(s);
-            });
-            // The best instruction set on one core each, then on two for the largest frames
-            // (`Scorer::with_second_core`; its % of peak is of ONE core's peak).
-            let runs: Vec<(Isa, bool)> = isas
+    // The whole sweep runs `rounds` times and each configuration keeps its round with the
+    // lowest median: a noisy neighbour on this shared VM comes and goes over seconds, so
+    // rounds minutes apart see different neighbours where back-to-back repeats would not.
+    let rounds = if quick { 1 } else { 3 };
+    let mut measured: Vec<Measured> = Vec::new();
+    for round in 0..rounds {
+        let mut slot = 0;
+        for &(name, classes, k) in models.iter().filter(|m| m.0.contains(&filter)) {
+            peak = remeasure(peak);
+            let model = random_model(classes, k, 1);
+            let d = model.dim();
+            let mut world = World::new(classes, 3);
+            let pool: Vec<f32> = world
+                .frame(1000)
                 .iter()
-                .map(|&i| (i, false))
-                .chain((n >= 1000).then_some((best, true)))
+                .flat_map(|x| x.logits.clone())
                 .collect();
-            for &(isa, two_cores) in &runs {
-                let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
-                if two_cores {
-                    scorer = scorer.with_second_core(256);
-                }
-                let label = if two_cores {
-                    format!("{} x 2 cores", isa.name())
-                } else {
-                    isa.name().to_string()
-                };
-                let st = time_frames(budget, 10, || {
-                    scorer.score(logits, &mut out, None).expect("shapes match")
+            let flops_per_detection = Scorer::new(&model)
+                .expect("model fits the kernel")
+                .flops_per_detection();
+            for &n in &batches {
+                let logits = &pool[..n * d];
+                let mut out = vec![Verdict::default(); n];
+                let flops = flops_per_detection * n as f64;
+                // The plain scalar reference (f64, one detection at a time).
+                let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
+                let reference = time_frames(budget / 2, 3, || {
+                    let s: f64 = rows64
+                        .chunks_exact(d)
+                        .map(|x| model.max_log_likelihood(x).0)
+                        .sum();
+                    std::hint::black_box(s);
                 });
-                let gflops = flops / (st.median_us * 1e3);
-                let pct = peak.map(|p| 100.0 * gflops / p);
-                let speedup = reference.median_us / st.median_us;
-                md += &format!(
-                    "| {name} | {n} | {label} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
-                    st.median_us,
-                    st.p99_us,
-                    st.p999_us,
-                    st.p999_us / st.median_us,
-                    pct.map_or("-".into(), |p| format!("{p:.0}%"))
-                );
-                rows.push(json!({
-                    "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(), "cores": if two_cores { 2 } else { 1 },
-                    "median_us": st.median_us, "p99_us": st.p99_us, "p999_us": st.p999_us, "frames": st.frames,
-                    "gflops": gflops, "percent_of_peak": pct, "fma_limit_us": peak.map(|p| flops / p / 1e3),
-                    "reference_f64_median_us": reference.median_us, "speedup_vs_f64_scalar": speedup,
-                }));
+                // The best instruction set on one core each, then on two for the largest frames
+                // (`Scorer::with_second_core`; its % of peak is of ONE core's peak).
+                let runs: Vec<(Isa, bool)> = isas
+                    .iter()
+                    .map(|&i| (i, false))
+                    .chain((n >= 1000).then_some((best, true)))
+                    .collect();
+                for &(isa, two_cores) in &runs {
+                    let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
+                    if two_cores {
+                        scorer = scorer.with_second_core(256);
+                    }
+                    let st = time_frames(budget, 10, || {
+                        scorer.score(logits, &mut out, None).expect("shapes match")
+                    });
+                    let m = Measured {
+                        name,
+                        classes,
+                        d,
+                        k,
+                        n,
+                        isa,
+                        two_cores,
+                        flops,
+                        st,
+                        reference_us: reference.median_us,
+                    };
+                    match measured.get_mut(slot) {
+                        None => measured.push(m),
+                        Some(kept) => {
+                            kept.reference_us = kept.reference_us.min(m.reference_us);
+                            if m.st.median_us < kept.st.median_us {
+                                kept.st = m.st;
+                            }
+                        }
+                    }
+                    slot += 1;
+                }
+                println!("round {}/{rounds}: {name}, batch {n}: done", round + 1);
             }
-            println!("{name}, batch {n}: done");
         }
     }
     let shapes = loop_shape::measure(if quick { 0.02 } else { 0.3 });
+    peak = remeasure(peak);
+
+    let mut rows = Vec::new();
+    let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for m in measured {
+        let Measured {
+            name,
+            classes,
+            d,
+            k,
+            n,
+            isa,
+            two_cores,
+            flops,
+            st,
+            reference_us,
+        } = m;
+        let label = if two_cores {
+            format!("{} x 2 cores", isa.name())
+        } else {
+            isa.name().to_string()
+        };
+        let gflops = flops / (st.median_us * 1e3);
+        let pct = peak.map(|p| 100.0 * gflops / p);
+        let speedup = reference_us / st.median_us;
+        md += &format!(
+            "| {name} | {n} | {label} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
+            st.median_us,
+            st.p99_us,
+            st.p999_us,
+            st.p999_us / st.median_us,
+            pct.map_or("-".into(), |p| format!("{p:.0}%"))
+        );
+        rows.push(json!({
+            "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(), "cores": if two_cores { 2 } else { 1 },
+            "median_us": st.median_us, "p99_us": st.p99_us, "p999_us": st.p999_us, "frames": st.frames,
+            "gflops": gflops, "percent_of_peak": pct, "fma_limit_us": peak.map(|p| flops / p / 1e3),
+            "reference_f64_median_us": reference_us, "speedup_vs_f64_scalar": speedup,
+        }));
+    }
     let mut shape_rows = Vec::new();
     if !shapes.is_empty() {
         md += "\nThe inner loop alone (`loop_shape`: one tile group's triangular product at D = 51, data in L1 unless said, all FMAs counted):\n\n| loop shape | GFLOP/s | % of peak |\n|---|---|---|\n";
@@ -369,7 +436,7 @@ fn main() {
     )
     .expect("writing kernel.json");
     let header = format!(
-        "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two); FMA peak ({}) of one core measured in the same run: {}.\n\n",
+        "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two); FMA peak ({}) of one core measured in the same run (best of the measurements before each model and at the end): {}.\n\n",
         best.name(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
