@@ -141,6 +141,7 @@ fn over_iceoryx(
                 assert_eq!(b.header().frame_id, i, "verdicts arrive in order");
                 break;
             }
+            std::hint::spin_loop();
         }
         if i >= 200 {
             h.saturating_record(monotonic_ns() - capture); // the first 200 warm up
@@ -356,7 +357,10 @@ fn main() {
         let path = dir.path().join(format!("{classes}.safetensors"));
         model.save(&path).expect("model");
         let f = frames(classes);
-        let kernel = kernel_median_us(&model, &f);
+        // The in-process kernel is timed before the runs and just before and after the spin
+        // run it is compared with, and the least median kept: on this shared VM one 3000-frame
+        // measurement can catch a neighbour and read twice the time.
+        let mut kernel = kernel_median_us(&model, &f);
         let runs = [
             (
                 "transport floor, spin",
@@ -366,10 +370,12 @@ fn main() {
                 "transport floor, event",
                 over_iceoryx(&path, &f, n, &["--transport-only"], false),
             ),
-            (
-                "gmmdet serve, spin",
-                over_iceoryx(&path, &f, n, &["--wait", "spin"], true),
-            ),
+            ("gmmdet serve, spin", {
+                kernel = kernel.min(kernel_median_us(&model, &f));
+                let h = over_iceoryx(&path, &f, n, &["--wait", "spin"], true);
+                kernel = kernel.min(kernel_median_us(&model, &f));
+                h
+            }),
             (
                 "gmmdet serve, event",
                 over_iceoryx(&path, &f, n, &[], false),
