@@ -11,7 +11,8 @@ pub(crate) struct Avx2;
 
 // SAFETY (every block in this impl): an `Avx2` value is only used from `score_chunk`, which runs
 // only after `Kernel::with_isa` verified AVX2 and FMA at run time; loads and stores take slices
-// of at least 8 floats (`&a[..8]` checks).
+// of at least 8 floats (`&a[..8]` checks), and `gather` asserts that the last lane it reads
+// is inside its slice.
 impl Simd for Avx2 {
     const L: usize = 8;
     type V = __m256;

@@ -11,7 +11,8 @@ pub(crate) struct Avx512;
 
 // SAFETY (every block in this impl): an `Avx512` value is only used from `score_chunk`, which runs
 // only after `Kernel::with_isa` verified AVX-512F at run time; loads and stores take slices
-// of at least 16 floats (`&a[..16]` checks).
+// of at least 16 floats (`&a[..16]` checks), and `gather` asserts that the last lane it reads
+// is inside its slice.
 impl Simd for Avx512 {
     const L: usize = 16;
     type V = __m512;
