@@ -42,26 +42,28 @@ pub(crate) trait Simd: Copy {
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> Self::V;
 }
 
-/// `e^x` for `x <= 0` (Cephes expf: |relative error| < 2e-7 on [-87, 0]); clamped below (a NaN
-/// becomes -87 too: `max` returns its second operand then), so no denormal and no NaN.
+/// `-log2(e) / 2`: the squared norm's factor in a component value kept in base 2.
+pub(crate) const NEG_HALF_LOG2_E: f32 = -0.5 * std::f32::consts::LOG2_E;
+
+/// `2^x` for `x <= 0` (Cephes exp2f: |relative error| < 2e-7; its range reduction `x - n` is
+/// exact); clamped below (a NaN becomes -126 too: `max` returns its second operand then), so
+/// no denormal and no NaN.
 #[inline(always)]
-pub(crate) fn exp_neg<S: Simd>(s: S, x: S::V) -> S::V {
-    let x = s.max(x, s.splat(-87.0));
-    let n = s.round(s.mul(x, s.splat(std::f32::consts::LOG2_E)));
-    let r = s.fma(n, s.splat(-0.693_359_4), x);
-    let r = s.fma(n, s.splat(2.121_944_4e-4), r);
-    let mut p = s.splat(1.987_569_1e-4);
+pub(crate) fn exp2_neg<S: Simd>(s: S, x: S::V) -> S::V {
+    let x = s.max(x, s.splat(-126.0));
+    let n = s.round(x);
+    let f = s.sub(x, n);
+    let mut p = s.splat(1.535_336_2e-4);
     for c in [
-        1.398_2e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        1.666_666_5e-1,
-        5e-1,
+        1.339_887_4e-3,
+        9.618_437e-3,
+        5.550_332_5e-2,
+        2.402_264_8e-1,
+        6.931_472e-1,
     ] {
-        p = s.fma(p, r, s.splat(c));
+        p = s.fma(p, f, s.splat(c));
     }
-    let y = s.add(s.fma(p, s.mul(r, r), r), s.splat(1.0));
-    s.scale2(y, n)
+    s.scale2(s.fma(p, f, s.splat(1.0)), n)
 }
 
 /// `ln x` for positive normal x (Cephes logf, |relative error| < 2e-7).
@@ -168,13 +170,14 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(
-                        s.fma(*n, s.splat(-0.5), cst),
+                        s.fma(*n, s.splat(NEG_HALF_LOG2_E), cst),
                         &mut sc.comp[((t + j) * *k_max + c) * l..],
                     );
                 }
             }
         }
-        // Log-sum-exp over components, then the running argmax over classes.
+        // Log-sum-exp over components (in base 2, back to nats at the end), then the running
+        // argmax over classes.
         let class_id = s.splat(cls.class as f32);
         for t in 0..tiles {
             let comp = if t < lane_tiles {
@@ -188,9 +191,9 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             }
             let mut sum = s.splat(0.0);
             for c in 0..cls.k {
-                sum = s.add(sum, exp_neg(s, s.sub(s.load(&comp[c * l..]), mx)));
+                sum = s.add(sum, exp2_neg(s, s.sub(s.load(&comp[c * l..]), mx)));
             }
-            let ll = s.add(mx, ln(s, sum));
+            let ll = s.fma(mx, s.splat(std::f32::consts::LN_2), ln(s, sum));
             if want_pc {
                 s.store(ll, &mut sc.class_ll[(t * nc + slot) * l..]);
             }

@@ -11,7 +11,7 @@
 //! broadcasts touch four times the cache lines, and it ran 12-19% slower on the COCO-sized
 //! models.
 
-use super::body::{groups, lane_fmas, Simd};
+use super::body::{groups, lane_fmas, Simd, NEG_HALF_LOG2_E};
 use super::{packed_len, ClassParams, Lines};
 
 /// The model's components for this path, numbered class by class (slots).
@@ -202,7 +202,10 @@ fn detections<S: Simd, const R: usize, const SPLIT: usize>(
         let homes = &pm.home[group * g..pm.home.len().min((group + 1) * g)];
         for (j, nm) in norm.iter().enumerate() {
             let mut lanes = [0f32; 16];
-            s.store(s.fma(s.sum_quarters(*nm), s.splat(-0.5), cst), &mut lanes);
+            s.store(
+                s.fma(s.sum_quarters(*nm), s.splat(NEG_HALF_LOG2_E), cst),
+                &mut lanes,
+            );
             for (&home, &v) in homes.iter().zip(&lanes) {
                 out[home * l + first + j] = v;
             }

@@ -9,7 +9,7 @@
 //! `y = d P` in column blocks of 4 (P stored
 //! block-packed and zero-padded, the FMAs only where P can be non-zero: none on the diagonal
 //! blocks' lower halves or past D, so the work depends only on D, k and the batch size),
-//! `maha = |y|^2`; then a branch-free log-sum-exp over components and an argmax over
+//! `maha = |y|^2`; then a branch-free log-sum-exp over components (in base 2) and an argmax over
 //! classes by compare-and-blend. Non-finite logits are replaced by 0 in the transpose and their
 //! lanes marked invalid, so NaN never reaches the arithmetic and nothing branches on values.
 //!
@@ -127,7 +127,9 @@ pub(crate) struct ClassParams {
     /// Per component, [`packed_len`] floats: for column block b (columns 4b..4b+4), rows
     /// 0..4b+4, four values `P[i][4b..4b+4]` each (zero below the diagonal and past D).
     pub chol: Vec<f32>,
-    /// `ln pi_c + sum ln diag P_c - D/2 ln 2pi`, rounded to f32 once from f64.
+    /// `(ln pi_c + sum ln diag P_c - D/2 ln 2pi) log2 e`, rounded to f32 once from f64: the
+    /// component values are kept in base 2 (`log2 N`), so the log-sum-exp's range reduction is
+    /// exact.
     pub consts: Vec<f32>,
 }
 
@@ -253,7 +255,10 @@ impl Kernel {
                     }
                 }
                 let log_det: f64 = (0..d).map(|j| p[j * d + j].ln()).sum();
-                consts.push((g.weights()[c].ln() + log_det - half_log_2pi) as f32);
+                consts.push(
+                    ((g.weights()[c].ln() + log_det - half_log_2pi) * std::f64::consts::LOG2_E)
+                        as f32,
+                );
             }
             classes.push(ClassParams {
                 class: class as u32,
