@@ -1,6 +1,8 @@
-//! Batched f64 log-probabilities: one GEMM per component over all points, the way scikit-learn's
-//! `_estimate_log_gaussian_prob` does it. EM's E-step and the validation scoring of `fit` use it;
-//! [`Gmm::log_likelihood`] stays the plain per-point reference the tests hold everything to.
+//! Batched f64 log-probabilities: the products of all points with every component's
+//! precision-Cholesky factor as a few GEMMs, the way scikit-learn's `_estimate_log_gaussian_prob`
+//! does it, but skipping the factors' zero lower triangles. EM's E-step and the validation scoring
+//! of `fit` use it; [`Gmm::log_likelihood`] stays the plain per-point reference the tests hold
+//! everything to.
 
 use std::f64::consts::PI;
 
@@ -12,30 +14,38 @@ use super::Gmm;
 /// in cache while its norms are taken (the whole product of a 20000-point class was 122 MB).
 const BLOCK: usize = 512;
 
+/// Columns per strip of the factors. Column `j` of an upper-triangular factor has nonzeros in
+/// rows `0..=j` only, so the strip of columns `s..s + STRIP` needs the first `s + STRIP` point
+/// coordinates: at D = 51 the strips do 58% of the full product's work. Narrower strips skip
+/// more zeros but make more, smaller GEMMs (8 was the fastest of 8, 16, 24 at D = 51, k = 15:
+/// 1.48x the full product).
+const STRIP: usize = 8;
+
+/// Columns `s..e` of the factors, and how many leading coordinates (`e`) they read.
+fn strips(d: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..d).step_by(STRIP).map(move |s| (s, (s + STRIP).min(d)))
+}
+
 /// Matrices of the blocked E-step, kept across EM iterations (their shapes do not change within
 /// a run): allocating the product block zeroed every iteration cost page faults and memset
 /// (about 7% of a selection sweep). Every use overwrites what it reads.
+#[derive(Default)]
 pub(crate) struct Workspace {
-    stacked: DMatrix<f64>,
+    /// Per strip, the factors' columns `s..e` of every component side by side (`e x k (e - s)`).
+    stacked: Vec<DMatrix<f64>>,
     xb: DMatrix<f64>,
-    yb: DMatrix<f64>,
+    /// Per strip, a block of points times that strip (`rows x k (e - s)`).
+    yb: Vec<DMatrix<f64>>,
 }
 
-impl Default for Workspace {
-    fn default() -> Self {
-        let empty = || DMatrix::zeros(0, 0);
-        Self {
-            stacked: empty(),
-            xb: empty(),
-            yb: empty(),
-        }
-    }
-}
-
-/// `m`, reallocated only when it is not `r x c` already.
+/// `m`, reshaped to `r x c` when it is not already, in its own allocation where that is large
+/// enough: the values left are stale, but every use overwrites what it reads, and a fresh
+/// zeroed matrix for each EM run was page faults and memset (8% of a selection sweep).
 fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) -> &mut DMatrix<f64> {
     if m.shape() != (r, c) {
-        *m = DMatrix::zeros(r, c);
+        let mut v: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();
+        v.resize(r * c, 0.0);
+        *m = DMatrix::from_vec(r, c, v);
     }
     m
 }
@@ -48,31 +58,42 @@ pub(crate) fn weighted_log_prob(
     means: &DMatrix<f64>,
     precisions_chol: &[DMatrix<f64>],
 ) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(0, 0);
     weighted_log_prob_in(
         &mut Workspace::default(),
         x,
         weights,
         means,
         precisions_chol,
-    )
+        &mut out,
+    );
+    out
 }
 
-/// [`weighted_log_prob`] with the buffers of `ws`.
+/// [`weighted_log_prob`] with the buffers of `ws`, into `out` (made n x k; every value
+/// overwritten).
 pub(crate) fn weighted_log_prob_in(
     ws: &mut Workspace,
     x: &DMatrix<f64>,
     weights: &[f64],
     means: &DMatrix<f64>,
     precisions_chol: &[DMatrix<f64>],
-) -> DMatrix<f64> {
+    out: &mut DMatrix<f64>,
+) {
     let (n, d) = x.shape();
     let k = weights.len();
     let norm = -0.5 * d as f64 * (2.0 * PI).ln();
-    // y = x [P_1 .. P_k] - [mu_1 P_1 .. mu_k P_k], one GEMM per block of rows.
+    // y = x [P_1 .. P_k] - [mu_1 P_1 .. mu_k P_k], per block of rows one GEMM per strip.
     let Workspace { stacked, xb, yb } = ws;
-    let stacked = sized(stacked, d, k * d);
-    for (c, pc) in precisions_chol.iter().enumerate() {
-        stacked.columns_mut(c * d, d).copy_from(pc);
+    let n_strips = d.div_ceil(STRIP);
+    stacked.resize_with(n_strips, || DMatrix::zeros(0, 0));
+    yb.resize_with(n_strips, || DMatrix::zeros(0, 0));
+    for ((s, e), st) in strips(d).zip(stacked.iter_mut()) {
+        let st = sized(st, e, k * (e - s));
+        for (c, pc) in precisions_chol.iter().enumerate() {
+            st.columns_mut(c * (e - s), e - s)
+                .copy_from(&pc.view((0, s), (e, e - s)));
+        }
     }
     let shifts: Vec<Vec<f64>> = precisions_chol
         .iter()
@@ -85,30 +106,36 @@ pub(crate) fn weighted_log_prob_in(
         .map(|(pc, w)| w.ln() + norm + pc.diagonal().iter().map(|v| v.ln()).sum::<f64>())
         .collect();
     let rows = BLOCK.min(n);
-    // Owned, contiguous blocks (a partial last block is zero-padded): nalgebra's small-matrix
-    // product mis-indexes strided views.
+    // Owned, contiguous blocks: nalgebra's small-matrix product mis-indexes strided views (a
+    // leading-columns view is not strided). A partial last block leaves earlier rows in the
+    // block's tail; a product row depends on its own point only, and those rows are not read.
     let xb = sized(xb, rows, d);
-    let yb = sized(yb, rows, k * d);
-    let mut out = DMatrix::zeros(n, k);
+    for ((s, e), y) in strips(d).zip(yb.iter_mut()) {
+        sized(y, rows, k * (e - s));
+    }
+    let out = sized(out, n, k);
     let mut maha = vec![0.0; rows];
     for r0 in (0..n).step_by(rows) {
         let b = rows.min(n - r0);
-        if b < rows {
-            xb.fill(0.0);
-        }
         for j in 0..d {
             xb.column_mut(j).as_mut_slice()[..b]
                 .copy_from_slice(&x.column(j).as_slice()[r0..r0 + b]);
         }
-        xb.mul_to(stacked, yb);
-        let ys = yb.as_slice(); // column-major: column c*d + j is `rows` contiguous values
+        for ((_, e), (st, y)) in strips(d).zip(stacked.iter().zip(yb.iter_mut())) {
+            // The first e columns of the column-major block: contiguous, as an owned matrix.
+            xb.columns(0, e).mul_to(st, y);
+        }
         for c in 0..k {
             maha.fill(0.0);
-            for (j, &sj) in shifts[c].iter().enumerate() {
-                let col = &ys[(c * d + j) * rows..(c * d + j) * rows + b];
-                for (m, &v) in maha.iter_mut().zip(col) {
-                    let t = v - sj;
-                    *m += t * t;
+            for ((s, e), y) in strips(d).zip(yb.iter()) {
+                let w = e - s;
+                // column-major: column c w + jj of the strip is `rows` contiguous values
+                let ys = &y.as_slice()[c * w * rows..(c + 1) * w * rows];
+                for (col, &sj) in ys.chunks_exact(rows).zip(&shifts[c][s..e]) {
+                    for (m, &v) in maha.iter_mut().zip(&col[..b]) {
+                        let t = v - sj;
+                        *m += t * t;
+                    }
                 }
             }
             for (o, m) in out.column_mut(c).as_mut_slice()[r0..r0 + b]
@@ -119,7 +146,6 @@ pub(crate) fn weighted_log_prob_in(
             }
         }
     }
-    out
 }
 
 /// Each row's `ln sum_c exp(row_c)`, written over nothing: returns the n values.
@@ -157,14 +183,15 @@ mod tests {
 
     #[test]
     fn batched_equals_the_reference() {
-        // Whole blocks, a partial last block, and fewer rows than a block.
-        let g = crate::synthetic::random_model(5, 4, 7)
-            .gmm(0)
-            .unwrap()
-            .clone();
-        let d = g.dim();
+        // Whole blocks, a partial last block, and fewer rows than a block; one strip of columns,
+        // whole strips, and whole strips with a partial one.
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for n in [3, BLOCK, 2 * BLOCK + 76] {
+        for (classes, n) in [(4, 3), (4, BLOCK), (4, 2 * BLOCK + 76), (15, 40), (19, 300)] {
+            let g = crate::synthetic::random_model(classes, 4, 7)
+                .gmm(1)
+                .unwrap()
+                .clone();
+            let d = g.dim();
             let pts: Vec<f64> = (0..n * d).map(|_| rng.random_range(-6.0..6.0)).collect();
             let got = g.log_likelihood_rows(&DMatrix::from_row_slice(n, d, &pts));
             for (i, x) in pts.chunks(d).enumerate() {

@@ -6,6 +6,7 @@
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 
+use super::cholesky::precision_cholesky;
 use super::numpy_random::NumpyRandomState;
 use super::{batch, kmeans, Gmm};
 
@@ -130,26 +131,35 @@ fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Ru
     for (i, &l) in labels.iter().enumerate() {
         resp[(i, l)] = 1.0;
     }
-    let mut ws = Workspace::default();
-    let mut params = m_step_in(&mut ws, pts, &resp, s.reg_covar)?;
-    let mut lower_bound = f64::NEG_INFINITY;
-    for it in 1..=s.max_iter {
-        let prev = lower_bound;
-        let (log_prob_norm, resp) = e_step_in(&mut ws, &pts.x, &params);
-        params = m_step_in(&mut ws, pts, &resp, s.reg_covar)?;
-        lower_bound = log_prob_norm;
-        if (lower_bound - prev).abs() < s.tol {
-            return Ok((params, lower_bound, it, true));
+    // No rayon call below: the borrow cannot meet another run on this thread.
+    WORKSPACE.with_borrow_mut(|ws| {
+        let mut params = m_step_in(ws, pts, &resp, s.reg_covar)?;
+        let mut lower_bound = f64::NEG_INFINITY;
+        for it in 1..=s.max_iter {
+            let prev = lower_bound;
+            let log_prob_norm = e_step_in(ws, &pts.x, &params, &mut resp);
+            params = m_step_in(ws, pts, &resp, s.reg_covar)?;
+            lower_bound = log_prob_norm;
+            if (lower_bound - prev).abs() < s.tol {
+                return Ok((params, lower_bound, it, true));
+            }
         }
-    }
-    Ok((params, lower_bound, s.max_iter, false))
+        Ok((params, lower_bound, s.max_iter, false))
+    })
 }
 
-/// Buffers of one EM run, reused by every iteration (no per-iteration allocation of the large
-/// temporaries: that was page faults and memset).
+thread_local! {
+    /// The EM buffers of this thread, kept from run to run: a selection sweep makes thousands
+    /// of short runs, and fresh buffers for each were page faults and memset.
+    static WORKSPACE: std::cell::RefCell<Workspace> = std::cell::RefCell::default();
+}
+
+/// Buffers of EM runs, reused by every iteration and every run (no per-iteration allocation of
+/// the large temporaries).
 #[derive(Default)]
 struct Workspace {
     e_step: batch::Workspace,
+    resp_t: DMatrix<f64>,
     diff: Vec<f64>,
     weighted_t: Vec<f64>,
 }
@@ -157,21 +167,30 @@ struct Workspace {
 /// [`e_step_in`] with buffers of its own.
 #[cfg(test)]
 fn e_step(x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
-    e_step_in(&mut Workspace::default(), x, p)
+    let mut resp = DMatrix::zeros(0, 0);
+    let ll = e_step_in(&mut Workspace::default(), x, p, &mut resp);
+    (ll, resp)
 }
 
-/// E-step: mean of `ln p(x)` over the points, and the responsibilities `p(c | x)` (n x k).
-fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params) -> (f64, DMatrix<f64>) {
-    let mut w =
-        batch::weighted_log_prob_in(&mut ws.e_step, x, &p.weights, &p.means, &p.precisions_chol);
+/// E-step: mean of `ln p(x)` over the points; the responsibilities `p(c | x)` (n x k) into
+/// `resp`, whose buffer is reused from iteration to iteration.
+fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params, resp: &mut DMatrix<f64>) -> f64 {
+    batch::weighted_log_prob_in(
+        &mut ws.e_step,
+        x,
+        &p.weights,
+        &p.means,
+        &p.precisions_chol,
+        resp,
+    );
     let mut total = 0.0;
-    for mut row in w.row_iter_mut() {
+    for mut row in resp.row_iter_mut() {
         let m = row.max();
         let norm = m + row.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
         total += norm;
         row.apply(|v| *v = (*v - norm).exp());
     }
-    (total / x.nrows() as f64, w)
+    total / x.nrows() as f64
 }
 
 /// Responsibilities at or below this fraction of a component's largest are left out of its
@@ -201,8 +220,13 @@ fn m_step_in(
         .map(|c| c.sum() + 10.0 * f64::EPSILON)
         .collect();
     // A^T B as transpose + GEMM: nalgebra's tr_mul is dot products, several times slower than
-    // matrixmultiply's packed kernels at these sizes.
-    let mut means = resp.transpose() * x;
+    // matrixmultiply's packed kernels at these sizes. The transpose goes into a reused buffer.
+    if ws.resp_t.shape() != (k, n) {
+        ws.resp_t = DMatrix::zeros(k, n);
+    }
+    resp.transpose_to(&mut ws.resp_t);
+    let mut means = DMatrix::zeros(k, d);
+    ws.resp_t.mul_to(x, &mut means);
     for (c, mut row) in means.row_iter_mut().enumerate() {
         row /= nk[c];
     }
@@ -244,42 +268,14 @@ fn m_step_in(
         for i in 0..d {
             cov[(i, i)] += reg_covar;
         }
-        precisions_chol.push(
-            precision_cholesky(cov.clone()).ok_or(FitError::IllConditioned { component: c })?,
-        );
+        precisions_chol
+            .push(precision_cholesky(&cov).ok_or(FitError::IllConditioned { component: c })?);
     }
     Ok(Params {
         weights,
         means,
         precisions_chol,
     })
-}
-
-/// `P = (L^-1)^T` for `Sigma = L L^T`: upper triangular, `Sigma^-1 = P P^T`.
-fn precision_cholesky(cov: DMatrix<f64>) -> Option<DMatrix<f64>> {
-    let d = cov.nrows();
-    let l = nalgebra::Cholesky::new(cov)?.unpack();
-    // L^-1 column by column, forward substitution in axpy form over L's contiguous columns and
-    // only below the diagonal: nalgebra's general triangular solve divides at every element and
-    // works through the identity's zeros too, and was the M-step's largest cost.
-    let inv_diag: Vec<f64> = l.diagonal().iter().map(|v| 1.0 / v).collect();
-    let mut inv = DMatrix::zeros(d, d);
-    let ls = l.as_slice();
-    for (j, col) in inv.as_mut_slice().chunks_exact_mut(d).enumerate() {
-        // col holds b (the running sums) below the current row, then x.
-        col[j] = inv_diag[j];
-        for q in j..d {
-            if q > j {
-                col[q] = -col[q] * inv_diag[q];
-            }
-            let xq = col[q];
-            for (b, &lv) in col[q + 1..].iter_mut().zip(&ls[q * d + q + 1..(q + 1) * d]) {
-                *b += lv * xq;
-            }
-        }
-    }
-    let p = inv.transpose();
-    (p.iter().all(|v| v.is_finite()) && p.diagonal().iter().all(|&v| v > 0.0)).then_some(p)
 }
 
 fn to_gmm(p: &Params, d: usize) -> Result<Gmm, FitError> {
@@ -424,27 +420,9 @@ mod tests {
             });
             cov[(0, 0)] += 1e-6;
             cov[(1, 1)] += 1e-6;
-            let want = precision_cholesky(cov).unwrap();
+            let want = precision_cholesky(&cov).unwrap();
             let err = (&p.precisions_chol[c] - &want).abs().max() / want.abs().max();
             assert!(err < 1e-12, "component {c}: relative error {err}");
-        }
-    }
-
-    #[test]
-    fn precision_cholesky_inverts_the_covariance() {
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        for d in [1, 2, 7, 51] {
-            let a = DMatrix::from_fn(d, d, |_, _| rng.random_range(-1.0..1.0));
-            let cov = &a * a.transpose() + DMatrix::identity(d, d) * 0.1;
-            let p = precision_cholesky(cov.clone()).unwrap();
-            assert!(
-                (0..d).all(|i| (0..i).all(|j| p[(i, j)] == 0.0)),
-                "upper triangular"
-            );
-            let e = (p.transpose() * &cov * &p - DMatrix::identity(d, d))
-                .abs()
-                .max();
-            assert!(e < 1e-9, "d={d}: |P^T Sigma P - I| = {e}");
         }
     }
 
@@ -455,6 +433,18 @@ mod tests {
         let a = fit(&pts, 2, 3, &s).unwrap();
         let b = fit(&pts, 2, 3, &s).unwrap();
         assert_eq!(a.gmm, b.gmm);
+    }
+
+    #[test]
+    fn reused_buffers_leave_no_trace() {
+        // The thread's buffers change shape between fits (other n, k, and a partial row block)
+        // and keep stale values: a fit after others equals the same fit first.
+        let s = EmSettings::default();
+        let a = two_blobs(700);
+        let first = fit(&a, 2, 3, &s).unwrap();
+        fit(&two_blobs(1200), 2, 5, &s).unwrap();
+        fit(&two_blobs(90), 2, 2, &s).unwrap();
+        assert_eq!(fit(&a, 2, 3, &s).unwrap().gmm, first.gmm);
     }
 
     #[test]

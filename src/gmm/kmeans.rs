@@ -88,8 +88,9 @@ pub fn labels(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) 
     let mut sums = vec![0.0; k * dim];
     let mut counts = vec![0usize; k];
     let mut strict = false;
+    let mut bufs = AssignBuffers::new(n, dim, k);
     for _ in 0..MAX_ITER {
-        let changed = assign(&x, &centres, &mut labels);
+        let changed = assign(&x, &centres, &mut labels, &mut bufs);
         sums.iter_mut().for_each(|s| *s = 0.0);
         counts.iter_mut().for_each(|c| *c = 0);
         for (i, &l) in labels.iter().enumerate() {
@@ -119,21 +120,41 @@ pub fn labels(points: &[f64], dim: usize, k: usize, rng: &mut NumpyRandomState) 
         }
     }
     if !strict {
-        assign(&x, &centres, &mut labels);
+        assign(&x, &centres, &mut labels, &mut bufs);
     }
     labels
+}
+
+/// The centres transposed and the products of [`assign`], reused by every Lloyd iteration.
+struct AssignBuffers {
+    /// `dim x k`, one centre per column.
+    ct: DMatrix<f64>,
+    /// `n x k`, column-major.
+    g: DMatrix<f64>,
+    norms: Vec<f64>,
+}
+
+impl AssignBuffers {
+    fn new(n: usize, dim: usize, k: usize) -> Self {
+        Self {
+            ct: DMatrix::zeros(dim, k),
+            g: DMatrix::zeros(n, k),
+            norms: vec![0.0; k],
+        }
+    }
 }
 
 /// Nearest centre for every row (first on ties); returns whether any label changed. Distances as
 /// scikit-learn's Lloyd computes them, `|c|^2 - 2 x.c` (|x|^2 does not change the argmin), the
 /// products in one GEMM.
-fn assign(x: &DMatrix<f64>, centres: &[f64], labels: &mut [usize]) -> bool {
-    let (n, dim) = x.shape();
-    let k = centres.len() / dim;
-    let c = DMatrix::from_row_slice(k, dim, centres);
-    let norms: Vec<f64> = c.row_iter().map(|r| r.norm_squared()).collect();
-    let g = x * c.transpose(); // n x k, column-major
-    let gs = g.as_slice();
+fn assign(x: &DMatrix<f64>, centres: &[f64], labels: &mut [usize], b: &mut AssignBuffers) -> bool {
+    let n = x.nrows();
+    b.ct.as_mut_slice().copy_from_slice(centres);
+    for (norm, c) in b.norms.iter_mut().zip(b.ct.column_iter()) {
+        *norm = c.norm_squared();
+    }
+    x.mul_to(&b.ct, &mut b.g);
+    let (gs, norms) = (b.g.as_slice(), &b.norms);
     let mut changed = false;
     for (i, l) in labels.iter_mut().enumerate() {
         let mut best = (0, f64::INFINITY);

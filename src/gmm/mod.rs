@@ -6,6 +6,7 @@
 //! `log N(x; mu, Sigma) = -0.5 * (d ln 2pi + |(x - mu) P|^2) + sum(ln diag P)`.
 
 mod batch;
+mod cholesky;
 pub mod em;
 pub mod kmeans;
 mod numpy_random;
