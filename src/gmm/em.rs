@@ -248,18 +248,27 @@ fn m_step_in(
         rows.extend((0..n).filter(|&i| r[i] > cut));
         let m = rows.len();
         // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point: both
-        // written contiguously, into the run's reused buffers.
+        // written contiguously, into the run's reused buffers, sized first (pushing element by
+        // element through `extend` was a tenth of a selection sweep).
         let mut buf = std::mem::take(&mut ws.diff);
-        buf.clear();
-        for (xcol, &mu_j) in x.as_slice().chunks_exact(n).zip(&mu) {
-            buf.extend(rows.iter().map(|&i| xcol[i] - mu_j));
+        buf.resize(m * d, 0.0);
+        for ((dst, xcol), &mu_j) in buf
+            .chunks_exact_mut(m)
+            .zip(x.as_slice().chunks_exact(n))
+            .zip(&mu)
+        {
+            for (v, &i) in dst.iter_mut().zip(&rows) {
+                *v = xcol[i] - mu_j;
+            }
         }
         let diff = DMatrix::from_vec(m, d, buf);
         let mut buf = std::mem::take(&mut ws.weighted_t);
-        buf.clear();
-        for &i in &rows {
-            let xcol = &pts.xt.as_slice()[i * d..(i + 1) * d];
-            buf.extend(xcol.iter().zip(&mu).map(|(&xv, &mu_j)| r[i] * (xv - mu_j)));
+        buf.resize(d * m, 0.0);
+        for (dst, &i) in buf.chunks_exact_mut(d).zip(&rows) {
+            let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
+            for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(&mu) {
+                *v = r[i] * (xv - mu_j);
+            }
         }
         let weighted_t = DMatrix::from_vec(d, m, buf);
         weighted_t.mul_to(&diff, &mut cov);
