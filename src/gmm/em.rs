@@ -150,7 +150,8 @@ fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Ru
 
 thread_local! {
     /// The EM buffers of this thread, kept from run to run: a selection sweep makes thousands
-    /// of short runs, and fresh buffers for each were page faults and memset.
+    /// of short runs, and fresh buffers for each were page faults and memset. Held until the
+    /// thread exits: a few times the largest fit set the thread has fitted.
     static WORKSPACE: std::cell::RefCell<Workspace> = std::cell::RefCell::default();
 }
 
@@ -183,12 +184,16 @@ fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params, resp: &mut DMatri
         &p.precisions_chol,
         resp,
     );
+    // Per point: ln sum_c exp(w_c) shifted by the largest w, then p(c | x) = exp(w_c - m) / sum
+    // from the same exponentials (scikit-learn takes exp(w_c - norm) anew: the same values to
+    // an ulp, for half the exp calls).
     let mut total = 0.0;
     for mut row in resp.row_iter_mut() {
         let m = row.max();
-        let norm = m + row.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
-        total += norm;
-        row.apply(|v| *v = (*v - norm).exp());
+        row.apply(|v| *v = (*v - m).exp());
+        let sum = row.sum();
+        total += m + sum.ln();
+        row /= sum;
     }
     total / x.nrows() as f64
 }
