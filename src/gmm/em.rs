@@ -108,12 +108,17 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
         let run = run?; // the first start's error first, as in a sequential loop
         if best
             .as_ref()
-            .is_none_or(|b| run.1 > b.1 || b.1 == f64::NEG_INFINITY)
+            .is_none_or(|b| run.lower_bound > b.lower_bound || b.lower_bound == f64::NEG_INFINITY)
         {
             best = Some(run);
         }
     }
-    let (params, lower_bound, n_iter, converged) = best.expect("n_init >= 1");
+    let Run {
+        params,
+        lower_bound,
+        n_iter,
+        converged,
+    } = best.expect("n_init >= 1");
     Ok(FitReport {
         gmm: to_gmm(&params, dim)?,
         lower_bound,
@@ -122,8 +127,13 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
     })
 }
 
-/// One EM run's parameters, lower bound, iterations and whether it converged.
-type Run = (Params, f64, usize, bool);
+/// One EM run: its parameters and how it went (as in [`FitReport`]).
+struct Run {
+    params: Params,
+    lower_bound: f64,
+    n_iter: usize,
+    converged: bool,
+}
 
 /// EM from one k-means start until the lower bound changes by less than `tol`.
 fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Run, FitError> {
@@ -141,10 +151,20 @@ fn run_em(pts: &Points, labels: &[usize], k: usize, s: &EmSettings) -> Result<Ru
             params = m_step_in(ws, pts, &resp, s.reg_covar)?;
             lower_bound = log_prob_norm;
             if (lower_bound - prev).abs() < s.tol {
-                return Ok((params, lower_bound, it, true));
+                return Ok(Run {
+                    params,
+                    lower_bound,
+                    n_iter: it,
+                    converged: true,
+                });
             }
         }
-        Ok((params, lower_bound, s.max_iter, false))
+        Ok(Run {
+            params,
+            lower_bound,
+            n_iter: s.max_iter,
+            converged: false,
+        })
     })
 }
 
@@ -160,7 +180,6 @@ thread_local! {
 #[derive(Default)]
 struct Workspace {
     e_step: batch::Workspace,
-    resp_t: DMatrix<f64>,
     diff: Vec<f64>,
     weighted_t: Vec<f64>,
 }
@@ -224,17 +243,16 @@ fn m_step_in(
         .column_iter()
         .map(|c| c.sum() + 10.0 * f64::EPSILON)
         .collect();
-    // A^T B as transpose + GEMM: nalgebra's tr_mul is dot products, several times slower than
-    // matrixmultiply's packed kernels at these sizes. The transpose goes into a reused buffer.
-    if ws.resp_t.shape() != (k, n) {
-        ws.resp_t = DMatrix::zeros(k, n);
+    // The means transposed, x^T resp, from the points stored transposed: a GEMM (nalgebra's
+    // tr_mul is dot products, several times slower than matrixmultiply's packed kernels), and
+    // for k <= 5, where nalgebra multiplies column by column, axpys over whole points. (As
+    // resp^T x, k <= 5 made that fallback run axpys of length k.)
+    let mut means_t = DMatrix::zeros(d, k);
+    pts.xt.mul_to(resp, &mut means_t);
+    for (c, mut col) in means_t.column_iter_mut().enumerate() {
+        col /= nk[c];
     }
-    resp.transpose_to(&mut ws.resp_t);
-    let mut means = DMatrix::zeros(k, d);
-    ws.resp_t.mul_to(x, &mut means);
-    for (c, mut row) in means.row_iter_mut().enumerate() {
-        row /= nk[c];
-    }
+    let means = means_t.transpose();
     let total: f64 = nk.iter().sum();
     let weights = nk.iter().map(|v| v / total).collect();
     let mut precisions_chol = Vec::with_capacity(k);
