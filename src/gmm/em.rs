@@ -221,6 +221,10 @@ fn e_step_in(ws: &mut Workspace, x: &DMatrix<f64>, p: &Params, resp: &mut DMatri
 /// covariance.
 const NEGLIGIBLE: f64 = 1e-20;
 
+/// Points per block of the M-step's covariances: a block in both layouts (2 x 512 x 51 x 8 B)
+/// and fifteen 51 x 51 accumulators stay within L2.
+const COV_BLOCK: usize = 512;
+
 /// [`m_step_in`] with buffers of its own.
 #[cfg(test)]
 fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, FitError> {
@@ -255,47 +259,62 @@ fn m_step_in(
     let means = means_t.transpose();
     let total: f64 = nk.iter().sum();
     let weights = nk.iter().map(|v| v / total).collect();
+    // Only the points a component owns a share of: a point whose responsibility is at most
+    // NEGLIGIBLE times the component's largest weighs at most that much in the weighted
+    // covariance (tested against the dense sum), and with separated components most points are
+    // far below it. Relative, so a dying component (all responsibilities tiny) keeps the points
+    // that still shape it, as scikit-learn's sum does.
+    let cuts: Vec<f64> = resp
+        .column_iter()
+        .map(|r| NEGLIGIBLE * r.iter().copied().fold(0.0, f64::max))
+        .collect();
+    // Each component's weighted scatter, accumulated over blocks of points: a block stays in
+    // cache while every component takes its share. (Component by component over all points
+    // streamed a 20000-point fit set, 8 MB in each layout, from memory k times per M-step: a
+    // quarter of such a fit.)
+    let mut covs = vec![DMatrix::zeros(d, d); k];
+    let mut rows = Vec::with_capacity(COV_BLOCK.min(n));
+    for r0 in (0..n).step_by(COV_BLOCK) {
+        let block = r0..(r0 + COV_BLOCK).min(n);
+        for (c, cov) in covs.iter_mut().enumerate() {
+            let r = &resp.as_slice()[c * n..(c + 1) * n];
+            let mu = &means_t.as_slice()[c * d..(c + 1) * d];
+            rows.clear();
+            rows.extend(block.clone().filter(|&i| r[i] > cuts[c]));
+            let m = rows.len();
+            if m == 0 {
+                continue;
+            }
+            // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point:
+            // both written contiguously, into reused buffers sized first (pushing element by
+            // element through `extend` was most of the M-step's own time).
+            let mut buf = std::mem::take(&mut ws.diff);
+            buf.resize(m * d, 0.0);
+            for ((dst, xcol), &mu_j) in buf
+                .chunks_exact_mut(m)
+                .zip(x.as_slice().chunks_exact(n))
+                .zip(mu)
+            {
+                for (v, &i) in dst.iter_mut().zip(&rows) {
+                    *v = xcol[i] - mu_j;
+                }
+            }
+            let diff = DMatrix::from_vec(m, d, buf);
+            let mut buf = std::mem::take(&mut ws.weighted_t);
+            buf.resize(d * m, 0.0);
+            for (dst, &i) in buf.chunks_exact_mut(d).zip(&rows) {
+                let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
+                for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(mu) {
+                    *v = r[i] * (xv - mu_j);
+                }
+            }
+            let weighted_t = DMatrix::from_vec(d, m, buf);
+            cov.gemm(1.0, &weighted_t, &diff, 1.0);
+            (ws.diff, ws.weighted_t) = (diff.data.into(), weighted_t.data.into());
+        }
+    }
     let mut precisions_chol = Vec::with_capacity(k);
-    let mut cov = DMatrix::zeros(d, d);
-    let mut rows = Vec::with_capacity(n);
-    for (c, &nk_c) in nk.iter().enumerate() {
-        let r = &resp.as_slice()[c * n..(c + 1) * n];
-        let mu: Vec<f64> = means.row(c).iter().copied().collect();
-        // Only the points this component owns a share of: a point whose responsibility is at
-        // most NEGLIGIBLE times the component's largest weighs at most that much in the
-        // weighted covariance (tested against the dense sum), and with separated components
-        // most points are far below it. Relative, so a dying component (all responsibilities
-        // tiny) keeps the points that still shape it, as scikit-learn's sum does.
-        let cut = NEGLIGIBLE * r.iter().copied().fold(0.0, f64::max);
-        rows.clear();
-        rows.extend((0..n).filter(|&i| r[i] > cut));
-        let m = rows.len();
-        // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point: both
-        // written contiguously, into the run's reused buffers, sized first (pushing element by
-        // element through `extend` was a tenth of a selection sweep).
-        let mut buf = std::mem::take(&mut ws.diff);
-        buf.resize(m * d, 0.0);
-        for ((dst, xcol), &mu_j) in buf
-            .chunks_exact_mut(m)
-            .zip(x.as_slice().chunks_exact(n))
-            .zip(&mu)
-        {
-            for (v, &i) in dst.iter_mut().zip(&rows) {
-                *v = xcol[i] - mu_j;
-            }
-        }
-        let diff = DMatrix::from_vec(m, d, buf);
-        let mut buf = std::mem::take(&mut ws.weighted_t);
-        buf.resize(d * m, 0.0);
-        for (dst, &i) in buf.chunks_exact_mut(d).zip(&rows) {
-            let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
-            for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(&mu) {
-                *v = r[i] * (xv - mu_j);
-            }
-        }
-        let weighted_t = DMatrix::from_vec(d, m, buf);
-        weighted_t.mul_to(&diff, &mut cov);
-        (ws.diff, ws.weighted_t) = (diff.data.into(), weighted_t.data.into());
+    for (c, (mut cov, &nk_c)) in covs.into_iter().zip(&nk).enumerate() {
         cov /= nk_c;
         for i in 0..d {
             cov[(i, i)] += reg_covar;
@@ -416,11 +435,18 @@ mod tests {
     #[test]
     fn negligible_responsibilities_change_nothing_measurable() {
         // Two blobs, responsibilities exact for one and down to 1e-30 for the other: the M-step
-        // that skips the negligible ones against the dense weighted sum written out here.
-        let pts = two_blobs(400);
-        let x = DMatrix::from_row_slice(400, 2, &pts);
-        let mut resp = DMatrix::zeros(400, 2);
-        for i in 0..400 {
+        // that skips the negligible ones against the dense weighted sum written out here; one
+        // block of points, and whole blocks with a partial one.
+        for n in [400, 2 * COV_BLOCK + 76] {
+            check_against_the_dense_sum(n);
+        }
+    }
+
+    fn check_against_the_dense_sum(n: usize) {
+        let pts = two_blobs(n);
+        let x = DMatrix::from_row_slice(n, 2, &pts);
+        let mut resp = DMatrix::zeros(n, 2);
+        for i in 0..n {
             let far = if i % 4 == 0 {
                 1e-30
             } else {
@@ -431,7 +457,7 @@ mod tests {
             resp[(i, 1 - own)] = far;
         }
         // A third, dying component: every responsibility tiny, but their relative sizes shape it.
-        let resp = DMatrix::from_fn(400, 3, |i, c| {
+        let resp = DMatrix::from_fn(n, 3, |i, c| {
             if c < 2 {
                 resp[(i, c)]
             } else {
@@ -442,10 +468,10 @@ mod tests {
         for c in 0..3 {
             let nk: f64 = resp.column(c).sum() + 10.0 * f64::EPSILON;
             let mu: Vec<f64> = (0..2)
-                .map(|j| (0..400).map(|i| resp[(i, c)] * x[(i, j)]).sum::<f64>() / nk)
+                .map(|j| (0..n).map(|i| resp[(i, c)] * x[(i, j)]).sum::<f64>() / nk)
                 .collect();
             let mut cov = DMatrix::from_fn(2, 2, |a, b| {
-                (0..400)
+                (0..n)
                     .map(|i| resp[(i, c)] * (x[(i, a)] - mu[a]) * (x[(i, b)] - mu[b]))
                     .sum::<f64>()
                     / nk
@@ -454,7 +480,7 @@ mod tests {
             cov[(1, 1)] += 1e-6;
             let want = precision_cholesky(&cov).unwrap();
             let err = (&p.precisions_chol[c] - &want).abs().max() / want.abs().max();
-            assert!(err < 1e-12, "component {c}: relative error {err}");
+            assert!(err < 1e-12, "n = {n}, component {c}: relative error {err}");
         }
     }
 
