@@ -26,9 +26,9 @@ fn strips(d: usize) -> impl Iterator<Item = (usize, usize)> {
     (0..d).step_by(STRIP).map(move |s| (s, (s + STRIP).min(d)))
 }
 
-/// Matrices of the blocked E-step, kept across EM iterations (their shapes do not change within
-/// a run): allocating the product block zeroed every iteration cost page faults and memset
-/// (about 7% of a selection sweep). Every use overwrites what it reads.
+/// Matrices of the blocked E-step, kept across EM iterations and runs (reshaped by [`sized`]
+/// when a run's shapes differ): allocating the product block zeroed every iteration cost page
+/// faults and memset (about 7% of a selection sweep). Every use overwrites what it reads.
 #[derive(Default)]
 pub(crate) struct Workspace {
     /// Per strip, the factors' columns `s..e` of every component side by side (`e x k (e - s)`).
