@@ -10,9 +10,12 @@ use nalgebra::DMatrix;
 
 use super::Gmm;
 
-/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays a few megabytes and
-/// in cache while its norms are taken (the whole product of a 20000-point class was 122 MB).
-const BLOCK: usize = 512;
+/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays in L2 while its
+/// norms are taken (the whole product of a 20000-point class was 122 MB; at k = 15, D = 51, 256
+/// rows are 1.6 MB and 512 rows 3.1 MB: 20000 points fitted 15% faster in blocks of 256). Sets
+/// of up to two blocks are one block: there the GEMM calls' fixed cost weighs more (the
+/// 400-point sets of the selection sweep).
+const BLOCK: usize = 256;
 
 /// Columns per strip of the factors. Column `j` of an upper-triangular factor has nonzeros in
 /// rows `0..=j` only, so the strip of columns `s..s + STRIP` needs the first `s + STRIP` point
@@ -105,7 +108,7 @@ pub(crate) fn weighted_log_prob_in(
         .zip(weights)
         .map(|(pc, w)| w.ln() + norm + pc.diagonal().iter().map(|v| v.ln()).sum::<f64>())
         .collect();
-    let rows = BLOCK.min(n);
+    let rows = if n <= 2 * BLOCK { n } else { BLOCK };
     // Owned, contiguous blocks: nalgebra's small-matrix product mis-indexes strided views (a
     // leading-columns view is not strided). A partial last block leaves earlier rows in the
     // block's tail; a product row depends on its own point only, and those rows are not read.
