@@ -44,7 +44,7 @@ pub(crate) struct Workspace {
 /// `m`, reshaped to `r x c` when it is not already, in its own allocation where that is large
 /// enough: the values left are stale, but every use overwrites what it reads, and a fresh
 /// zeroed matrix for each EM run was page faults and memset (8% of a selection sweep).
-fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) -> &mut DMatrix<f64> {
+pub(super) fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) -> &mut DMatrix<f64> {
     if m.shape() != (r, c) {
         let mut v: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();
         v.resize(r * c, 0.0);

@@ -180,8 +180,8 @@ thread_local! {
 #[derive(Default)]
 struct Workspace {
     e_step: batch::Workspace,
-    diff: Vec<f64>,
-    weighted_t: Vec<f64>,
+    diff: DMatrix<f64>,
+    weighted_t: DMatrix<f64>,
 }
 
 /// [`e_step_in`] with buffers of its own.
@@ -287,10 +287,11 @@ fn m_step_in(
             }
             // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point:
             // both written contiguously, into reused buffers sized first (pushing element by
-            // element through `extend` was most of the M-step's own time).
-            let mut buf = std::mem::take(&mut ws.diff);
-            buf.resize(m * d, 0.0);
-            for ((dst, xcol), &mu_j) in buf
+            // element through `extend` was most of the M-step's own time). Every value is
+            // overwritten.
+            let diff = batch::sized(&mut ws.diff, m, d);
+            for ((dst, xcol), &mu_j) in diff
+                .as_mut_slice()
                 .chunks_exact_mut(m)
                 .zip(x.as_slice().chunks_exact(n))
                 .zip(mu)
@@ -299,18 +300,14 @@ fn m_step_in(
                     *v = xcol[i] - mu_j;
                 }
             }
-            let diff = DMatrix::from_vec(m, d, buf);
-            let mut buf = std::mem::take(&mut ws.weighted_t);
-            buf.resize(d * m, 0.0);
-            for (dst, &i) in buf.chunks_exact_mut(d).zip(&rows) {
+            let weighted_t = batch::sized(&mut ws.weighted_t, d, m);
+            for (dst, &i) in weighted_t.as_mut_slice().chunks_exact_mut(d).zip(&rows) {
                 let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
                 for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(mu) {
                     *v = r[i] * (xv - mu_j);
                 }
             }
-            let weighted_t = DMatrix::from_vec(d, m, buf);
-            cov.gemm(1.0, &weighted_t, &diff, 1.0);
-            (ws.diff, ws.weighted_t) = (diff.data.into(), weighted_t.data.into());
+            cov.gemm(1.0, weighted_t, diff, 1.0);
         }
     }
     let mut precisions_chol = Vec::with_capacity(k);
