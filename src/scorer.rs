@@ -236,6 +236,7 @@ fn score_rows(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::Partial;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -304,16 +305,35 @@ mod tests {
                 (21, 2, 20, 9),
                 (6, 2, 5, 33),
             ] {
-                within_bound(isa, d, k, classes, n);
+                within_bound(isa, d, k, classes, n, false);
             }
         }
     }
 
-    fn within_bound(isa: Isa, d: usize, k: usize, classes: usize, n: usize) {
+    #[test]
+    fn partial_tiles_as_quads_are_within_the_bound() {
+        // With the component-lane path kept to frames without a whole tile, a partial tile of
+        // up to a quad's detections rides with the whole tiles (100 and 33 rows on AVX-512, 50
+        // and 17 with 8 lanes), a last column block of 3 (D = 7) among them.
+        for isa in isas() {
+            let l = isa.lanes();
+            for (d, k, classes) in [(51, 5, 50), (16, 15, 15), (7, 3, 6)] {
+                for n in [6 * l + l / 4, 2 * l + 1] {
+                    within_bound(isa, d, k, classes, n, true);
+                }
+            }
+        }
+    }
+
+    fn within_bound(isa: Isa, d: usize, k: usize, classes: usize, n: usize, quads: bool) {
         {
             let model = random_model(d, k, classes, d as u64);
             let mut scorer = Scorer::with_isa(&model, isa).unwrap();
             assert_eq!(scorer.isa(), isa);
+            if quads {
+                scorer.kernel.leftover.only_without_whole_tiles();
+                assert_eq!(scorer.kernel.partial(n), Partial::Quad, "{isa:?} n={n}");
+            }
             let mut rng = ChaCha8Rng::seed_from_u64(1);
             // Near the clusters, and far away (spread 1..50).
             let rows: Vec<f64> = (0..n * d)
@@ -391,26 +411,39 @@ mod tests {
     fn partial_tiles_score_as_they_do_inside_whole_ones() {
         // A 128-row frame is whole tiles on every instruction set; the heads of it (1..40 rows)
         // end in a partial tile, which takes the component-lane path up to the kernel's
-        // limits (asserted to be taken here) and the detection-lane path above them.
+        // limits, else rides as quads with the whole tiles, else is a tile of its own (each
+        // asserted to be taken here); then again with the component-lane path kept to frames
+        // without a whole tile.
         let model = random_model(16, 5, 15, 4);
         let x = near_anchors(128, &mut ChaCha8Rng::seed_from_u64(6));
         for isa in isas() {
-            let mut s = Scorer::with_isa(&model, isa).unwrap();
             let lanes = isa.lanes();
-            let across = &s.kernel.leftover;
-            assert!(
-                [1, 3, lanes + 1, lanes + 3]
-                    .iter()
-                    .all(|&m| across.takes(m)),
-                "{isa:?}"
-            );
-            let mut all = vec![Verdict::default(); 128];
-            s.score(&x, &mut all, None).unwrap();
-            for n in 1..=40 {
-                let mut few = vec![Verdict::default(); n];
-                s.score(&x[..n * 16], &mut few, None).unwrap();
-                assert!(few.iter().all(|v| v.valid()));
-                assert_same_verdicts(&all[..n], &few, &format!("{isa:?} n={n}"));
+            for quads in [false, true] {
+                let mut s = Scorer::with_isa(&model, isa).unwrap();
+                if quads {
+                    s.kernel.leftover.only_without_whole_tiles();
+                }
+                let path = |m: usize| s.kernel.partial(m);
+                assert_eq!(path(1), Partial::ComponentLanes, "{isa:?}");
+                assert_eq!(path(2 * lanes), Partial::None, "{isa:?}");
+                assert_eq!(path(2 * lanes - 1), Partial::Tile, "{isa:?}");
+                let after_whole = [lanes + 1, lanes + lanes / 4, 2 * lanes + 1];
+                for m in after_whole {
+                    let want = if quads {
+                        Partial::Quad
+                    } else {
+                        Partial::ComponentLanes
+                    };
+                    assert_eq!(path(m), want, "{isa:?} m={m}");
+                }
+                let mut all = vec![Verdict::default(); 128];
+                s.score(&x, &mut all, None).unwrap();
+                for n in 1..=40 {
+                    let mut few = vec![Verdict::default(); n];
+                    s.score(&x[..n * 16], &mut few, None).unwrap();
+                    assert!(few.iter().all(|v| v.valid()));
+                    assert_same_verdicts(&all[..n], &few, &format!("{isa:?} n={n} {quads}"));
+                }
             }
         }
     }

@@ -11,8 +11,8 @@ pub(crate) struct Avx2;
 
 // SAFETY (every block in this impl): an `Avx2` value is only used from `score_chunk`, which runs
 // only after `Kernel::with_isa` verified AVX2 and FMA at run time; loads and stores take slices
-// of at least 8 floats (`&a[..8]` checks), and `gather` asserts that the last lane it reads
-// is inside its slice.
+// of at least 8 floats (`&a[..8]` checks; `splat4` 4), and `gather` asserts that the last lane
+// it reads is inside its slice.
 impl Simd for Avx2 {
     const L: usize = 8;
     type V = __m256;
@@ -87,6 +87,11 @@ impl Simd for Avx2 {
         // Both floats as one 64-bit pattern, broadcast.
         let pair = u64::from(a[0].to_bits()) | (u64::from(a[1].to_bits()) << 32);
         unsafe { _mm256_castpd_ps(_mm256_set1_pd(f64::from_bits(pair))) }
+    }
+    #[inline(always)]
+    fn splat4(self, a: &[f32]) -> __m256 {
+        let a = &a[..4];
+        unsafe { _mm256_broadcast_ps(&_mm_loadu_ps(a.as_ptr())) }
     }
     #[inline(always)]
     fn sum_quarters(self, v: __m256) -> __m256 {

@@ -11,8 +11,8 @@ pub(crate) struct Avx512;
 
 // SAFETY (every block in this impl): an `Avx512` value is only used from `score_chunk`, which runs
 // only after `Kernel::with_isa` verified AVX-512F at run time; loads and stores take slices
-// of at least 16 floats (`&a[..16]` checks), and `gather` asserts that the last lane it reads
-// is inside its slice.
+// of at least 16 floats (`&a[..16]` checks; `splat_group` 4), and `gather` asserts that the
+// last lane it reads is inside its slice.
 impl Simd for Avx512 {
     const L: usize = 16;
     type V = __m512;
@@ -90,6 +90,10 @@ impl Simd for Avx512 {
     fn splat_group(self, a: &[f32]) -> __m512 {
         let a = &a[..4];
         unsafe { _mm512_broadcast_f32x4(_mm_loadu_ps(a.as_ptr())) }
+    }
+    #[inline(always)]
+    fn splat4(self, a: &[f32]) -> __m512 {
+        self.splat_group(a) // four components per group here, so the same broadcast
     }
     #[inline(always)]
     fn sum_quarters(self, v: __m512) -> __m512 {

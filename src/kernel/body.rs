@@ -2,7 +2,7 @@
 //! token; its `#[target_feature]` entry point inlines this body so every primitive compiles to
 //! that instruction set. Nothing here branches on logit values.
 
-use super::{leftover, packed_len, Kernel};
+use super::{leftover, packed_len, Kernel, Partial};
 
 /// The primitives the body needs, on vectors of `L` f32 lanes.
 pub(crate) trait Simd: Copy {
@@ -38,6 +38,9 @@ pub(crate) trait Simd: Copy {
     /// Every lane `c (L / 4) + q` is the sum over the four `c` of those lanes: the four column
     /// shares of each component of a `leftover::Params` group.
     fn sum_quarters(self, v: Self::V) -> Self::V;
+    /// Lane `j` is `a[j % 4]`: one packed row of a column block (four columns) for every
+    /// detection of a quad (see `spread_quad`).
+    fn splat4(self, a: &[f32]) -> Self::V;
     /// Lane `j` is `a[j * stride]` for `j < lanes`, 0 past them: one column of `lanes` rows.
     fn gather(self, a: &[f32], stride: usize, lanes: usize) -> Self::V;
 }
@@ -100,8 +103,11 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     let l = S::L;
     let (dim, dp) = (k.dim, k.dp);
     let tiles = m.div_ceil(l);
-    // The partial tile goes to the component-lane path when that is cheaper.
-    let lane_tiles = if k.leftover.takes(m) { m / l } else { tiles };
+    let partial = k.partial(m);
+    let lane_tiles = match partial {
+        Partial::None | Partial::Tile => tiles,
+        Partial::ComponentLanes | Partial::Quad => m / l,
+    };
     let Kernel {
         classes,
         leftover: across,
@@ -141,9 +147,13 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     }
 
     let span = dp * l;
-    if lane_tiles < tiles {
-        let tile = &sc.xt[lane_tiles * span..tiles * span];
-        leftover::score(s, across, tile, m % l, &mut sc.d, &mut sc.leftover);
+    let tile = &sc.xt[lane_tiles * span..tiles * span];
+    match partial {
+        Partial::ComponentLanes => {
+            leftover::score(s, across, tile, m % l, &mut sc.d, &mut sc.leftover)
+        }
+        Partial::Quad => spread_quad(tile, l, &mut sc.quad),
+        Partial::None | Partial::Tile => {}
     }
 
     // Groups of up to six tiles where the registers allow it (32 on AVX-512: 24 accumulators,
@@ -151,28 +161,36 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     // broadcasts, the column blocks' set-up and the factor's trip through L1 over more FMAs.
     let widest = if S::L == 16 { 6 } else { 2 };
     let plen = packed_len(dp);
+    let quad_len = if partial == Partial::Quad { span } else { 0 };
     for (slot, cls) in classes.iter().enumerate() {
         // Component-major: the component's factor stays in L1 while every group streams.
         for c in 0..cls.k {
             let mu = &cls.means[c * dp..(c + 1) * dp];
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
-            for (t, g) in even_groups(lane_tiles, widest) {
+            for (i, (t, g)) in even_groups(lane_tiles, widest).enumerate() {
                 let x = &sc.xt[t * span..(t + g) * span];
-                let d = &mut sc.d[..g * span];
+                // The partial tile's quad rides with the first group.
+                let xq = &sc.quad[..if i == 0 { quad_len } else { 0 }];
+                let d = &mut sc.d[..(g + 1) * span];
+                let mut qn = s.splat(0.0);
                 let norms: [S::V; 6] = match g {
-                    6 => squared_norms::<S, 6>(s, x, mu, d, p, dim),
-                    5 => pad(squared_norms::<S, 5>(s, x, mu, d, p, dim)),
-                    4 => pad(squared_norms::<S, 4>(s, x, mu, d, p, dim)),
-                    3 => pad(squared_norms::<S, 3>(s, x, mu, d, p, dim)),
-                    2 => pad(squared_norms::<S, 2>(s, x, mu, d, p, dim)),
-                    _ => pad(squared_norms::<S, 1>(s, x, mu, d, p, dim)),
+                    6 => with_quad::<S, 6>(s, x, xq, mu, d, p, dim, &mut qn),
+                    5 => pad(with_quad::<S, 5>(s, x, xq, mu, d, p, dim, &mut qn)),
+                    4 => pad(with_quad::<S, 4>(s, x, xq, mu, d, p, dim, &mut qn)),
+                    3 => pad(with_quad::<S, 3>(s, x, xq, mu, d, p, dim, &mut qn)),
+                    2 => pad(with_quad::<S, 2>(s, x, xq, mu, d, p, dim, &mut qn)),
+                    _ => pad(with_quad::<S, 1>(s, x, xq, mu, d, p, dim, &mut qn)),
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(
                         s.fma(*n, s.splat(NEG_HALF_LOG2_E), cst),
                         &mut sc.comp[((t + j) * *k_max + c) * l..],
                     );
+                }
+                if !xq.is_empty() {
+                    let out = &mut sc.leftover[(slot * *k_max + c) * l..][..l / 4];
+                    quad_values(s, qn, cls.consts[c], out);
                 }
             }
         }
@@ -230,30 +248,80 @@ fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 6] {
     std::array::from_fn(|j| v[j.min(T - 1)])
 }
 
-/// `|(x - mu) P|^2` for the T tiles of `xt` (`[tile][dp][lane]`), column block by column block.
-/// Each block centres the rows its diagonal block meets first into `dbuf`, interleaved by row
-/// (`[row][tile][lane]`, so one row slice feeds every tile) for the blocks after it: the
-/// centring overlaps the FMAs instead of running as a pass of its own.
+/// The partial tile (`[dp][L]`, lanes past its detections zero) as a quad, laid out as a tile
+/// (`[dp][L]`): lane `4a + c` holds detection `a` (for every column `c` of a block). One quad
+/// per group: on AVX-512 six tiles' 24 accumulators, the row's four broadcasts and one load
+/// leave registers for one quad's accumulator and its row. (A second quad, in the last two
+/// registers, measured no faster than a tile of its own: COCO-sized k = 15, 104 detections.)
+fn spread_quad(tile: &[f32], l: usize, quad: &mut [f32]) {
+    for (i, row) in quad.chunks_exact_mut(l).enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = tile[i * l + j / 4];
+        }
+    }
+}
+
+/// Component values of the quad's detections (into `out`, lane = detection in the partial
+/// tile) from its squared norms, whose lane `4a + c` is column `c`'s share.
 #[inline(always)]
-fn squared_norms<S: Simd, const T: usize>(
+fn quad_values<S: Simd>(s: S, norm: S::V, cst: f32, out: &mut [f32]) {
+    let mut lanes = [0f32; 16];
+    s.store(norm, &mut lanes);
+    for (o, share) in out.iter_mut().zip(lanes.chunks_exact(4)) {
+        *o = (share[0] + share[1] + share[2] + share[3]) * NEG_HALF_LOG2_E + cst;
+    }
+}
+
+/// [`squared_norms`] of `T` tiles and, when `xq` is not empty, the quad in it.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn with_quad<S: Simd, const T: usize>(
     s: S,
     xt: &[f32],
+    xq: &[f32],
     mu: &[f32],
     dbuf: &mut [f32],
     p: &[f32],
     dim: usize,
+    qnorm: &mut S::V,
+) -> [S::V; T] {
+    if xq.is_empty() {
+        squared_norms::<S, T, 0>(s, xt, xq, mu, dbuf, p, dim, &mut [])
+    } else {
+        squared_norms::<S, T, 1>(s, xt, xq, mu, dbuf, p, dim, std::array::from_mut(qnorm))
+    }
+}
+
+/// `|(x - mu) P|^2` for the T tiles of `xt` (`[tile][dp][lane]`) and the Q (0 or 1) quads of
+/// `xq` (the same layout; a quad's lane `4a + c` is column `c`'s share, into `qnorm`), column
+/// block by column block. Each block centres the rows its diagonal block meets first into
+/// `dbuf`, interleaved by row (`[row][tile, then quad][lane]`, so one row slice feeds every
+/// tile) for the blocks after it: the centring overlaps the FMAs instead of running as a pass
+/// of its own.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn squared_norms<S: Simd, const T: usize, const Q: usize>(
+    s: S,
+    xt: &[f32],
+    xq: &[f32],
+    mu: &[f32],
+    dbuf: &mut [f32],
+    p: &[f32],
+    dim: usize,
+    qnorm: &mut [S::V; Q],
 ) -> [S::V; T] {
     let mut norm = [s.splat(0.0); T];
     let blocks = dim.div_ceil(4);
     let mut off = 0;
     for b in 0..blocks {
         let p = &p[off..off + 16 * (b + 1)];
+        let (n, qn) = (&mut norm, &mut *qnorm);
         // The last block's columns past D are padding: its width is what is left of D.
         match dim - 4 * b {
-            1 => column_block::<S, T, 1>(s, xt, mu, dbuf, p, b, &mut norm),
-            2 => column_block::<S, T, 2>(s, xt, mu, dbuf, p, b, &mut norm),
-            3 => column_block::<S, T, 3>(s, xt, mu, dbuf, p, b, &mut norm),
-            _ => column_block::<S, T, 4>(s, xt, mu, dbuf, p, b, &mut norm),
+            1 => column_block::<S, T, Q, 1>(s, xt, xq, mu, dbuf, p, b, n, qn),
+            2 => column_block::<S, T, Q, 2>(s, xt, xq, mu, dbuf, p, b, n, qn),
+            3 => column_block::<S, T, Q, 3>(s, xt, xq, mu, dbuf, p, b, n, qn),
+            _ => column_block::<S, T, Q, 4>(s, xt, xq, mu, dbuf, p, b, n, qn),
         }
         off += 16 * (b + 1);
     }
@@ -271,51 +339,68 @@ pub(crate) fn lane_fmas(dim: usize) -> usize {
         .sum()
 }
 
-/// Columns `4b..4b + W` of `y = d P`, added squared into `norm`. Above the diagonal
-/// block, per row T vector loads and W broadcasts feed W T independent FMA chains (16 with
-/// T = W = 4, more than FMA latency x ports needs); in the diagonal block row 4b + r meets only
-/// columns r.. (P is upper-triangular), so no FMA multiplies a stored zero, and its rows are
-/// centred here, from `xt`, and kept in `dbuf` for the blocks to the right.
+/// Columns `4b..4b + W` of `y = d P`, added squared into `norm` (and `qnorm`). Above the
+/// diagonal block, per row T vector loads and W broadcasts feed W T independent FMA chains (16
+/// with T = W = 4, more than FMA latency x ports needs), and each quad one FMA with the row's
+/// four values (a quad's lanes are four detections times four columns); in the diagonal block
+/// row 4b + r meets only columns r.. (P is upper-triangular), so no tile FMA multiplies a
+/// stored zero (a quad's do: they share a vector with real values), and its rows are centred
+/// here, from `xt` and `xq`, and kept in `dbuf` for the blocks to the right.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn column_block<S: Simd, const T: usize, const W: usize>(
+fn column_block<S: Simd, const T: usize, const Q: usize, const W: usize>(
     s: S,
     xt: &[f32],
+    xq: &[f32],
     mu: &[f32],
     dbuf: &mut [f32],
     p: &[f32],
     b: usize,
     norm: &mut [S::V; T],
+    qnorm: &mut [S::V; Q],
 ) {
     let l = S::L;
     let span = mu.len() * l;
+    let stride = (T + Q) * l;
     let mut acc = [[s.splat(0.0); W]; T];
+    let mut qacc = [s.splat(0.0); Q];
     let (above, diagonal) = p.split_at(16 * b);
-    let (done, rows) = dbuf.split_at_mut(4 * b * T * l);
-    for (q, drow) in above.chunks_exact(4).zip(done.chunks_exact(T * l)) {
-        let q: [S::V; W] = std::array::from_fn(|c| s.splat(q[c]));
+    let (done, rows) = dbuf.split_at_mut(4 * b * stride);
+    for (pr, drow) in above.chunks_exact(4).zip(done.chunks_exact(stride)) {
+        let q: [S::V; W] = std::array::from_fn(|c| s.splat(pr[c]));
         for (g, a) in acc.iter_mut().enumerate() {
             let v = s.load(&drow[g * l..]);
             for (ac, qc) in a.iter_mut().zip(q) {
                 *ac = s.fma(v, qc, *ac);
             }
         }
+        if Q > 0 {
+            let row = s.splat4(pr);
+            for (j, a) in qacc.iter_mut().enumerate() {
+                *a = s.fma(s.load(&drow[(T + j) * l..]), row, *a);
+            }
+        }
     }
     // Sliced to their fixed lengths once, so the unrolled rows below index them unchecked.
     let x: [&[f32]; T] = std::array::from_fn(|g| &xt[g * span + 4 * b * l..][..W * l]);
+    let xq: [&[f32]; Q] = std::array::from_fn(|j| &xq[j * span + 4 * b * l..][..W * l]);
     let (u, q, rows) = (
         &mu[4 * b..][..W],
         &diagonal[..4 * W],
-        &mut rows[..W * T * l],
+        &mut rows[..W * stride],
     );
-    diagonal_row::<S, T, W, 0>(s, &x, u, q, rows, &mut acc);
-    diagonal_row::<S, T, W, 1>(s, &x, u, q, rows, &mut acc);
-    diagonal_row::<S, T, W, 2>(s, &x, u, q, rows, &mut acc);
-    diagonal_row::<S, T, W, 3>(s, &x, u, q, rows, &mut acc);
+    let x = (&x, &xq);
+    diagonal_row::<S, T, Q, W, 0>(s, x, u, q, rows, (&mut acc, &mut qacc));
+    diagonal_row::<S, T, Q, W, 1>(s, x, u, q, rows, (&mut acc, &mut qacc));
+    diagonal_row::<S, T, Q, W, 2>(s, x, u, q, rows, (&mut acc, &mut qacc));
+    diagonal_row::<S, T, Q, W, 3>(s, x, u, q, rows, (&mut acc, &mut qacc));
     for (n, a) in norm.iter_mut().zip(&acc) {
         for &y in a {
             *n = s.fma(y, y, *n);
         }
+    }
+    for (n, &y) in qnorm.iter_mut().zip(&qacc) {
+        *n = s.fma(y, y, *n);
     }
 }
 
@@ -324,13 +409,14 @@ fn column_block<S: Simd, const T: usize, const W: usize>(
 /// here has a constant trip count and unrolls: with runtime rows the compiler left the
 /// accumulators of wide groups in memory.
 #[inline(always)]
-fn diagonal_row<S: Simd, const T: usize, const W: usize, const R: usize>(
+#[allow(clippy::type_complexity)]
+fn diagonal_row<S: Simd, const T: usize, const Q: usize, const W: usize, const R: usize>(
     s: S,
-    x: &[&[f32]; T],
+    (x, xq): (&[&[f32]; T], &[&[f32]; Q]),
     u: &[f32],
     q: &[f32],
     rows: &mut [f32],
-    acc: &mut [[S::V; W]; T],
+    (acc, qacc): (&mut [[S::V; W]; T], &mut [S::V; Q]),
 ) {
     if R >= W {
         return;
@@ -339,9 +425,14 @@ fn diagonal_row<S: Simd, const T: usize, const W: usize, const R: usize>(
     let u = s.splat(u[R]);
     for (g, a) in acc.iter_mut().enumerate() {
         let v = s.sub(s.load(&x[g][R * l..]), u);
-        s.store(v, &mut rows[(R * T + g) * l..]);
+        s.store(v, &mut rows[(R * (T + Q) + g) * l..]);
         for c in R..W {
             a[c] = s.fma(v, s.splat(q[4 * R + c]), a[c]);
         }
+    }
+    for (j, a) in qacc.iter_mut().enumerate() {
+        let v = s.sub(s.load(&xq[j][R * l..]), u);
+        s.store(v, &mut rows[(R * (T + Q) + T + j) * l..]);
+        *a = s.fma(v, s.splat4(&q[4 * R..]), *a);
     }
 }

@@ -99,6 +99,12 @@ impl Params {
         }
     }
 
+    /// Only frames without a whole tile from now on (for tests of the other paths).
+    #[cfg(test)]
+    pub(crate) fn only_without_whole_tiles(&mut self) {
+        self.after_whole_tiles = false;
+    }
+
     /// Whether a chunk of `m` detections scores its partial tile here (frame size and model
     /// only).
     pub(crate) fn takes(&self, m: usize) -> bool {

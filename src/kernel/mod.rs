@@ -15,10 +15,12 @@
 //!
 //! A chunk's last, partial tile (a whole 1-detection frame, or the 4 left over from 100) would
 //! pay for `L` lanes; when it is cheaper (a choice that depends on the frame size and the model
-//! only) its detections are scored with components as the lanes instead (`leftover.rs`). The
-//! two sum in different orders, so a row's result can differ in its last bits between a frame
-//! where it falls in a partial tile and one where it does not (well inside the bound below);
-//! the same frame always scores bit-identically.
+//! only) its detections are scored with components as the lanes instead (`leftover.rs`), else,
+//! up to `L / 4` of them after whole tiles, as a quad riding with the first tile group: one
+//! vector of four columns per detection (see `Partial`). These sum in different orders, so a
+//! row's result can differ in its last bits between a frame where it falls in a partial tile
+//! and one where it does not (well inside the bound below); the same frame always scores
+//! bit-identically.
 //!
 //! Error bound against the f64 reference (`Gmm::log_likelihood`): at most
 //! 1e-3 + 1e-5 |log-likelihood| (tested on every path).
@@ -175,14 +177,36 @@ impl std::ops::DerefMut for Lines {
     }
 }
 
+/// How a chunk's partial tile (its last `m % L` detections) is scored: a choice that depends
+/// on the frame size and the model only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Partial {
+    /// The chunk is whole tiles.
+    None,
+    /// With components as the lanes (`leftover.rs`), where that is cheaper.
+    ComponentLanes,
+    /// Else, of at most `L / 4` detections after whole tiles, with the first group of them as
+    /// a quad (a lane vector of four columns for each detection): one FMA per packed row
+    /// while the component's factor is in L1 for the whole tiles anyway, a quarter of a
+    /// tile's. (Measured against the component-lane path where both
+    /// apply, at 97-104 detections: 4% faster for the COCO-sized k = 5 model, 2-4% slower for
+    /// the VOC-sized ones, whose per-block costs weigh more; so that path keeps its frames.)
+    Quad,
+    /// As a tile of its own.
+    Tile,
+}
+
 /// Scratch memory for one chunk, allocated once with the kernel.
 #[derive(Debug, Clone)]
 pub(crate) struct Scratch {
     /// Transposed chunk: `[tile][dp][L]`.
     pub xt: Lines,
-    /// One tile group centred on a component's mean: `[dp][tile in group][L]`; on the
-    /// component-lane path up to eight detections centred on a group's means, `[dp][det][L]`.
+    /// One tile group (and its quads) centred on a component's mean: `[dp][tile in group][L]`;
+    /// on the component-lane path up to eight detections centred on a group's means,
+    /// `[dp][det][L]`.
     pub d: Lines,
+    /// The partial tile as a quad: `[dp][L]`.
+    pub quad: Lines,
     /// Component values: `[tile][k_max][L]`.
     pub comp: Lines,
     /// Component values of a partial tile scored with components as lanes:
@@ -275,6 +299,7 @@ impl Kernel {
         let scratch = Scratch {
             xt: Lines::zeroed(tiles * dp * l),
             d: Lines::zeroed(8 * dp * l),
+            quad: Lines::zeroed(dp * l),
             comp: Lines::zeroed(tiles * k_max * l),
             leftover: Lines::zeroed(classes.len() * k_max * l),
             best: Lines::zeroed(tiles * l),
@@ -302,6 +327,21 @@ impl Kernel {
     }
     pub fn isa(&self) -> Isa {
         self.isa
+    }
+
+    /// How a chunk of `m` detections scores its partial tile.
+    pub(crate) fn partial(&self, m: usize) -> Partial {
+        let l = self.isa.lanes();
+        let rest = m % l;
+        if rest == 0 {
+            Partial::None
+        } else if self.leftover.takes(m) {
+            Partial::ComponentLanes
+        } else if m > l && rest <= l / 4 {
+            Partial::Quad
+        } else {
+            Partial::Tile
+        }
     }
 
     /// Floating-point operations per detection, as the FMA limit counts them:

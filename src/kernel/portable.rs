@@ -78,6 +78,10 @@ impl Simd for Portable {
         std::array::from_fn(|j| a[j % 2])
     }
     #[inline(always)]
+    fn splat4(self, a: &[f32]) -> V {
+        std::array::from_fn(|j| a[j % 4])
+    }
+    #[inline(always)]
     fn sum_quarters(self, v: V) -> V {
         // The same pairing as the SIMD paths: quarters [a b c d] + [c d a b], then neighbours.
         let h: V = std::array::from_fn(|i| v[i] + v[(i + 4) % 8]);
