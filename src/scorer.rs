@@ -311,6 +311,24 @@ mod tests {
     }
 
     #[test]
+    fn a_model_past_the_shared_cache_scores_a_partial_tile_as_a_quad() {
+        // 400 components at D = 51: both packings together 4.7 MB, past the 4 MiB the
+        // component-lane path takes after whole tiles (`tests/no_alloc.rs` scores this model).
+        let model = crate::synthetic::random_model(50, 8, 0);
+        for isa in isas() {
+            let s = Scorer::with_isa(&model, isa).unwrap();
+            let l = isa.lanes();
+            assert_eq!(s.kernel.partial(6 * l + 1), Partial::Quad, "{isa:?}");
+            assert_eq!(
+                s.kernel.partial(6 * l + l / 4 + 1),
+                Partial::Tile,
+                "{isa:?}"
+            );
+            assert_eq!(s.kernel.partial(1), Partial::ComponentLanes, "{isa:?}");
+        }
+    }
+
+    #[test]
     fn partial_tiles_as_quads_are_within_the_bound() {
         // With the component-lane path kept to frames without a whole tile, a partial tile of
         // up to a quad's detections rides with the whole tiles (100 and 33 rows on AVX-512, 50

@@ -56,4 +56,21 @@ fn scoring_a_frame_allocates_nothing() {
     let after = ALLOCATIONS.load(Ordering::SeqCst);
     assert_eq!(after - before, 0, "the scoring path allocated");
     assert!(out.iter().all(|v| v.valid()));
+
+    // A model whose two packings exceed the shared cache (400 components at D = 51): a frame
+    // of whole tiles and one detection more scores that one as a quad with the whole tiles
+    // (the path choice is asserted in the scorer's unit tests). In this same test: the counter
+    // is global, and tests of one binary run in parallel.
+    let mut scorer = Scorer::new(&random_model(50, 8, 0)).unwrap();
+    let (d, n) = (51, 6 * scorer.isa().lanes() + 1);
+    let logits: Vec<f32> = (0..n * d).map(|i| (i % 13) as f32 - 6.0).collect();
+    let mut out = vec![Verdict::default(); n];
+    scorer.score(&logits, &mut out, None).unwrap(); // warm-up
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    for _ in 0..5 {
+        scorer.score(&logits, &mut out, None).unwrap();
+    }
+    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    assert_eq!(after - before, 0, "the quad path allocated");
+    assert!(out.iter().all(|v| v.valid()));
 }
