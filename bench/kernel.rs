@@ -96,12 +96,27 @@ mod loop_shape {
     #[repr(C, align(64))]
     struct Line([f32; 16]);
 
+    // What a row's FMAs load: both operands (the kernel), or only the factor broadcasts (tile
+    // vectors held in registers) or only the tile vectors (broadcasts held). The two
+    // diagnostic variants compute wrong sums; they measure what the loads cost.
+    const BOTH: u8 = 0;
+    const BROADCASTS: u8 = 1;
+    const VECTORS: u8 = 2;
+
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     #[inline]
-    fn group<const T: usize, const W: usize>(d: &[f32], p: &[f32]) -> f32 {
+    fn group<const T: usize, const W: usize, const LOADS: u8>(d: &[f32], p: &[f32]) -> f32 {
         use std::arch::x86_64::*;
         let z = _mm512_setzero_ps();
+        // SAFETY: both slices hold more than the 32 and W floats read.
+        let held_v = unsafe {
+            [
+                _mm512_loadu_ps(d.as_ptr()),
+                _mm512_loadu_ps(d[16..].as_ptr()),
+            ]
+        };
+        let held_q: [__m512; W] = std::array::from_fn(|c| _mm512_set1_ps(p[c]));
         let mut norm = [z; T];
         let mut off = 0;
         for b in 0..DP.div_ceil(W) {
@@ -111,10 +126,18 @@ mod loop_shape {
                 .chunks_exact(W)
                 .zip(d.chunks_exact(T * 16))
             {
-                let q: [__m512; W] = std::array::from_fn(|c| _mm512_set1_ps(q[c]));
+                let q: [__m512; W] = if LOADS == VECTORS {
+                    held_q
+                } else {
+                    std::array::from_fn(|c| _mm512_set1_ps(q[c]))
+                };
                 for (g, a) in acc.iter_mut().enumerate() {
-                    // SAFETY: the slice holds the 16 floats loaded.
-                    let v = unsafe { _mm512_loadu_ps(drow[g * 16..g * 16 + 16].as_ptr()) };
+                    let v = if LOADS == BROADCASTS {
+                        held_v[g % 2]
+                    } else {
+                        // SAFETY: the slice holds the 16 floats loaded.
+                        unsafe { _mm512_loadu_ps(drow[g * 16..g * 16 + 16].as_ptr()) }
+                    };
                     for (ac, qc) in a.iter_mut().zip(q) {
                         *ac = _mm512_fmadd_ps(v, qc, *ac);
                     }
@@ -145,12 +168,24 @@ mod loop_shape {
         components: usize,
         reps: usize,
     ) -> f64 {
+        run_loading::<T, W, BOTH>(d, p, components, reps)
+    }
+
+    /// [`run`] with the loads of `LOADS`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn run_loading<const T: usize, const W: usize, const LOADS: u8>(
+        d: &[f32],
+        p: &[f32],
+        components: usize,
+        reps: usize,
+    ) -> f64 {
         let stride = p.len() / components;
         let t = Instant::now();
         let mut sink = 0.0;
         for r in 0..reps {
             let c = r % components;
-            sink += group::<T, W>(d, &p[c * stride..(c + 1) * stride]);
+            sink += group::<T, W, LOADS>(d, &p[c * stride..(c + 1) * stride]);
         }
         std::hint::black_box(sink);
         (fmas(T, W) * 32 * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
@@ -173,7 +208,7 @@ mod loop_shape {
             let reps = ((seconds * 2e5) as usize).max(100);
             let best = |f: &dyn Fn() -> f64| (0..3).map(|_| f()).fold(0.0, f64::max);
             // SAFETY (every call below): AVX-512F was checked above.
-            let cases: [(&str, &dyn Fn() -> f64); 7] = [
+            let cases: [(&str, &dyn Fn() -> f64); 9] = [
                 (
                     "4 tiles x 4 columns (kernel: 8 tiles as 4 + 4)",
                     &|| unsafe { run::<4, 4>(flat, &p[..per], 1, reps) },
@@ -199,6 +234,14 @@ mod loop_shape {
                 ("6 tiles x 4 columns (kernel: 6 tiles)", &|| unsafe {
                     run::<6, 4>(flat, &p[..per], 1, reps)
                 }),
+                (
+                    "6 x 4, tile vectors held in registers (only the 4 broadcasts loaded)",
+                    &|| unsafe { run_loading::<6, 4, BROADCASTS>(flat, &p[..per], 1, reps) },
+                ),
+                (
+                    "6 x 4, broadcasts held in registers (only the 6 tile vectors loaded)",
+                    &|| unsafe { run_loading::<6, 4, VECTORS>(flat, &p[..per], 1, reps) },
+                ),
             ];
             for (name, f) in cases {
                 out.push((name.to_string(), best(f)));
