@@ -203,14 +203,14 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             } else {
                 &sc.leftover[slot * *k_max * l..]
             };
-            let mut mx = s.load(comp);
-            for c in 1..cls.k {
-                mx = s.max(mx, s.load(&comp[c * l..]));
-            }
-            let mut sum = s.splat(0.0);
-            for c in 0..cls.k {
-                sum = s.add(sum, exp2_neg(s, s.sub(s.load(&comp[c * l..]), mx)));
-            }
+            // Sliced once into whole vectors, so the loads below need no bounds checks.
+            let comp = comp[..cls.k * l].chunks_exact(l);
+            let mx = comp
+                .clone()
+                .fold(s.splat(f32::NEG_INFINITY), |m, v| s.max(m, s.load(v)));
+            let sum = comp.fold(s.splat(0.0), |a, v| {
+                s.add(a, exp2_neg(s, s.sub(s.load(v), mx)))
+            });
             let ll = s.fma(mx, s.splat(std::f32::consts::LN_2), ln(s, sum));
             if want_pc {
                 s.store(ll, &mut sc.class_ll[(t * nc + slot) * l..]);
