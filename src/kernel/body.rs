@@ -404,10 +404,11 @@ fn column_block<S: Simd, const T: usize, const Q: usize, const W: usize>(
     }
 }
 
-/// Row `4b + R` of the diagonal block (none past the block's width `W`): centred from `x`, kept
-/// in `rows`, and multiplied into columns `R..W` only. `R` is a constant so that every loop
-/// here has a constant trip count and unrolls: with runtime rows the compiler left the
-/// accumulators of wide groups in memory.
+/// Row `4b + R` of the diagonal block (none past the block's width `W`): centred from `x` (and
+/// the quad's from `xq`), kept in `rows`, and multiplied into columns `R..W` only (a quad's
+/// into all four, the stored zeros among them). `R` is a constant so that every loop here has
+/// a constant trip count and unrolls: with runtime rows the compiler left the accumulators of
+/// wide groups in memory.
 #[inline(always)]
 #[allow(clippy::type_complexity)]
 fn diagonal_row<S: Simd, const T: usize, const Q: usize, const W: usize, const R: usize>(
