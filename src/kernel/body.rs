@@ -169,18 +169,22 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
             for (i, (t, g)) in even_groups(lane_tiles, widest).enumerate() {
-                let x = &sc.xt[t * span..(t + g) * span];
-                // The partial tile's quad rides with the first group.
-                let xq = &sc.quad[..if i == 0 { quad_len } else { 0 }];
-                let d = &mut sc.d[..(g + 1) * span];
+                let grp = &mut Group {
+                    xt: &sc.xt[t * span..(t + g) * span],
+                    // The partial tile's quad rides with the first group.
+                    xq: &sc.quad[..if i == 0 { quad_len } else { 0 }],
+                    mu,
+                    p,
+                    dbuf: &mut sc.d[..(g + 1) * span],
+                };
                 let mut qn = s.splat(0.0);
                 let norms: [S::V; 6] = match g {
-                    6 => with_quad::<S, 6>(s, x, xq, mu, d, p, dim, &mut qn),
-                    5 => pad(with_quad::<S, 5>(s, x, xq, mu, d, p, dim, &mut qn)),
-                    4 => pad(with_quad::<S, 4>(s, x, xq, mu, d, p, dim, &mut qn)),
-                    3 => pad(with_quad::<S, 3>(s, x, xq, mu, d, p, dim, &mut qn)),
-                    2 => pad(with_quad::<S, 2>(s, x, xq, mu, d, p, dim, &mut qn)),
-                    _ => pad(with_quad::<S, 1>(s, x, xq, mu, d, p, dim, &mut qn)),
+                    6 => with_quad::<S, 6>(s, grp, dim, &mut qn),
+                    5 => pad(with_quad::<S, 5>(s, grp, dim, &mut qn)),
+                    4 => pad(with_quad::<S, 4>(s, grp, dim, &mut qn)),
+                    3 => pad(with_quad::<S, 3>(s, grp, dim, &mut qn)),
+                    2 => pad(with_quad::<S, 2>(s, grp, dim, &mut qn)),
+                    _ => pad(with_quad::<S, 1>(s, grp, dim, &mut qn)),
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(
@@ -188,7 +192,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
                         &mut sc.comp[((t + j) * *k_max + c) * l..],
                     );
                 }
-                if !xq.is_empty() {
+                if i == 0 && quad_len > 0 {
                     let out = &mut sc.leftover[(slot * *k_max + c) * l..][..l / 4];
                     quad_values(s, qn, cls.consts[c], out);
                 }
@@ -272,56 +276,56 @@ fn quad_values<S: Simd>(s: S, norm: S::V, cst: f32, out: &mut [f32]) {
     }
 }
 
-/// [`squared_norms`] of `T` tiles and, when `xq` is not empty, the quad in it.
+/// What one tile group's product reads and writes for one component: the group's tiles and
+/// the quad riding with it (each `[dp][L]`, transposed; `xq` empty without a quad), the
+/// component's mean and block-packed factor, and the buffer its centred rows go to.
+struct Group<'a> {
+    xt: &'a [f32],
+    xq: &'a [f32],
+    mu: &'a [f32],
+    p: &'a [f32],
+    dbuf: &'a mut [f32],
+}
+
+/// [`squared_norms`] of `T` tiles and, when there is one, the group's quad.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn with_quad<S: Simd, const T: usize>(
     s: S,
-    xt: &[f32],
-    xq: &[f32],
-    mu: &[f32],
-    dbuf: &mut [f32],
-    p: &[f32],
+    grp: &mut Group,
     dim: usize,
     qnorm: &mut S::V,
 ) -> [S::V; T] {
-    if xq.is_empty() {
-        squared_norms::<S, T, 0>(s, xt, xq, mu, dbuf, p, dim, &mut [])
+    if grp.xq.is_empty() {
+        squared_norms::<S, T, 0>(s, grp, dim, &mut [])
     } else {
-        squared_norms::<S, T, 1>(s, xt, xq, mu, dbuf, p, dim, std::array::from_mut(qnorm))
+        squared_norms::<S, T, 1>(s, grp, dim, std::array::from_mut(qnorm))
     }
 }
 
-/// `|(x - mu) P|^2` for the T tiles of `xt` (`[tile][dp][lane]`) and the Q (0 or 1) quads of
-/// `xq` (the same layout; a quad's lane `4a + c` is column `c`'s share, into `qnorm`), column
-/// block by column block. Each block centres the rows its diagonal block meets first into
-/// `dbuf`, interleaved by row (`[row][tile, then quad][lane]`, so one row slice feeds every
-/// tile) for the blocks after it: the centring overlaps the FMAs instead of running as a pass
-/// of its own.
+/// `|(x - mu) P|^2` for the T tiles of the group and its Q (0 or 1) quads (a quad's lane
+/// `4a + c` is column `c`'s share, into `qnorm`), column block by column block. Each block
+/// centres the rows its diagonal block meets first into `dbuf`, interleaved by row
+/// (`[row][tile, then quad][lane]`, so one row slice feeds every tile) for the blocks after it:
+/// the centring overlaps the FMAs instead of running as a pass of its own.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn squared_norms<S: Simd, const T: usize, const Q: usize>(
     s: S,
-    xt: &[f32],
-    xq: &[f32],
-    mu: &[f32],
-    dbuf: &mut [f32],
-    p: &[f32],
+    grp: &mut Group,
     dim: usize,
     qnorm: &mut [S::V; Q],
 ) -> [S::V; T] {
     let mut norm = [s.splat(0.0); T];
-    let blocks = dim.div_ceil(4);
     let mut off = 0;
-    for b in 0..blocks {
-        let p = &p[off..off + 16 * (b + 1)];
+    for b in 0..dim.div_ceil(4) {
+        // Block b's packed rows: 0..4b + 4, four floats each.
+        let p = &grp.p[off..off + 16 * (b + 1)];
         let (n, qn) = (&mut norm, &mut *qnorm);
         // The last block's columns past D are padding: its width is what is left of D.
         match dim - 4 * b {
-            1 => column_block::<S, T, Q, 1>(s, xt, xq, mu, dbuf, p, b, n, qn),
-            2 => column_block::<S, T, Q, 2>(s, xt, xq, mu, dbuf, p, b, n, qn),
-            3 => column_block::<S, T, Q, 3>(s, xt, xq, mu, dbuf, p, b, n, qn),
-            _ => column_block::<S, T, Q, 4>(s, xt, xq, mu, dbuf, p, b, n, qn),
+            1 => column_block::<S, T, Q, 1>(s, grp, p, b, n, qn),
+            2 => column_block::<S, T, Q, 2>(s, grp, p, b, n, qn),
+            3 => column_block::<S, T, Q, 3>(s, grp, p, b, n, qn),
+            _ => column_block::<S, T, Q, 4>(s, grp, p, b, n, qn),
         }
         off += 16 * (b + 1);
     }
@@ -347,18 +351,17 @@ pub(crate) fn lane_fmas(dim: usize) -> usize {
 /// stored zero (a quad's do: they share a vector with real values), and its rows are centred
 /// here, from `xt` and `xq`, and kept in `dbuf` for the blocks to the right.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn column_block<S: Simd, const T: usize, const Q: usize, const W: usize>(
     s: S,
-    xt: &[f32],
-    xq: &[f32],
-    mu: &[f32],
-    dbuf: &mut [f32],
+    grp: &mut Group,
     p: &[f32],
     b: usize,
     norm: &mut [S::V; T],
     qnorm: &mut [S::V; Q],
 ) {
+    let Group {
+        xt, xq, mu, dbuf, ..
+    } = grp;
     let l = S::L;
     let span = mu.len() * l;
     let stride = (T + Q) * l;
