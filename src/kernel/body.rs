@@ -161,7 +161,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
     // broadcasts, the column blocks' set-up and the factor's trip through L1 over more FMAs.
     let widest = if S::L == 16 { 6 } else { 2 };
     let plen = packed_len(dp);
-    let quad_len = if partial == Partial::Quad { span } else { 0 };
+    let has_quad = partial == Partial::Quad;
     for (slot, cls) in classes.iter().enumerate() {
         // Component-major: the component's factor stays in L1 while every group streams.
         for c in 0..cls.k {
@@ -169,22 +169,23 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
             let p = &cls.chol[c * plen..(c + 1) * plen];
             let cst = s.splat(cls.consts[c]);
             for (i, (t, g)) in even_groups(lane_tiles, widest).enumerate() {
+                // The partial tile's quad rides with the first group.
+                let quad = i == 0 && has_quad;
                 let grp = &mut Group {
                     xt: &sc.xt[t * span..(t + g) * span],
-                    // The partial tile's quad rides with the first group.
-                    xq: &sc.quad[..if i == 0 { quad_len } else { 0 }],
+                    xq: &sc.quad,
                     mu,
                     p,
                     dbuf: &mut sc.d[..(g + 1) * span],
                 };
                 let mut qn = s.splat(0.0);
                 let norms: [S::V; 6] = match g {
-                    6 => with_quad::<S, 6>(s, grp, dim, &mut qn),
-                    5 => pad(with_quad::<S, 5>(s, grp, dim, &mut qn)),
-                    4 => pad(with_quad::<S, 4>(s, grp, dim, &mut qn)),
-                    3 => pad(with_quad::<S, 3>(s, grp, dim, &mut qn)),
-                    2 => pad(with_quad::<S, 2>(s, grp, dim, &mut qn)),
-                    _ => pad(with_quad::<S, 1>(s, grp, dim, &mut qn)),
+                    6 => with_quad::<S, 6>(s, grp, quad, dim, &mut qn),
+                    5 => pad(with_quad::<S, 5>(s, grp, quad, dim, &mut qn)),
+                    4 => pad(with_quad::<S, 4>(s, grp, quad, dim, &mut qn)),
+                    3 => pad(with_quad::<S, 3>(s, grp, quad, dim, &mut qn)),
+                    2 => pad(with_quad::<S, 2>(s, grp, quad, dim, &mut qn)),
+                    _ => pad(with_quad::<S, 1>(s, grp, quad, dim, &mut qn)),
                 };
                 for (j, n) in norms.iter().take(g).enumerate() {
                     s.store(
@@ -192,7 +193,7 @@ pub(crate) fn score_chunk<S: Simd>(s: S, k: &mut Kernel, rows: &[f32], m: usize,
                         &mut sc.comp[((t + j) * *k_max + c) * l..],
                     );
                 }
-                if i == 0 && quad_len > 0 {
+                if quad {
                     let out = &mut sc.leftover[(slot * *k_max + c) * l..][..l / 4];
                     quad_values(s, qn, cls.consts[c], out);
                 }
@@ -277,7 +278,7 @@ fn quad_values<S: Simd>(s: S, norm: S::V, cst: f32, out: &mut [f32]) {
 }
 
 /// What one tile group's product reads and writes for one component: the group's tiles and
-/// the quad riding with it (each `[dp][L]`, transposed; `xq` empty without a quad), the
+/// the partial tile's quad (each `[dp][L]`, transposed; read only where it rides along), the
 /// component's mean and block-packed factor, and the buffer its centred rows go to.
 struct Group<'a> {
     xt: &'a [f32],
@@ -287,15 +288,16 @@ struct Group<'a> {
     dbuf: &'a mut [f32],
 }
 
-/// [`squared_norms`] of `T` tiles and, when there is one, the group's quad.
+/// [`squared_norms`] of `T` tiles and, when `quad`, the group's quad.
 #[inline(always)]
 fn with_quad<S: Simd, const T: usize>(
     s: S,
     grp: &mut Group,
+    quad: bool,
     dim: usize,
     qnorm: &mut S::V,
 ) -> [S::V; T] {
-    if grp.xq.is_empty() {
+    if !quad {
         squared_norms::<S, T, 0>(s, grp, dim, &mut [])
     } else {
         squared_norms::<S, T, 1>(s, grp, dim, std::array::from_mut(qnorm))

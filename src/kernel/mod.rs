@@ -188,9 +188,9 @@ pub(crate) enum Partial {
     /// Else, of at most `L / 4` detections after whole tiles, with the first group of them as
     /// a quad (a lane vector of four columns for each detection): one FMA per packed row
     /// while the component's factor is in L1 for the whole tiles anyway, a quarter of a
-    /// tile's. (Measured against the component-lane path where both
-    /// apply, at 97-104 detections: 4% faster for the COCO-sized k = 5 model, 2-4% slower for
-    /// the VOC-sized ones, whose per-block costs weigh more; so that path keeps its frames.)
+    /// tile's. (Measured against the component-lane path where both apply, at 97-104
+    /// detections: 4% faster for the COCO-sized k = 5 model, 2-6% slower for the VOC-sized
+    /// ones, whose per-block costs weigh more; so that path keeps its frames.)
     Quad,
     /// As a tile of its own.
     Tile,
@@ -201,7 +201,7 @@ pub(crate) enum Partial {
 pub(crate) struct Scratch {
     /// Transposed chunk: `[tile][dp][L]`.
     pub xt: Lines,
-    /// One tile group (and its quads) centred on a component's mean: `[dp][tile in group][L]`;
+    /// One tile group (and its quad) centred on a component's mean: `[dp][tile in group][L]`;
     /// on the component-lane path up to eight detections centred on a group's means,
     /// `[dp][det][L]`.
     pub d: Lines,
@@ -209,8 +209,8 @@ pub(crate) struct Scratch {
     pub quad: Lines,
     /// Component values: `[tile][k_max][L]`.
     pub comp: Lines,
-    /// Component values of a partial tile scored with components as lanes:
-    /// `[class slot][k_max][L]`.
+    /// Component values of a partial tile scored apart from the whole tiles (with components
+    /// as lanes, or as a quad): `[class slot][k_max][L]`, lane = detection.
     pub leftover: Lines,
     /// Best log-likelihood and class (as f32) per lane: `[tile][L]`.
     pub best: Lines,
