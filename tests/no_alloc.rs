@@ -50,7 +50,8 @@ fn scoring_a_frame_allocates_nothing() {
             .score(&logits, &mut out, Some(&mut per_class))
             .unwrap();
         scorer.score(&logits, &mut out, None).unwrap();
-        // One detection: the whole frame scored with components as lanes.
+        // One detection: the whole frame scored with components as lanes (D <= 16: the
+        // accumulators of every column block held in registers).
         scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);
@@ -59,8 +60,9 @@ fn scoring_a_frame_allocates_nothing() {
 
     // A model whose two packings exceed the shared cache (400 components at D = 51): a frame
     // of whole tiles and one detection more scores that one as a quad with the whole tiles
-    // (the path choice is asserted in the scorer's unit tests). In this same test: the counter
-    // is global, and tests of one binary run in parallel.
+    // (the path choice is asserted in the scorer's unit tests); one detection alone takes the
+    // component-lane path for models past 16 dimensions (centred rows kept in scratch). In
+    // this same test: the counter is global, and tests of one binary run in parallel.
     let mut scorer = Scorer::new(&random_model(50, 8, 0)).unwrap();
     let (d, n) = (51, 6 * scorer.isa().lanes() + 1);
     let logits: Vec<f32> = (0..n * d).map(|i| (i % 13) as f32 - 6.0).collect();
@@ -69,8 +71,13 @@ fn scoring_a_frame_allocates_nothing() {
     let before = ALLOCATIONS.load(Ordering::SeqCst);
     for _ in 0..5 {
         scorer.score(&logits, &mut out, None).unwrap();
+        scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);
-    assert_eq!(after - before, 0, "the quad path allocated");
+    assert_eq!(
+        after - before,
+        0,
+        "the quad or wide component-lane path allocated"
+    );
     assert!(out.iter().all(|v| v.valid()));
 }

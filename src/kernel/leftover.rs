@@ -10,6 +10,11 @@
 //! values). The detection-lane path keeps its own per-component packing: interleaved, its
 //! broadcasts touch four times the cache lines, and it ran 12-19% slower on the COCO-sized
 //! models.
+//!
+//! Two loop orders: up to 16 dimensions (four column blocks) every block's accumulators of a
+//! pass's detections fit the registers, so rows are centred in registers and each feeds all
+//! its blocks (`held`); past that, block by block from centred rows kept in scratch
+//! (`streamed`: with five or six blocks held the accumulators spilled, 2.5x slower at D = 21).
 
 use super::body::{groups, lane_fmas, Simd, NEG_HALF_LOG2_E};
 use super::{packed_len, ClassParams, Lines};
@@ -115,7 +120,8 @@ impl Params {
 }
 
 /// Component values of the first `r` lanes of `tile` (`[dp][L]`, transposed and masked) into
-/// `out` (`[class slot][k_max][L]`, lane = detection), using `dbuf` (at least `8 dp L`).
+/// `out` (`[class slot][k_max][L]`, lane = detection), using `dbuf` (at least `8 dp L`) past 16
+/// dimensions.
 #[inline(always)]
 pub(crate) fn score<S: Simd>(
     s: S,
@@ -125,6 +131,103 @@ pub(crate) fn score<S: Simd>(
     dbuf: &mut [f32],
     out: &mut [f32],
 ) {
+    match tile.len() / S::L / 4 {
+        1 => held::<S, 1>(s, pm, tile, r, out),
+        2 => held::<S, 2>(s, pm, tile, r, out),
+        3 => held::<S, 3>(s, pm, tile, r, out),
+        4 => held::<S, 4>(s, pm, tile, r, out),
+        _ => streamed(s, pm, tile, r, dbuf, out),
+    }
+}
+
+/// [`score`] for models of `NB <= 4` column blocks: every block's accumulators of a pass's
+/// detections fit the registers (at most 16 of them on AVX-512, 8 with 16 registers), so each
+/// centred row is computed once, in registers, and feeds every block it meets: one factor
+/// load per row and block for all the pass's detections (the streamed order loads a centred
+/// row per FMA besides), no centred copy in memory. VOC-sized k = 5, back to back: 1, 4 and 8
+/// detections 1.55 -> 1.30, 2.63 -> 2.11 and 4.0 -> 3.5 us; 100 (4 of them here) 22.3 -> 21.9.
+#[inline(always)]
+fn held<S: Simd, const NB: usize>(s: S, pm: &Params, tile: &[f32], r: usize, out: &mut [f32]) {
+    let widest = if S::L == 16 { 16 / NB } else { 8 / NB }.min(4);
+    for (first, n) in groups(r, widest) {
+        match n {
+            4 => held_rows::<S, 4, NB>(s, pm, tile, first, out),
+            3 => held_rows::<S, 3, NB>(s, pm, tile, first, out),
+            2 => held_rows::<S, 2, NB>(s, pm, tile, first, out),
+            _ => held_rows::<S, 1, NB>(s, pm, tile, first, out),
+        }
+    }
+}
+
+/// Lanes `first..first + R` of the tile against every component group, row by row, with the
+/// `R NB` accumulators of every column block in registers. Row `i` meets blocks `i / 4..NB`
+/// (block `b` holds packed rows `0..4b + 4`, from row `2b(b + 1)` of the group's).
+#[inline(always)]
+fn held_rows<S: Simd, const R: usize, const NB: usize>(
+    s: S,
+    pm: &Params,
+    tile: &[f32],
+    first: usize,
+    out: &mut [f32],
+) {
+    let l = S::L;
+    let dp = 4 * NB;
+    let g = pm.g;
+    let rows = packed_len(dp) / 4;
+    let zero = s.splat(0.0);
+    for group in 0..pm.groups {
+        let mu = &pm.means[group * dp * g..][..dp * g];
+        let p = &pm.chol[group * rows * l..][..rows * l];
+        let mut acc = [[zero; NB]; R];
+        for (i, u) in mu.chunks_exact(g).enumerate() {
+            let u = s.splat_group(u);
+            let d: [S::V; R] = std::array::from_fn(|j| s.sub(s.splat(tile[i * l + first + j]), u));
+            for b in 0..NB {
+                // A loop-index test, the same for every frame: row i is above block b's end.
+                if 4 * b + 4 > i {
+                    let pv = s.load(&p[(2 * b * (b + 1) + i) * l..]);
+                    for (a, &dj) in acc.iter_mut().zip(&d) {
+                        a[b] = s.fma(dj, pv, a[b]);
+                    }
+                }
+            }
+        }
+        let norm: [S::V; R] =
+            std::array::from_fn(|j| acc[j].iter().fold(zero, |n, &y| s.fma(y, y, n)));
+        write_values(s, pm, group, first, &norm, out);
+    }
+}
+
+/// Lane `c G + q` of `norm[j]` holds column c's share of component q's squared norm for
+/// detection `first + j`: summed over the four columns in registers, then one value per
+/// component written out.
+#[inline(always)]
+fn write_values<S: Simd>(
+    s: S,
+    pm: &Params,
+    group: usize,
+    first: usize,
+    norm: &[S::V],
+    out: &mut [f32],
+) {
+    let (l, g) = (S::L, pm.g);
+    let cst = s.load(&pm.consts[group * l..]);
+    let homes = &pm.home[group * g..pm.home.len().min((group + 1) * g)];
+    for (j, nm) in norm.iter().enumerate() {
+        let mut lanes = [0f32; 16];
+        s.store(
+            s.fma(s.sum_quarters(*nm), s.splat(NEG_HALF_LOG2_E), cst),
+            &mut lanes,
+        );
+        for (&home, &v) in homes.iter().zip(&lanes) {
+            out[home * l + first + j] = v;
+        }
+    }
+}
+
+/// [`score`] for larger models, block by block from centred rows kept in `dbuf`.
+#[inline(always)]
+fn streamed<S: Simd>(s: S, pm: &Params, tile: &[f32], r: usize, dbuf: &mut [f32], out: &mut [f32]) {
     // Up to eight detections share each pass over the model where the registers allow (32 on
     // AVX-512: 8 x 2 accumulators), else four: a model larger than L2 is streamed once per
     // pass.
@@ -202,19 +305,6 @@ fn detections<S: Simd, const R: usize, const SPLIT: usize>(
             }
             off += n;
         }
-        // Lane c G + q holds column c's share of component q's squared norm: summed over the
-        // four columns in registers, then one value per component written out.
-        let cst = s.load(&pm.consts[group * l..]);
-        let homes = &pm.home[group * g..pm.home.len().min((group + 1) * g)];
-        for (j, nm) in norm.iter().enumerate() {
-            let mut lanes = [0f32; 16];
-            s.store(
-                s.fma(s.sum_quarters(*nm), s.splat(NEG_HALF_LOG2_E), cst),
-                &mut lanes,
-            );
-            for (&home, &v) in homes.iter().zip(&lanes) {
-                out[home * l + first + j] = v;
-            }
-        }
+        write_values(s, pm, group, first, &norm, out);
     }
 }
