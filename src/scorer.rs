@@ -312,10 +312,11 @@ mod tests {
     }
 
     #[test]
-    fn a_model_past_the_shared_cache_scores_a_partial_tile_as_a_quad() {
-        // 400 components at D = 51: both packings together 4.7 MB, past the 4 MiB the
-        // component-lane path takes after whole tiles (`tests/no_alloc.rs` scores this model).
-        let model = crate::synthetic::random_model(50, 8, 0);
+    fn a_model_past_a_cores_l2_scores_a_partial_tile_as_a_quad() {
+        // The COCO-sized k = 5 shape (250 components at D = 51): both packings together
+        // 2.9 MB, past the 2 MiB the component-lane path takes after whole tiles
+        // (`tests/no_alloc.rs` scores a larger model so).
+        let model = crate::synthetic::random_model(50, 5, 0);
         for isa in isas() {
             let s = Scorer::with_isa(&model, isa).unwrap();
             let l = isa.lanes();

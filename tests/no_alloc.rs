@@ -58,7 +58,7 @@ fn scoring_a_frame_allocates_nothing() {
     assert_eq!(after - before, 0, "the scoring path allocated");
     assert!(out.iter().all(|v| v.valid()));
 
-    // A model whose two packings exceed the shared cache (400 components at D = 51): a frame
+    // A model whose two packings exceed a core's L2 (400 components at D = 51): a frame
     // of whole tiles and one detection more scores that one as a quad with the whole tiles
     // (the path choice is asserted in the scorer's unit tests); one detection alone takes the
     // component-lane path for models past 16 dimensions (centred rows kept in scratch). In

@@ -41,11 +41,15 @@ pub(crate) struct Params {
     after_whole_tiles: bool,
 }
 
-/// Both packings of the factors together at most this large let a frame's partial tile take
-/// this path after its whole tiles: each then fits a core's L2 (2 MiB on current server x86),
-/// instead of one more pass over a model streamed from L3. Measured at batch 97-103: the
-/// COCO-sized k=5 model (2.9 MB for both) gains 2-6%, k=15 (8.7 MB) would lose up to 6%.
-const SHARED_CACHE: usize = 4 << 20;
+/// Both packings of the factors together at most a core's L2 (2 MiB on current server x86) let
+/// a frame's partial tile take this path after its whole tiles: their pass has just streamed
+/// the detection-lane packing through L2, and this path's must still be there, else it streams
+/// from L3 with each 64-byte line feeding only a few FMAs. Past it the partial tile rides as a
+/// quad (or is a tile of its own). Back to back, the COCO-sized k = 5 model (2.9 MB for both):
+/// 100 detections 496-501 us here, 443-450 as a quad; 101-104 detections 502-523 here, 498-500
+/// as a tile. (The limit was 4 MiB, "each packing fits L2", set when the only alternative was
+/// a tile of its own.)
+const CORE_L2: usize = 2 << 20;
 
 impl Params {
     /// The detection-lane path's packed classes, interleaved for `l` lanes.
@@ -100,7 +104,7 @@ impl Params {
             consts,
             home: slots.iter().map(|&(_, _, home)| home).collect(),
             max,
-            after_whole_tiles: footprint <= SHARED_CACHE,
+            after_whole_tiles: footprint <= CORE_L2,
         }
     }
 

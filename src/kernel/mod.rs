@@ -188,9 +188,9 @@ pub(crate) enum Partial {
     /// Else, of at most `L / 4` detections after whole tiles, with the first group of them as
     /// a quad (a lane vector of four columns for each detection): one FMA per packed row
     /// while the component's factor is in L1 for the whole tiles anyway, a quarter of a
-    /// tile's. (Measured against the component-lane path where both apply, at 97-104
-    /// detections: 4% faster for the COCO-sized k = 5 model, 2-6% slower for the VOC-sized
-    /// ones, whose per-block costs weigh more; so that path keeps its frames.)
+    /// tile's. (Against the component-lane path with its packing in L2, as for the VOC-sized
+    /// models at 97-104 detections, 2-6% slower: their short column blocks weigh the quad's
+    /// centring and per-component sum more; so that path keeps those frames.)
     Quad,
     /// As a tile of its own.
     Tile,
