@@ -429,11 +429,14 @@ fn diagonal_row<S: Simd, const T: usize, const Q: usize, const W: usize, const R
     }
     let l = S::L;
     let u = s.splat(u[R]);
+    // Broadcast once for every tile: left inside the loop, LLVM folded them into the FMAs as
+    // memory operands, one load each (60 per block instead of 10; 2-3% of a frame).
+    let qb: [S::V; W] = std::array::from_fn(|c| s.splat(q[4 * R + c]));
     for (g, a) in acc.iter_mut().enumerate() {
         let v = s.sub(s.load(&x[g][R * l..]), u);
         s.store(v, &mut rows[(R * (T + Q) + g) * l..]);
         for c in R..W {
-            a[c] = s.fma(v, s.splat(q[4 * R + c]), a[c]);
+            a[c] = s.fma(v, qb[c], a[c]);
         }
     }
     for (j, a) in qacc.iter_mut().enumerate() {
