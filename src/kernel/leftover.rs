@@ -238,26 +238,27 @@ fn streamed<S: Simd>(s: S, pm: &Params, tile: &[f32], r: usize, dbuf: &mut [f32]
     let widest = if S::L == 16 { 8 } else { 4 };
     for (first, n) in groups(r, widest) {
         match n {
-            8 => detections::<S, 8, 2>(s, pm, tile, first, dbuf, out),
-            7 => detections::<S, 7, 2>(s, pm, tile, first, dbuf, out),
-            6 => detections::<S, 6, 2>(s, pm, tile, first, dbuf, out),
-            5 => detections::<S, 5, 2>(s, pm, tile, first, dbuf, out),
-            4 if S::L == 16 => detections::<S, 4, 4>(s, pm, tile, first, dbuf, out),
-            4 => detections::<S, 4, 2>(s, pm, tile, first, dbuf, out),
-            3 if S::L == 16 => detections::<S, 3, 4>(s, pm, tile, first, dbuf, out),
-            3 => detections::<S, 3, 2>(s, pm, tile, first, dbuf, out),
-            2 => detections::<S, 2, 4>(s, pm, tile, first, dbuf, out),
-            _ => detections::<S, 1, 4>(s, pm, tile, first, dbuf, out),
+            8 => streamed_rows::<S, 8, 2>(s, pm, tile, first, dbuf, out),
+            7 => streamed_rows::<S, 7, 2>(s, pm, tile, first, dbuf, out),
+            6 => streamed_rows::<S, 6, 2>(s, pm, tile, first, dbuf, out),
+            5 => streamed_rows::<S, 5, 2>(s, pm, tile, first, dbuf, out),
+            4 if S::L == 16 => streamed_rows::<S, 4, 4>(s, pm, tile, first, dbuf, out),
+            4 => streamed_rows::<S, 4, 2>(s, pm, tile, first, dbuf, out),
+            3 if S::L == 16 => streamed_rows::<S, 3, 4>(s, pm, tile, first, dbuf, out),
+            3 => streamed_rows::<S, 3, 2>(s, pm, tile, first, dbuf, out),
+            2 => streamed_rows::<S, 2, 4>(s, pm, tile, first, dbuf, out),
+            _ => streamed_rows::<S, 1, 4>(s, pm, tile, first, dbuf, out),
         }
     }
 }
 
 /// Lanes `first..first + R` of the tile against every component group. Per packed row one
 /// factor load feeds R FMAs; the `SPLIT` rows of a step accumulate apart (`R SPLIT` chains),
-/// so a single detection is not bound by FMA latency alone. (Holding several column
-/// blocks per pass instead, so one loaded row of `d` feeds several FMAs, measured slower.)
+/// so a single detection is not bound by FMA latency alone. (Several column blocks per pass,
+/// so one loaded row of `d` feeds several FMAs, measured slower here; `held_rows` holds them
+/// all where they fit the registers.)
 #[inline(always)]
-fn detections<S: Simd, const R: usize, const SPLIT: usize>(
+fn streamed_rows<S: Simd, const R: usize, const SPLIT: usize>(
     s: S,
     pm: &Params,
     tile: &[f32],
