@@ -41,6 +41,9 @@ pub(crate) struct Params {
     after_whole_tiles: bool,
 }
 
+/// Models of at most this many column blocks take the held loop order (see the module doc).
+const HELD_BLOCKS: usize = 4;
+
 /// Both packings of the factors together at most a core's L2 (2 MiB on current server x86) let
 /// a frame's partial tile take this path after its whole tiles: their pass has just streamed
 /// the detection-lane packing through L2, and this path's must still be there, else it streams
@@ -88,12 +91,19 @@ impl Params {
             }
         }
         // Vector FMAs of a partial tile either way: a whole tile of detection lanes, or per
-        // detection every group's packed rows. The margin covers this path's centring (one
-        // store per row, group and detection) and its share of loads per FMA: 33/20 puts the
-        // limit where the two paths were measured to cost about the same for the four benchmark
-        // models (8 detections of 16 on AVX-512, 4 of 8 on AVX2; for the COCO-sized k = 15
-        // model, streamed from L3, that is also one pass).
-        let per_detection = (groups * rows * 33 / 20).max(1);
+        // detection every group's packed rows. The margin covers this path's centring and its
+        // share of loads per FMA. Streamed (one store per row, group and detection; a centred
+        // row loaded per FMA), 33/20 puts the limit where the two paths were measured to cost
+        // about the same for the four benchmark models (8 detections of 16 on AVX-512, 4 of 8
+        // on AVX2; for the COCO-sized k = 15 model, streamed from L3, that is also one pass).
+        // Held, 6/5 puts it at or just below the measured break-even (VOC-sized k = 5 and 15,
+        // D = 12: 11 of 16 and 5 of 8, measured 11-12 and 5; D = 7: 7 and 3, measured 10 and 5).
+        let (num, den) = if dp <= 4 * HELD_BLOCKS {
+            (6, 5)
+        } else {
+            (33, 20)
+        };
+        let per_detection = (groups * rows * num / den).max(1);
         let max = (slots.len() * lane_fmas(dim) / per_detection).min(l - 1);
         let footprint = 2 * slots.len() * plen * std::mem::size_of::<f32>();
         Self {
@@ -135,6 +145,7 @@ pub(crate) fn score<S: Simd>(
     dbuf: &mut [f32],
     out: &mut [f32],
 ) {
+    // Up to HELD_BLOCKS column blocks.
     match tile.len() / S::L / 4 {
         1 => held::<S, 1>(s, pm, tile, r, out),
         2 => held::<S, 2>(s, pm, tile, r, out),
