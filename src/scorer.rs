@@ -312,21 +312,42 @@ mod tests {
     }
 
     #[test]
-    fn a_model_past_a_cores_l2_scores_a_partial_tile_as_a_quad() {
-        // The COCO-sized k = 5 shape (250 components at D = 51): both packings together
-        // 2.9 MB, past the 2 MiB the component-lane path takes after whole tiles
-        // (`tests/no_alloc.rs` scores a larger model so).
-        let model = crate::synthetic::random_model(50, 5, 0);
-        for isa in isas() {
-            let s = Scorer::with_isa(&model, isa).unwrap();
-            let l = isa.lanes();
-            assert_eq!(s.kernel.partial(6 * l + 1), Partial::Quad, "{isa:?}");
-            assert_eq!(
-                s.kernel.partial(6 * l + l / 4 + 1),
-                Partial::Tile,
-                "{isa:?}"
-            );
-            assert_eq!(s.kernel.partial(1), Partial::ComponentLanes, "{isa:?}");
+    fn a_partial_tile_after_whole_tiles_takes_the_component_lane_path_only_within_l2() {
+        // Both packings together: 2.9 MB for the COCO-sized k = 5 shape (250 components at
+        // D = 51), 1.7 MB for 200 components at D = 41; each on cores with L2 just below and
+        // just above that (`tests/no_alloc.rs` scores a larger model as a quad).
+        for (classes, below, above) in [(50, 2 << 20, 3 << 20), (40, 1280 << 10, 2 << 20)] {
+            let model = crate::synthetic::random_model(classes, 5, 0);
+            for isa in isas() {
+                let mut s = Scorer::with_isa(&model, isa).unwrap();
+                let l = isa.lanes();
+                // As built: decided on this machine's L2.
+                let fits = s.kernel.leftover.footprint() <= crate::kernel::cache::core_l2();
+                let built = if fits {
+                    Partial::ComponentLanes
+                } else {
+                    Partial::Quad
+                };
+                assert_eq!(s.kernel.partial(6 * l + 1), built, "{isa:?} {classes}");
+                s.kernel.leftover.assume_core_l2(below);
+                assert_eq!(
+                    s.kernel.partial(6 * l + 1),
+                    Partial::Quad,
+                    "{isa:?} {classes}"
+                );
+                assert_eq!(
+                    s.kernel.partial(6 * l + l / 4 + 1),
+                    Partial::Tile,
+                    "{isa:?} {classes}"
+                );
+                assert_eq!(s.kernel.partial(1), Partial::ComponentLanes, "{isa:?}");
+                s.kernel.leftover.assume_core_l2(above);
+                assert_eq!(
+                    s.kernel.partial(6 * l + 1),
+                    Partial::ComponentLanes,
+                    "{isa:?} {classes}"
+                );
+            }
         }
     }
 
@@ -351,7 +372,7 @@ mod tests {
             let mut scorer = Scorer::with_isa(&model, isa).unwrap();
             assert_eq!(scorer.isa(), isa);
             if quads {
-                scorer.kernel.leftover.only_without_whole_tiles();
+                scorer.kernel.leftover.assume_core_l2(0);
                 assert_eq!(scorer.kernel.partial(n), Partial::Quad, "{isa:?} n={n}");
             }
             let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -441,7 +462,7 @@ mod tests {
             for quads in [false, true] {
                 let mut s = Scorer::with_isa(&model, isa).unwrap();
                 if quads {
-                    s.kernel.leftover.only_without_whole_tiles();
+                    s.kernel.leftover.assume_core_l2(0);
                 }
                 let path = |m: usize| s.kernel.partial(m);
                 assert_eq!(path(1), Partial::ComponentLanes, "{isa:?}");

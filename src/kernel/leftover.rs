@@ -37,31 +37,34 @@ pub(crate) struct Params {
     home: Vec<usize>,
     /// Partial tiles of at most this many detections are cheaper here.
     max: usize,
-    /// Also after a frame's whole tiles (else only in frames without one).
+    /// Both packings' bytes (kept for tests that assume another L2).
+    #[cfg(test)]
+    footprint: usize,
+    /// Also after a frame's whole tiles (else only in frames without one): see [`Params::new`].
     after_whole_tiles: bool,
 }
 
 /// Models of at most this many column blocks take the held loop order (see the module doc).
 const HELD_BLOCKS: usize = 4;
 
-/// Both packings of the factors together at most a core's L2 (2 MiB on current server x86) let
-/// a frame's partial tile take this path after its whole tiles: their pass has just streamed
-/// the detection-lane packing through L2, and this path's must still be there, else it streams
-/// from L3 with each 64-byte line feeding only a few FMAs. Past it the partial tile rides as a
-/// quad (or is a tile of its own). Back to back, the COCO-sized k = 5 model (2.9 MB for both):
-/// 100 detections 496-501 us here, 443-450 as a quad; 101-104 detections 502-523 here, 498-500
-/// as a tile. (The limit was 4 MiB, "each packing fits L2", set when the only alternative was
-/// a tile of its own.)
-const CORE_L2: usize = 2 << 20;
-
 impl Params {
-    /// The detection-lane path's packed classes, interleaved for `l` lanes.
+    /// The detection-lane path's packed classes, interleaved for `l` lanes, on a core with
+    /// `l2` bytes of L2.
+    ///
+    /// Both packings of the factors together within that L2 let a frame's partial tile take
+    /// this path after its whole tiles: their pass has just streamed the detection-lane packing
+    /// through L2, and this path's must still be there, else it streams from L3 with each
+    /// 64-byte line feeding only a few FMAs. Past it the partial tile rides as a quad (or is a
+    /// tile of its own). Back to back, 100 detections: the COCO-sized k = 5 model (2.9 MB for
+    /// both) 496-501 us here, 443-450 as a quad (2 MiB L2); a 40-class k = 5 model at D = 41
+    /// (1.7 MB) 302 us here, 283 as a quad (1.25 MiB L2).
     pub(crate) fn new(
         classes: &[ClassParams],
         dim: usize,
         dp: usize,
         l: usize,
         k_max: usize,
+        l2: usize,
     ) -> Self {
         let g = l / 4;
         let plen = packed_len(dp);
@@ -114,14 +117,23 @@ impl Params {
             consts,
             home: slots.iter().map(|&(_, _, home)| home).collect(),
             max,
-            after_whole_tiles: footprint <= CORE_L2,
+            #[cfg(test)]
+            footprint,
+            after_whole_tiles: footprint <= l2,
         }
     }
 
-    /// Only frames without a whole tile from now on (for tests of the other paths).
+    /// Decides again as on a core with `l2` bytes of L2 (0: only frames without a whole tile
+    /// take this path; for tests of the other paths).
     #[cfg(test)]
-    pub(crate) fn only_without_whole_tiles(&mut self) {
-        self.after_whole_tiles = false;
+    pub(crate) fn assume_core_l2(&mut self, l2: usize) {
+        self.after_whole_tiles = self.footprint <= l2;
+    }
+
+    /// Both packings' bytes.
+    #[cfg(test)]
+    pub(crate) fn footprint(&self) -> usize {
+        self.footprint
     }
 
     /// Whether a chunk of `m` detections scores its partial tile here (frame size and model

@@ -33,6 +33,7 @@ mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 mod body;
+pub(crate) mod cache;
 mod leftover;
 mod portable;
 
@@ -294,7 +295,7 @@ impl Kernel {
         }
         let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
         let l = isa.lanes();
-        let leftover = leftover::Params::new(&classes, d, dp, l, k_max);
+        let leftover = leftover::Params::new(&classes, d, dp, l, k_max, cache::core_l2());
         let tiles = CHUNK / l;
         let scratch = Scratch {
             xt: Lines::zeroed(tiles * dp * l),
