@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 /// Assumed where the OS does not say: the smallest of the above, so that a model which may not
-/// fit takes the path that does not need it to (a quad costs about twice its FMAs; the
+/// fit takes the path that does not need it to (a quad costs 2-4 times its FMAs' share; the
 /// component-lane path streaming from L3 cost 10-20% of a COCO-sized frame).
 const FALLBACK: usize = 1 << 20;
 
