@@ -70,6 +70,8 @@ mod tests {
     #[test]
     fn the_level_2_data_cache_is_found_among_the_entries() {
         let dir = std::env::temp_dir().join(format!("gmmdet-cache-{}", std::process::id()));
+        // A directory left by an earlier run of this process id would hold stale entries.
+        let _ = std::fs::remove_dir_all(&dir);
         let write = |index: &str, level: &str, kind: &str, size: &str| {
             let d = dir.join(index);
             std::fs::create_dir_all(&d).unwrap();

@@ -37,11 +37,12 @@ pub(crate) struct Params {
     home: Vec<usize>,
     /// Partial tiles of at most this many detections are cheaper here.
     max: usize,
-    /// Both packings' bytes (kept for tests that assume another L2).
-    #[cfg(test)]
+    /// Both packings' bytes.
     footprint: usize,
-    /// Also after a frame's whole tiles (else only in frames without one): see [`Params::new`].
-    after_whole_tiles: bool,
+    /// The L2 of the core this kernel runs on: a partial tile takes this path after a frame's
+    /// whole tiles only if `footprint` fits it (else only in frames without one; see
+    /// [`Params::new`]).
+    l2: usize,
 }
 
 /// Models of at most this many column blocks take the held loop order (see the module doc).
@@ -117,9 +118,8 @@ impl Params {
             consts,
             home: slots.iter().map(|&(_, _, home)| home).collect(),
             max,
-            #[cfg(test)]
             footprint,
-            after_whole_tiles: footprint <= l2,
+            l2,
         }
     }
 
@@ -127,7 +127,7 @@ impl Params {
     /// take this path; for tests of the other paths).
     #[cfg(test)]
     pub(crate) fn assume_core_l2(&mut self, l2: usize) {
-        self.after_whole_tiles = self.footprint <= l2;
+        self.l2 = l2;
     }
 
     /// Both packings' bytes.
@@ -141,7 +141,7 @@ impl Params {
     pub(crate) fn takes(&self, m: usize) -> bool {
         let l = 4 * self.g;
         let partial = m % l;
-        partial > 0 && partial <= self.max && (m < l || self.after_whole_tiles)
+        partial > 0 && partial <= self.max && (m < l || self.footprint <= self.l2)
     }
 }
 
