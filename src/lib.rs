@@ -7,6 +7,7 @@ pub mod ipc;
 pub mod kernel;
 pub mod model;
 pub mod scorer;
+pub mod signals;
 pub mod synthetic;
 
 pub use model::Model;

@@ -5,6 +5,7 @@ mod cli;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    report_panics_as_internal_errors();
     let args = <cli::Cli as clap::Parser>::parse();
     cli::init_logging(args.verbose);
     match cli::run(args) {
@@ -15,4 +16,28 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// A panic is a bug: say so in one line with where it happened, instead of Rust's default
+/// message, and exit non-zero (101, from the unwinding main thread).
+fn report_panics_as_internal_errors() {
+    std::panic::set_hook(Box::new(|info| {
+        use std::io::Write;
+        let what = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into());
+        let place = info
+            .location()
+            .map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
+        let thread = std::thread::current();
+        let _ = writeln!(
+            std::io::stderr(),
+            "error: internal error in gmmdet {} (thread {}{place}): {what}; this is a bug, please report it with the command line",
+            env!("CARGO_PKG_VERSION"),
+            thread.name().unwrap_or("unnamed"),
+        );
+    }));
 }

@@ -7,7 +7,8 @@ use crate::model::Model;
 
 /// Verdict flag: valid and not below the threshold (every valid detection when the model has none).
 pub const ACCEPT: u32 = 1 << 0;
-/// Verdict flag: a logit is NaN or infinite; the detection is rejected, its likelihood NaN.
+/// Verdict flag: a logit is NaN or infinite, or so large that the likelihood overflows f32; the
+/// detection is rejected, its likelihood NaN.
 pub const INVALID_INPUT: u32 = 1 << 1;
 /// Verdict flag: the batch's logit dimension or head does not match the model; not scored.
 pub const DIM_MISMATCH: u32 = 1 << 2;
@@ -42,6 +43,15 @@ impl Verdict {
         self.predicted_class = class;
         let disagrees = self.valid() & (class != self.best_class);
         self.flags |= CLASS_DISAGREES * disagrees as u32;
+    }
+    /// The verdict for a detection that could not be scored.
+    pub fn invalid() -> Self {
+        Self {
+            max_log_likelihood: f32::NAN,
+            best_class: u32::MAX,
+            predicted_class: u32::MAX,
+            flags: INVALID_INPUT,
+        }
     }
     /// The verdict for a detection of a batch the model cannot score.
     pub fn mismatch(predicted: u32) -> Self {
@@ -221,9 +231,11 @@ fn score_rows(
             .map(|pc| &mut pc[start * c..(start + m) * c]);
         kernel.score(&logits[start * d..(start + m) * d], &mut triples[..m], pc);
         for ((ll, best, valid), v) in triples[..m].iter().zip(&mut out[start..start + m]) {
-            let accept = *valid & (*ll >= threshold);
+            // Finite logits can still overflow the f32 likelihood (|l| near 1e19): invalid too.
+            let valid = *valid & ll.is_finite();
+            let accept = valid & (*ll >= threshold);
             *v = Verdict {
-                max_log_likelihood: if *valid { *ll } else { f32::NAN },
+                max_log_likelihood: if valid { *ll } else { f32::NAN },
                 best_class: *best,
                 predicted_class: u32::MAX,
                 flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
@@ -528,11 +540,21 @@ mod tests {
                     .all(|v| v.flags == INVALID_INPUT && v.max_log_likelihood.is_nan()),
                 "{isa:?}"
             );
-            // Finite but absurd logits: valid, rejected, likelihood -inf or finite, never NaN.
-            s.score(&vec![1e30; 40 * 5], &mut out, None).unwrap();
+            // Finite logits whose likelihood overflows f32: invalid and rejected, as the
+            // non-finite ones (never "valid" beside a likelihood that is not a number).
+            for absurd in [1e20, 1e30, -3e38] {
+                s.score(&vec![absurd; 40 * 5], &mut out, None).unwrap();
+                assert!(
+                    out.iter()
+                        .all(|v| v.flags == INVALID_INPUT && v.max_log_likelihood.is_nan()),
+                    "{isa:?} {absurd}"
+                );
+            }
+            // Far but representable: valid, rejected, a finite likelihood.
+            s.score(&vec![1e4; 40 * 5], &mut out, None).unwrap();
             assert!(
                 out.iter()
-                    .all(|v| v.valid() && !v.accept() && !v.max_log_likelihood.is_nan()),
+                    .all(|v| v.valid() && !v.accept() && v.max_log_likelihood.is_finite()),
                 "{isa:?}"
             );
         }

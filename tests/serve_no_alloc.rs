@@ -15,8 +15,10 @@ use std::time::Duration;
 
 use common::{sklearn_fixtures, unique_service};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::schema::{LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
 use gmmdet::ipc::{
-    monotonic_ns, DetectorPublisher, Frame, Qos, ServeOptions, Server, VerdictSubscriber, WaitMode,
+    monotonic_ns, DetectorPublisher, Frame, Qos, ScorerLock, ServeOptions, Server,
+    VerdictSubscriber, WaitMode,
 };
 use gmmdet::Model;
 
@@ -49,11 +51,15 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The allocator counts every thread: the tests take turns.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// The one allocation iceoryx2 0.10.0 makes in `loan_slice_uninit`.
 const TRANSPORT_ALLOCATIONS_PER_BATCH: usize = 1;
 
 #[test]
 fn processing_a_batch_allocates_nothing() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
     let service = unique_service("noalloc");
     for per_class in [false, true] {
@@ -66,7 +72,8 @@ fn processing_a_batch_allocates_nothing() {
             transport_only: false,
             second_core_from: None,
         };
-        let mut server = Server::new(&model, 1, opts.clone()).unwrap();
+        let lock = ScorerLock::acquire(&opts.service).unwrap();
+        let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
         let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
         let det =
             DetectorPublisher::new(&opts.service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
@@ -112,4 +119,66 @@ fn processing_a_batch_allocates_nothing() {
         assert_eq!(counted, 36);
         assert_eq!(server.totals().batches, 40);
     }
+}
+
+/// Detector ids are the detectors' word: 100k distinct ones (good batches and bad, frame ids
+/// jumping and going backwards) cost no allocation, and the fixed table counts who it forgot.
+#[test]
+fn any_pattern_of_detector_ids_allocates_nothing() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
+    let opts = ServeOptions {
+        service: unique_service("noalloc-ids"),
+        wait: WaitMode::Spin,
+        per_class: false,
+        qos: Qos::default(),
+        report_every: Duration::from_secs(3600),
+        transport_only: false,
+        second_core_from: None,
+    };
+    let lock = ScorerLock::acquire(&opts.service).unwrap();
+    let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
+    let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&opts.service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let mut payload = vec![Word::default(); META_WORDS + 9]; // room for either dimension
+    payload[META_WORDS].bits = 5.0f32.to_bits();
+    let ids = 100_000u64;
+    let mut measured = 0;
+    for i in 0..ids {
+        let header = LogitBatchHeader {
+            schema_version: SCHEMA_VERSION,
+            head: HEAD_SOFTMAX,
+            detector_id: i.wrapping_mul(0x2545_F491_4F6C_DD1D), // scattered ids
+            frame_id: if i % 3 == 0 { u64::MAX - i } else { i },
+            capture_ns: 0,
+            publish_ns: 0,
+            num_detections: 1,
+            logit_dim: if i % 2 == 0 { 7 } else { 9 }, // every other one a mismatch
+        };
+        det.publish_raw(header, &payload).unwrap();
+        let measure = i >= 8;
+        COUNTING.store(measure, Ordering::SeqCst);
+        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        assert_eq!(server.process_pending(), 1);
+        let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
+        COUNTING.store(false, Ordering::SeqCst);
+        if measure {
+            assert_eq!(
+                allocated, TRANSPORT_ALLOCATIONS_PER_BATCH,
+                "batch {i} allocated {allocated} times"
+            );
+            measured += 1;
+        }
+        assert!(sub.receive().unwrap().is_some());
+    }
+    assert_eq!(measured, ids - 8);
+    let t = server.totals();
+    assert_eq!(t.batches, ids);
+    assert_eq!(t.mismatched_batches, ids / 2);
+    assert!(
+        t.detectors_evicted >= ids - gmmdet::ipc::detectors::DETECTOR_SLOTS as u64,
+        "{}",
+        t.detectors_evicted
+    );
+    assert!(t.warnings_suppressed > 0);
 }

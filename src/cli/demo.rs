@@ -13,29 +13,30 @@ use anyhow::{bail, Context};
 use gmmdet::data::DetectionType;
 use gmmdet::eval::threshold_for_tpr;
 use gmmdet::fit::{fit_model, FitSettings};
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::schema::{HEAD_SOFTMAX, MAX_DETECTIONS};
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
 use gmmdet::synthetic::{FrameArrays, World};
 use hdrhistogram::Histogram;
 
+use super::ranges::{count, finite_in};
 use super::serve::WaitArg;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Frames to publish before the summary (Ctrl-C stops earlier).
-    #[arg(long, default_value_t = 3000)]
+    /// Frames to publish before the summary, 1 to 10^9 (Ctrl-C stops earlier).
+    #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..=1_000_000_000))]
     pub frames: u64,
-    /// Frames per second the detector publishes.
-    #[arg(long, default_value_t = 300.0)]
+    /// Frames per second the detector publishes, 0.01 to 1000000.
+    #[arg(long, default_value_t = 300.0, value_parser = finite_in(0.01, 1e6))]
     pub rate: f64,
-    /// Detections per frame.
-    #[arg(long, default_value_t = 20)]
+    /// Detections per frame (1 to 65536).
+    #[arg(long, default_value_t = 20, value_parser = count(1, MAX_DETECTIONS as u64))]
     pub detections: usize,
-    /// Known classes of the synthetic detector (D = classes + 1).
-    #[arg(long, default_value_t = 15)]
+    /// Known classes of the synthetic detector (D = classes + 1), 2 to 1000.
+    #[arg(long, default_value_t = 15, value_parser = count(2, 1000))]
     pub classes: usize,
-    /// Components per class GMM.
-    #[arg(long, default_value_t = 5)]
+    /// Components per class GMM, 1 to 20.
+    #[arg(long, default_value_t = 5, value_parser = count(1, 20))]
     pub components: usize,
     /// How the scorer waits.
     #[arg(long, value_enum, default_value_t = WaitArg::Event)]
@@ -62,10 +63,6 @@ struct Seen {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     gmmdet::ipc::quiet_iceoryx_logs();
-    anyhow::ensure!(
-        a.classes >= 2 && a.detections >= 1 && a.frames >= 1 && a.rate > 0.0,
-        "need --classes >= 2, --detections >= 1, --frames >= 1, --rate > 0"
-    );
     let dir = tempfile::tempdir().context("creating a temporary directory")?;
     let service = format!("gmmdet-demo-{}", std::process::id());
     let mut world = World::new(a.classes, a.seed);

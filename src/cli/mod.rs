@@ -9,6 +9,7 @@ mod detector;
 mod eval;
 mod fit;
 mod inspect;
+mod ranges;
 mod score;
 mod serve;
 
@@ -83,6 +84,16 @@ pub fn init_logging(verbose: u8) {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
+}
+
+/// Prints a line on stdout, or on stderr when stdout is gone (a closed pipe: `serve | head -1`),
+/// so a report is never lost and never panics.
+pub fn say(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if writeln!(out, "{line}").and_then(|()| out.flush()).is_err() {
+        let _ = writeln!(std::io::stderr(), "{line}");
+    }
 }
 
 /// A bar on stderr; indicatif draws nothing when stderr is not a terminal.

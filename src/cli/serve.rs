@@ -1,12 +1,16 @@
 //! `gmmdet serve`
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use gmmdet::ipc::{schema::fnv1a, Qos, ServeOptions, Server, WaitMode};
+use gmmdet::ipc::schema::{fnv1a, MAX_DETECTIONS};
+use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
+use gmmdet::signals::Signals;
 use gmmdet::Model;
+
+use super::ranges::{count, finite_in};
+use super::say;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum WaitArg {
@@ -19,15 +23,18 @@ pub enum WaitArg {
 /// QoS flags shared by every command that opens the services; all processes must agree.
 #[derive(clap::Args, Clone)]
 pub struct QosArgs {
-    /// Detectors that may publish on the service at once.
-    #[arg(long, default_value_t = Qos::default().max_detectors)]
+    /// Detectors that may publish on the service at once (1 to 48).
+    #[arg(long, default_value_t = Qos::default().max_detectors,
+          value_parser = count(1, Qos::MAX_PORTS as u64))]
     pub max_detectors: usize,
-    /// Verdict subscribers that may connect at once.
-    #[arg(long, default_value_t = Qos::default().max_verdict_subscribers)]
+    /// Verdict subscribers that may connect at once (1 to 48).
+    #[arg(long, default_value_t = Qos::default().max_verdict_subscribers,
+          value_parser = count(1, Qos::MAX_PORTS as u64))]
     pub max_subscribers: usize,
-    /// Batches a subscriber queue holds; when full the oldest is dropped (and counted by
-    /// sequence number), so a slow reader never blocks the scorer.
-    #[arg(long, default_value_t = Qos::default().buffer)]
+    /// Batches a subscriber queue holds (1 to 256); when full the oldest is dropped (and counted
+    /// by sequence number), so a slow reader never blocks the scorer.
+    #[arg(long, default_value_t = Qos::default().buffer,
+          value_parser = count(1, Qos::MAX_BUFFER as u64))]
     pub buffer: usize,
 }
 
@@ -56,25 +63,36 @@ pub struct Args {
     /// Append every class's log-likelihood to each verdict batch.
     #[arg(long)]
     pub per_class: bool,
-    /// Seconds between progress lines (tracing, info level).
-    #[arg(long, default_value_t = 5.0)]
+    /// Seconds between progress lines (tracing, info level), 0.01 to 86400.
+    #[arg(long, default_value_t = 5.0, value_parser = finite_in(0.01, 86400.0))]
     pub report_every: f64,
     /// Do not score: answer every batch with zeroed verdict records (measures the transport floor).
     #[arg(long)]
     pub transport_only: bool,
     /// Score frames of at least N detections on two cores (a scoped thread per such frame:
     /// about half the time for large frames; off by default, one core).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = count(1, MAX_DETECTIONS as u64))]
     pub second_core_from: Option<usize>,
+    /// When the service already has a live scorer, wait and take over when it exits (instead
+    /// of refusing to start).
+    #[arg(long)]
+    pub standby: bool,
     #[command(flatten)]
     pub qos: QosArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     gmmdet::ipc::quiet_iceoryx_logs();
+    // First: from here on SIGTERM means "finish and report", even while standing by.
+    let signals = Signals::install()?;
+    signals.catch_hangup()?;
     let bytes =
         std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let model = Model::from_bytes(&bytes, &a.model)?;
+    let Some(lock) = take_service(&a.service, a.standby, signals)? else {
+        say("stopped: before taking over the service");
+        return Ok(());
+    };
     let opts = ServeOptions {
         service: a.service.clone(),
         wait: match a.wait {
@@ -83,23 +101,42 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         },
         per_class: a.per_class,
         qos: a.qos.qos(),
-        report_every: Duration::from_secs_f64(a.report_every.max(0.01)),
+        report_every: Duration::from_secs_f64(a.report_every),
         transport_only: a.transport_only,
         second_core_from: a.second_core_from,
     };
     let mut server =
-        Server::new(&model, fnv1a(&bytes), opts).context("starting the scorer service")?;
+        Server::new(&model, fnv1a(&bytes), opts, lock).context("starting the scorer service")?;
     // Tests and scripts wait for this line.
-    println!(
+    say(&format!(
         "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?})",
         a.model.display(),
         model.dim(),
         model.num_classes(),
         model.threshold(),
         s = a.service
-    );
-    std::io::stdout().flush()?;
+    ));
     let totals = server.run()?;
-    println!("stopped: {}", totals.summary());
+    say(&format!("stopped: {}", totals.summary()));
     Ok(())
+}
+
+/// The service's scorer lock: at once, or with `standby` once the live scorer exits (`None`
+/// when SIGINT or SIGTERM came first).
+fn take_service(
+    service: &str,
+    standby: bool,
+    signals: &Signals,
+) -> anyhow::Result<Option<ScorerLock>> {
+    match ScorerLock::acquire(service) {
+        Ok(lock) => Ok(Some(lock)),
+        Err(IpcError::ScorerLive { pid, .. }) if standby => {
+            let pid = pid.map_or("unknown".to_string(), |p| p.to_string());
+            say(&format!(
+                "standby: {service} is served by pid {pid}; taking over when it exits"
+            ));
+            Ok(ScorerLock::wait(service, signals)?)
+        }
+        Err(e) => Err(e.into()),
+    }
 }

@@ -1,17 +1,19 @@
 //! Library clients for Rust detector stacks: publish frames, receive verdicts.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
+use super::detectors::DetectorTable;
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
+use crate::signals::Signals;
 
 /// One frame's detections, borrowed from the detector's own buffers.
 #[derive(Debug, Clone, Copy)]
@@ -33,6 +35,7 @@ pub struct DetectorPublisher {
     _services: (LogitService, EventService),
     publisher: Publisher<ipc::Service, [Word], LogitBatchHeader>,
     notifier: Notifier<ipc::Service>,
+    signals: &'static Signals,
     detector_id: u64,
     head: u32,
     logit_dim: u32,
@@ -63,15 +66,29 @@ impl DetectorPublisher {
             _services: (ps, ev),
             publisher,
             notifier,
+            signals: Signals::install()?,
             detector_id,
             head,
             logit_dim,
         })
     }
 
-    /// Sleeps up to `d`; false once SIGINT or SIGTERM arrived (iceoryx2 catches them).
+    /// Sleeps for `d`; false once SIGINT or SIGTERM arrived (and at once then). Other signals
+    /// (job control, SIGUSR1, ...) neither cut the sleep short nor end it.
     pub fn wait(&self, d: Duration) -> bool {
-        self._node.wait(d).is_ok()
+        let end = Instant::now() + d;
+        loop {
+            // Err is a termination request or any other signal: the flags say which.
+            let _ = self
+                ._node
+                .wait(end.saturating_duration_since(Instant::now()));
+            if self.signals.stop_requested() {
+                return false;
+            }
+            if Instant::now() >= end {
+                return true;
+            }
+        }
     }
 
     /// Scorers currently subscribed (a test or a detector may wait for one before publishing).
@@ -178,15 +195,26 @@ impl VerdictBatch {
     }
 }
 
-/// Receives verdict batches and counts, from the sequence numbers, every batch it missed.
+/// Receives verdict batches and counts what it missed, two ways:
+///
+/// - frames: per detector, the frame ids between two answered frames that got no verdict here,
+///   whatever the cause (a full logit queue, no scorer running, a full verdict queue);
+/// - batches: per scorer, the sequence numbers it skipped (losses on the verdict leg only).
+///
+/// A detector whose frame ids go backwards restarted: that is counted, not a gap. Frames a
+/// detector published after its last answered frame and before such a restart are seen by no
+/// one but the detector; one that continues its ids across restarts closes that hole.
 pub struct VerdictSubscriber {
     _node: Node<ipc::Service>,
     _services: (VerdictService, EventService),
     subscriber: Subscriber<ipc::Service, [Word], VerdictBatchHeader>,
     listener: Listener<ipc::Service>,
-    last: Option<(u64, u64)>,
-    lost: u64,
-    scorer_restarts: u64,
+    signals: &'static Signals,
+    detectors: DetectorTable,
+    scorers: ScorerTable,
+    lost_frames: u64,
+    lost_batches: u64,
+    detector_restarts: u64,
     rejected_batches: u64,
 }
 
@@ -208,20 +236,31 @@ impl VerdictSubscriber {
             _services: (ps, ev),
             subscriber,
             listener,
-            last: None,
-            lost: 0,
-            scorer_restarts: 0,
+            signals: Signals::install()?,
+            detectors: DetectorTable::new(),
+            scorers: ScorerTable::default(),
+            lost_frames: 0,
+            lost_batches: 0,
+            detector_restarts: 0,
             rejected_batches: 0,
         })
     }
 
-    /// Verdict batches that were published but never reached this subscriber.
+    /// Frames that got no verdict here, counted from gaps in each detector's frame ids.
     pub fn lost(&self) -> u64 {
-        self.lost
+        self.lost_frames
     }
-    /// Times a new scorer instance appeared (its sequence starts again at 0).
+    /// Verdict batches a scorer published that never reached this subscriber.
+    pub fn lost_batches(&self) -> u64 {
+        self.lost_batches
+    }
+    /// Times a new scorer instance appeared after the first one.
     pub fn scorer_restarts(&self) -> u64 {
-        self.scorer_restarts
+        self.scorers.restarts
+    }
+    /// Times a detector's frame ids went backwards (a restarted detector).
+    pub fn detector_restarts(&self) -> u64 {
+        self.detector_restarts
     }
     /// Batches dropped because their header did not fit their payload or schema.
     pub fn rejected_batches(&self) -> u64 {
@@ -244,34 +283,93 @@ impl VerdictSubscriber {
                 self.rejected_batches += 1;
                 continue;
             }
-            match self.last {
-                Some((scorer, seq)) if scorer == h.scorer_id => {
-                    self.lost += h.sequence.saturating_sub(seq + 1)
-                }
-                Some(_) => {
-                    self.scorer_restarts += 1;
-                    self.lost += h.sequence; // a new scorer's batches before this one
-                }
-                None => {}
-            }
-            self.last = Some((h.scorer_id, h.sequence));
+            self.lost_batches += self.scorers.skipped(h.scorer_id, h.sequence);
+            let seen = self.detectors.observe(h.detector_id, h.frame_id, 0);
+            self.lost_frames += seen.gap;
+            self.detector_restarts += seen.restarted as u64;
             return Ok(Some(VerdictBatch { sample }));
         }
     }
 
-    /// Waits up to `timeout` for a batch (sleeping on the verdict event service).
+    /// Waits up to `timeout` for a batch (sleeping on the verdict event service). Returns
+    /// `None` only once the timeout has passed, or at once after SIGINT or SIGTERM.
     pub fn wait(&mut self, timeout: Duration) -> Result<Option<VerdictBatch>, IpcError> {
-        if let Some(b) = self.receive()? {
-            return Ok(Some(b));
+        let end = Instant::now() + timeout;
+        loop {
+            if let Some(b) = self.receive()? {
+                return Ok(Some(b));
+            }
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() || self.signals.stop_requested() {
+                return Ok(None);
+            }
+            // A notification without a sample (one already taken by `receive`) or a signal
+            // ends this sleep early; the loop then sleeps for the rest.
+            match self.listener.timed_wait(|_| {}, left) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(iox("waiting for verdicts")(e)),
+            }
         }
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(iox("waiting for verdicts"))?;
-        self.receive()
     }
 
     /// Publishers (scorers) connected to the verdict service.
     pub fn scorers(&self) -> usize {
         self._services.0.dynamic_config().number_of_publishers()
+    }
+}
+
+/// The last sequence number of the few most recent scorers, so that two scorers' batches
+/// interleaving (a restart overlapping its predecessor's last batches) are not a restart each.
+#[derive(Debug, Default)]
+struct ScorerTable {
+    /// (scorer id, last sequence, last use); a handful, replaced least recently used first.
+    slots: [(u64, u64, u64); 4],
+    clock: u64,
+    restarts: u64,
+}
+
+impl ScorerTable {
+    /// Records batch `sequence` of `scorer`; returns how many of its batches were skipped.
+    fn skipped(&mut self, scorer: u64, sequence: u64) -> u64 {
+        self.clock += 1;
+        let clock = self.clock;
+        if let Some(s) = self.slots.iter_mut().find(|s| s.2 != 0 && s.0 == scorer) {
+            let skipped = sequence.saturating_sub(s.1).saturating_sub(1);
+            (s.1, s.2) = (s.1.max(sequence), clock);
+            return skipped;
+        }
+        let first = self.slots.iter().all(|s| s.2 == 0);
+        let slot = self
+            .slots
+            .iter_mut()
+            .min_by_key(|s| s.2)
+            .expect("four slots");
+        *slot = (scorer, sequence, clock);
+        if first {
+            // Batches before the first one seen were sent before this subscriber existed.
+            0
+        } else {
+            self.restarts += 1;
+            sequence // the new scorer's batches before this one
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ScorerTable;
+
+    #[test]
+    fn sequence_gaps_per_scorer() {
+        let mut t = ScorerTable::default();
+        assert_eq!(t.skipped(1, 40), 0, "joined late: not lost");
+        assert_eq!(t.skipped(1, 41), 0);
+        assert_eq!(t.skipped(1, 44), 2);
+        assert_eq!(t.skipped(2, 3), 3, "a restart: its first batches missed");
+        // The old scorer's last batch arriving after the new one's first: no new restart.
+        assert_eq!(t.skipped(1, 45), 0);
+        assert_eq!(t.skipped(2, 4), 0);
+        assert_eq!(t.restarts, 1);
+        assert_eq!(t.skipped(1, u64::MAX), u64::MAX - 46);
     }
 }

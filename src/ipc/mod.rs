@@ -4,12 +4,17 @@
 //! `NAME/verdicts`, each paired with an event service of the same name that publishers notify
 //! after sending, so readers can sleep in a WaitSet instead of polling.
 
+pub mod batch;
 mod clients;
+pub mod detectors;
+mod exclusive;
 pub mod qos;
 pub mod schema;
 mod serve;
 
+pub use batch::{BatchCounts, BatchPlan, BatchScorer};
 pub use clients::{DetectorPublisher, Frame, VerdictBatch, VerdictSubscriber};
+pub use exclusive::ScorerLock;
 pub use qos::Qos;
 pub use serve::{ServeOptions, ServeTotals, Server, WaitMode};
 
@@ -24,6 +29,22 @@ pub enum IpcError {
     ServiceName(String),
     #[error("{0}")]
     Frame(String),
+    #[error("service {service:?} already has a live scorer ({}); stop it first, or start this one with --standby to take over when it exits (lock {})",
+        pid.map_or("pid unknown".to_string(), |p| format!("pid {p}")), lock.display())]
+    ScorerLive {
+        service: String,
+        pid: Option<u32>,
+        lock: std::path::PathBuf,
+    },
+    #[error("scorer lock {}: {cause}", path.display())]
+    Lock {
+        path: std::path::PathBuf,
+        cause: String,
+    },
+    #[error("quality of service: {0}")]
+    Qos(String),
+    #[error(transparent)]
+    Signals(#[from] crate::signals::SignalError),
 }
 
 /// Maps an iceoryx2 error, building the message only on failure (this runs on the hot path).

@@ -34,6 +34,39 @@ impl Default for Qos {
     }
 }
 
+impl Qos {
+    /// Most detectors, and most verdict subscribers, a service may be set up for: each leg's
+    /// nodes (`max_nodes`) must also hold the scorer, a standby scorer and monitors.
+    pub const MAX_PORTS: usize = 48;
+    /// Most batches a subscriber queue may hold: shared memory grows with queue x subscribers.
+    pub const MAX_BUFFER: usize = 256;
+
+    /// Refuses values iceoryx2 would fail on or that would reserve unbounded shared memory.
+    pub fn check(&self) -> Result<(), IpcError> {
+        let range = |what: &'static str, v: usize, max: usize| {
+            if (1..=max).contains(&v) {
+                Ok(())
+            } else {
+                Err(IpcError::Qos(format!(
+                    "{what} must be in 1..={max}, got {v}"
+                )))
+            }
+        };
+        range("max detectors", self.max_detectors, Self::MAX_PORTS)?;
+        range(
+            "max verdict subscribers",
+            self.max_verdict_subscribers,
+            Self::MAX_PORTS,
+        )?;
+        range("buffer", self.buffer, Self::MAX_BUFFER)?;
+        range(
+            "max nodes",
+            self.max_nodes,
+            Self::MAX_PORTS + LOGIT_SUBSCRIBERS + VERDICT_PUBLISHERS + 10,
+        )
+    }
+}
+
 /// Scorers per service: a restarted scorer may overlap the one it replaces, and a monitor may
 /// listen to the logits.
 const LOGIT_SUBSCRIBERS: usize = 4;
@@ -51,6 +84,7 @@ impl Qos {
         node: &Node<ipc::Service>,
         base: &str,
     ) -> Result<(LogitService, EventService), IpcError> {
+        self.check()?;
         open(
             node,
             &service_name(base, "logits")?,
@@ -65,6 +99,7 @@ impl Qos {
         node: &Node<ipc::Service>,
         base: &str,
     ) -> Result<(VerdictService, EventService), IpcError> {
+        self.check()?;
         open(
             node,
             &service_name(base, "verdicts")?,

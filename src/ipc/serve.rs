@@ -1,6 +1,5 @@
 //! `gmmdet serve`: receive logit batches, score them into loaned verdict samples, publish.
 
-use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
@@ -12,11 +11,14 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::waitset::WaitSetRunResult;
 
+use super::batch::{BatchCounts, BatchPlan, BatchScorer};
+use super::detectors::DetectorTable;
+use super::exclusive::ScorerLock;
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
-use crate::model::{Head, Model};
-use crate::scorer::Scorer;
+use crate::model::Model;
+use crate::signals::Signals;
 
 /// How the scorer waits for logit batches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,6 +60,12 @@ pub struct ServeTotals {
     pub malformed_batches: u64,
     /// Logit batches that never arrived: gaps in a detector's frame ids.
     pub input_gaps: u64,
+    /// Times a detector's frame ids went backwards or repeated (a restarted detector).
+    pub detector_restarts: u64,
+    /// Detectors forgotten to make room in the fixed detector table.
+    pub detectors_evicted: u64,
+    /// Bad-batch warnings not logged (over the per-period budget).
+    pub warnings_suppressed: u64,
     /// Verdict batches no subscriber was connected for.
     pub unheard: u64,
     pub transport_errors: u64,
@@ -75,17 +83,34 @@ impl ServeTotals {
             mismatched_batches: 0,
             malformed_batches: 0,
             input_gaps: 0,
+            detector_restarts: 0,
+            detectors_evicted: 0,
+            warnings_suppressed: 0,
             unheard: 0,
             transport_errors: 0,
             latency_ns: Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds"),
         }
     }
 
+    /// Adds one answered batch.
+    fn count(&mut self, plan: &BatchPlan, counts: BatchCounts, latency_ns: u64) {
+        self.batches += 1;
+        self.detections += plan.detections as u64;
+        self.rejected += counts.rejected as u64;
+        self.invalid += counts.invalid as u64;
+        if plan.malformed() {
+            self.malformed_batches += 1;
+        } else if !plan.scored() {
+            self.mismatched_batches += 1;
+        }
+        self.latency_ns.saturating_record(latency_ns.max(1));
+    }
+
     /// One line: counts and latency percentiles in microseconds.
     pub fn summary(&self) -> String {
         let q = |p: f64| self.latency_ns.value_at_quantile(p) as f64 / 1000.0;
         format!(
-            "batches {} detections {} rejected {} invalid {} mismatched {} malformed {} input gaps {} unheard {} | scoring p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us",
+            "batches {} detections {} rejected {} invalid {} mismatched {} malformed {} input gaps {} detector restarts {} evicted {} unheard {} transport errors {} warnings suppressed {} | scoring p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us",
             self.batches,
             self.detections,
             self.rejected,
@@ -93,7 +118,11 @@ impl ServeTotals {
             self.mismatched_batches,
             self.malformed_batches,
             self.input_gaps,
+            self.detector_restarts,
+            self.detectors_evicted,
             self.unheard,
+            self.transport_errors,
+            self.warnings_suppressed,
             q(0.5),
             q(0.99),
             q(0.999),
@@ -104,31 +133,43 @@ impl ServeTotals {
 
 /// A running scorer: its ports, model and counters.
 pub struct Server {
-    node: Node<ipc::Service>,
+    _node: Node<ipc::Service>,
+    _lock: ScorerLock,
     _services: (LogitService, EventService, VerdictService, EventService),
     subscriber: Subscriber<ipc::Service, [Word], LogitBatchHeader>,
     listener: Option<Listener<ipc::Service>>,
     publisher: Publisher<ipc::Service, [Word], VerdictBatchHeader>,
     notifier: Notifier<ipc::Service>,
-    scorer: Scorer,
-    dim: u32,
-    head: u32,
-    classes: usize,
+    batches: BatchScorer,
+    signals: &'static Signals,
     model_id: u64,
     scorer_id: u64,
     sequence: u64,
     opts: ServeOptions,
     totals: ServeTotals,
-    /// Last frame id per detector, for gap counting (room reserved up front).
-    last_frame: HashMap<u64, u64>,
-    /// (detector, batch flag) pairs already logged, so a bad stream logs once.
-    warned: HashSet<(u64, u32)>,
+    detectors: DetectorTable,
+    /// Warnings about bad batches still allowed in this report period (hostile input must not
+    /// flood the log); the rest are counted.
+    warnings_left: u32,
     last_report: Instant,
 }
 
+/// Bad-batch warnings logged per report period at most.
+const WARNINGS_PER_PERIOD: u32 = 8;
+/// Longest sleep between looks at the signal flags (a signal that lands just before the
+/// WaitSet sleeps is seen within this).
+const SIGNAL_POLL: Duration = Duration::from_millis(100);
+
 impl Server {
-    /// Opens (or creates) both legs; `model_id` names the model in every verdict.
-    pub fn new(model: &Model, model_id: u64, opts: ServeOptions) -> Result<Self, IpcError> {
+    /// Opens (or creates) both legs for the scorer holding `lock`; `model_id` names the model
+    /// in every verdict.
+    pub fn new(
+        model: &Model,
+        model_id: u64,
+        opts: ServeOptions,
+        lock: ScorerLock,
+    ) -> Result<Self, IpcError> {
+        let signals = Signals::install()?;
         let node = super::node("gmmdet-serve")?;
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups + cleaned.failed_cleanups > 0 {
@@ -138,9 +179,6 @@ impl Server {
                 "stale resources of dead nodes"
             );
         }
-        // The first wait installs iceoryx2's SIGINT/SIGTERM handler; before it SIGTERM would
-        // kill the process without cleanup.
-        let _ = node.wait(Duration::ZERO);
         let (logits, logit_events) = opts.qos.logits(&node, &opts.service)?;
         let (verdicts, verdict_events) = opts.qos.verdicts(&node, &opts.service)?;
         let subscriber = logits
@@ -157,8 +195,11 @@ impl Server {
             ),
             WaitMode::Spin => None,
         };
-        let classes = model.num_classes();
-        let per_class = if opts.per_class { classes } else { 0 };
+        let per_class = if opts.per_class {
+            model.num_classes()
+        } else {
+            0
+        };
         let publisher = verdicts
             .publisher_builder()
             .initial_max_slice_len(verdict_batch_words(128, per_class))
@@ -169,31 +210,28 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
-        let mut scorer = Scorer::new(model).map_err(|e| IpcError::Frame(e.to_string()))?;
+        let mut batches = BatchScorer::new(model, opts.per_class, opts.transport_only)
+            .map_err(|e| IpcError::Frame(e.to_string()))?;
         if let Some(min) = opts.second_core_from {
-            scorer = scorer.with_second_core(min);
+            batches = batches.with_second_core(min);
         }
         Ok(Self {
-            node,
+            _node: node,
+            _lock: lock,
             _services: (logits, logit_events, verdicts, verdict_events),
             subscriber,
             listener,
             publisher,
             notifier,
-            scorer,
-            dim: model.dim() as u32,
-            head: match model.meta().head {
-                Head::Softmax => HEAD_SOFTMAX,
-                Head::Sigmoid => HEAD_SIGMOID,
-            },
-            classes,
+            batches,
+            signals,
             model_id,
             scorer_id: monotonic_ns() ^ ((std::process::id() as u64) << 40),
             sequence: 0,
             opts,
             totals: ServeTotals::new(),
-            last_frame: HashMap::with_capacity(256),
-            warned: HashSet::with_capacity(64),
+            detectors: DetectorTable::new(),
+            warnings_left: WARNINGS_PER_PERIOD,
             last_report: Instant::now(),
         })
     }
@@ -202,7 +240,8 @@ impl Server {
         &self.totals
     }
 
-    /// Serves until SIGINT or SIGTERM; the batch in hand is always finished.
+    /// Serves until SIGINT or SIGTERM; the batch in hand is always finished. Any other signal
+    /// (job control, SIGUSR1, SIGHUP, ...) wakes the loop and is otherwise ignored.
     pub fn run(&mut self) -> Result<&ServeTotals, IpcError> {
         match self.listener.take() {
             Some(listener) => self.run_event(&listener)?,
@@ -218,22 +257,18 @@ impl Server {
         let _guard = waitset
             .attach_notification(listener)
             .map_err(iox("attaching the listener"))?;
+        let sleep = self.opts.report_every.min(SIGNAL_POLL);
         loop {
+            // An Interrupt result is any signal iceoryx2 saw; only our flags say which.
             let r = waitset
-                .wait_and_process_once_with_timeout(
-                    |_| CallbackProgression::Continue,
-                    self.opts.report_every,
-                )
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, sleep)
                 .map_err(iox("waiting"))?;
             // Drain the events before the samples: a notification seen here belongs to a sample
             // that is already queued, so nothing sent before the drain is left behind.
             let _ = listener.try_wait(|_| {});
             self.process_pending();
-            self.maybe_report();
-            if matches!(
-                r,
-                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-            ) {
+            self.between_batches();
+            if self.signals.stop_requested() || matches!(r, WaitSetRunResult::TerminationRequest) {
                 return Ok(());
             }
         }
@@ -246,14 +281,14 @@ impl Server {
                 idle = 0;
                 continue;
             }
+            if self.signals.stop_requested() {
+                return Ok(());
+            }
             idle = idle.wrapping_add(1);
             if idle.is_multiple_of(4096) {
-                if self.node.wait(Duration::ZERO).is_err() {
-                    return Ok(());
-                }
-                self.maybe_report();
+                self.between_batches();
             }
-            self.scorer.keep_warm();
+            self.batches.scorer().keep_warm();
             std::hint::spin_loop();
         }
     }
@@ -281,69 +316,53 @@ impl Server {
         }
     }
 
+    /// Check, loan, score, count, send: one logit batch answered by one verdict batch.
     fn handle(
         &mut self,
         sample: Sample<ipc::Service, [Word], LogitBatchHeader>,
     ) -> Result<(), IpcError> {
         let receive_ns = monotonic_ns();
         let h = *sample.user_header();
-        let words = sample.payload();
-        let batch_flags = self.check(&h, words.len());
-        let n = if batch_flags & (BATCH_MALFORMED | BATCH_VERSION_MISMATCH) != 0 {
-            0
-        } else {
-            h.num_detections as usize
-        };
-        let scored = batch_flags
-            & (BATCH_DIM_MISMATCH | BATCH_HEAD_MISMATCH | BATCH_MALFORMED | BATCH_VERSION_MISMATCH)
-            == 0;
-        let c = if self.opts.per_class && scored {
-            self.classes
-        } else {
-            0
-        };
+        let plan = self.batches.plan(&h, sample.payload().len());
+        self.note_detector(&h, plan.flags, sample.payload().len());
         let out = self
             .publisher
-            .loan_slice_uninit(verdict_batch_words(n, c))
+            .loan_slice_uninit(plan.words())
             .map_err(iox("loaning a verdict sample"))?;
         let mut out = out.write_from_fn(|_| Word::default());
-        let (mut rejected, mut invalid) = (0u32, 0u32);
-        {
-            let (records, per_class) = out.payload_mut().split_at_mut(n * VERDICT_WORDS);
-            let verdicts: &mut [Verdict] = bytemuck::cast_slice_mut(records);
-            let metas: &[DetectionMeta] = bytemuck::cast_slice(&words[..n * META_WORDS]);
-            if self.opts.transport_only {
-                // Records stay zeroed: only the transport's work is measured.
-            } else if scored {
-                let logits: &[f32] = bytemuck::cast_slice(
-                    &words[n * META_WORDS..n * (META_WORDS + self.dim as usize)],
-                );
-                let pc = (c > 0).then(|| bytemuck::cast_slice_mut::<Word, f32>(per_class));
-                self.scorer
-                    .score(logits, verdicts, pc)
-                    .map_err(|e| IpcError::Frame(e.to_string()))?;
-                for (v, m) in verdicts.iter_mut().zip(metas) {
-                    v.set_predicted(m.label);
-                }
-            } else {
-                for (v, m) in verdicts.iter_mut().zip(metas) {
-                    *v = Verdict::mismatch(m.label);
-                }
-            }
-            for v in verdicts.iter() {
-                rejected += !v.accept() as u32;
-                invalid += (v.flags & INVALID_INPUT != 0) as u32;
-            }
-        }
+        let counts = self
+            .batches
+            .fill(&plan, sample.payload(), out.payload_mut());
         drop(sample); // release the logit batch before publishing
-        let no_threshold = if self.scorer.has_threshold() {
+        *out.user_header_mut() = self.verdict_header(&h, &plan, counts, receive_ns);
+        let publish_ns = monotonic_ns();
+        out.user_header_mut().publish_ns = publish_ns;
+        self.sequence += 1;
+        self.totals
+            .count(&plan, counts, publish_ns.saturating_sub(receive_ns));
+        let heard = out.send().map_err(iox("sending verdicts"))?;
+        self.totals.unheard += (heard == 0) as u64;
+        self.notifier
+            .notify()
+            .map_err(iox("notifying verdict subscribers"))?;
+        Ok(())
+    }
+
+    fn verdict_header(
+        &self,
+        h: &LogitBatchHeader,
+        plan: &BatchPlan,
+        counts: BatchCounts,
+        receive_ns: u64,
+    ) -> VerdictBatchHeader {
+        let no_threshold = if self.batches.scorer().has_threshold() {
             0
         } else {
             BATCH_NO_THRESHOLD
         };
-        *out.user_header_mut() = VerdictBatchHeader {
+        VerdictBatchHeader {
             schema_version: SCHEMA_VERSION,
-            batch_flags: batch_flags | no_threshold,
+            batch_flags: plan.flags | no_threshold,
             detector_id: h.detector_id,
             frame_id: h.frame_id,
             model_id: self.model_id,
@@ -353,79 +372,55 @@ impl Server {
             detector_publish_ns: h.publish_ns,
             receive_ns,
             publish_ns: 0,
-            num_detections: n as u32,
-            num_rejected: rejected,
-            num_invalid: invalid,
-            num_classes: c as u32,
-        };
-        let publish_ns = monotonic_ns();
-        out.user_header_mut().publish_ns = publish_ns;
-        self.sequence += 1;
-        let t = &mut self.totals;
-        t.batches += 1;
-        t.detections += n as u64;
-        t.rejected += rejected as u64;
-        t.invalid += invalid as u64;
-        t.latency_ns
-            .saturating_record(publish_ns.saturating_sub(receive_ns).max(1));
-        let heard = out.send().map_err(iox("sending verdicts"))?;
-        self.totals.unheard += (heard == 0) as u64;
-        self.notifier
-            .notify()
-            .map_err(iox("notifying verdict subscribers"))?;
-        Ok(())
+            num_detections: plan.detections as u32,
+            num_rejected: counts.rejected,
+            num_invalid: counts.invalid,
+            num_classes: plan.classes as u32,
+        }
     }
 
-    /// Header checks; returns the batch flags and counts/logs problems once per detector.
-    fn check(&mut self, h: &LogitBatchHeader, words: usize) -> u32 {
-        let mut flags = 0;
-        if h.schema_version != SCHEMA_VERSION {
-            flags |= BATCH_VERSION_MISMATCH;
-        } else {
-            let need = logit_batch_words(h.num_detections, h.logit_dim);
-            if h.num_detections > MAX_DETECTIONS || need.is_none_or(|need| need > words) {
-                flags |= BATCH_MALFORMED;
-            } else {
-                flags |= BATCH_DIM_MISMATCH * (h.logit_dim != self.dim) as u32;
-                flags |= BATCH_HEAD_MISMATCH * (h.head != self.head) as u32;
-            }
+    /// Counts the detector's input gaps and restarts, and logs a bad batch once per detector
+    /// and flag (within the period's warning budget).
+    fn note_detector(&mut self, h: &LogitBatchHeader, flags: u32, words: usize) {
+        let seen = self.detectors.observe(h.detector_id, h.frame_id, flags);
+        let t = &mut self.totals;
+        t.input_gaps += seen.gap;
+        t.detector_restarts += seen.restarted as u64;
+        t.detectors_evicted = self.detectors.evicted();
+        if !seen.first_warning {
+            return;
         }
-        if flags != 0 {
-            if flags & (BATCH_MALFORMED | BATCH_VERSION_MISMATCH) != 0 {
-                self.totals.malformed_batches += 1;
-            } else {
-                self.totals.mismatched_batches += 1;
-            }
-            if self.warned.insert((h.detector_id, flags)) {
-                tracing::warn!(
-                    detector = h.detector_id,
-                    frame = h.frame_id,
-                    schema_version = h.schema_version,
-                    head = h.head,
-                    logit_dim = h.logit_dim,
-                    num_detections = h.num_detections,
-                    payload_words = words,
-                    model_dim = self.dim,
-                    model_head = self.head,
-                    "unusable logit batch (flags {flags:#x}); its detections are flagged, logged once per detector"
-                );
-            }
+        if self.warnings_left == 0 {
+            t.warnings_suppressed += 1;
+            return;
         }
-        match self.last_frame.get_mut(&h.detector_id) {
-            Some(last) => {
-                self.totals.input_gaps += h.frame_id.saturating_sub(*last + 1);
-                *last = h.frame_id;
-            }
-            None => {
-                self.last_frame.insert(h.detector_id, h.frame_id);
-            }
+        self.warnings_left -= 1;
+        tracing::warn!(
+            detector = h.detector_id,
+            frame = h.frame_id,
+            schema_version = h.schema_version,
+            head = h.head,
+            logit_dim = h.logit_dim,
+            num_detections = h.num_detections,
+            payload_words = words,
+            model_dim = self.batches.dim(),
+            model_head = self.batches.head(),
+            "unusable logit batch (flags {flags:#x}); its detections are flagged, logged once per detector"
+        );
+    }
+
+    /// Periodic work outside the hot path: the report line and SIGHUP.
+    fn between_batches(&mut self) {
+        if self.signals.take_hangup() {
+            tracing::warn!("SIGHUP: model reload is not supported by this version; ignored");
         }
-        flags
+        self.maybe_report();
     }
 
     fn maybe_report(&mut self) {
         if self.last_report.elapsed() >= self.opts.report_every {
             self.last_report = Instant::now();
+            self.warnings_left = WARNINGS_PER_PERIOD;
             tracing::info!("{}", self.totals.summary());
         }
     }

@@ -1,0 +1,81 @@
+//! Which signals end a gmmdet process: SIGINT and SIGTERM, nothing else.
+//!
+//! iceoryx2 installs its own handler for SIGINT, SIGTERM and the job-control and user signals
+//! (SIGCONT, SIGTSTP, SIGQUIT, SIGUSR1/2, SIGPROF, ...). It remembers only the *last* signal, and
+//! reading it clears it, so a SIGCONT right after a SIGTERM hides the SIGTERM; its WaitSet and
+//! `Node::wait` report any of those signals as an interruption. gmmdet therefore keeps its own
+//! sticky flags, chained in front of iceoryx2's handler, and a loop that wakes up asks
+//! [`Signals::stop_requested`] instead of treating every wake-up as a stop.
+//!
+//! SIGHUP is reserved for reloading the model; a service that calls [`Signals::catch_hangup`]
+//! logs and ignores it until reloading exists, so a closed terminal or a supervisor's reload
+//! does not end it. Library clients leave SIGHUP to the application.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+
+use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+
+/// The process's signal flags, installed once ([`Signals::install`]).
+#[derive(Debug)]
+pub struct Signals {
+    stop: Arc<AtomicBool>,
+    hangup: Arc<AtomicBool>,
+    hangup_caught: OnceLock<Result<(), SignalError>>,
+}
+
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("installing the signal handlers: {0}")]
+pub struct SignalError(String);
+
+static SIGNALS: OnceLock<Result<Signals, SignalError>> = OnceLock::new();
+
+fn io(e: std::io::Error) -> SignalError {
+    SignalError(e.to_string())
+}
+
+impl Signals {
+    /// Installs the flags on first use and returns them. iceoryx2's handler is installed first,
+    /// so that ours chains in front of it instead of being replaced by it later.
+    pub fn install() -> Result<&'static Signals, SignalError> {
+        SIGNALS
+            .get_or_init(Self::register)
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    fn register() -> Result<Signals, SignalError> {
+        // Creates iceoryx2's handler singleton (it registers its handlers on creation).
+        let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+        let signals = Signals {
+            stop: Arc::new(AtomicBool::new(false)),
+            hangup: Arc::new(AtomicBool::new(false)),
+            hangup_caught: OnceLock::new(),
+        };
+        for sig in [SIGINT, SIGTERM] {
+            signal_hook::flag::register(sig, Arc::clone(&signals.stop)).map_err(io)?;
+        }
+        Ok(signals)
+    }
+
+    /// SIGHUP no longer ends the process; [`Signals::take_hangup`] reports it.
+    pub fn catch_hangup(&self) -> Result<(), SignalError> {
+        self.hangup_caught
+            .get_or_init(|| {
+                signal_hook::flag::register(SIGHUP, Arc::clone(&self.hangup))
+                    .map(drop)
+                    .map_err(io)
+            })
+            .clone()
+    }
+
+    /// True once SIGINT or SIGTERM arrived; stays true.
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    /// True once per SIGHUP (or burst of them) since the last call.
+    pub fn take_hangup(&self) -> bool {
+        self.hangup.swap(false, Ordering::Relaxed)
+    }
+}

@@ -1,0 +1,436 @@
+//! `gmmdet serve` as a sidecar meets it in the field: every signal, a second scorer, a standby
+//! taking over, a closed stdout, absurd flags; and the loss count that must balance exactly
+//! across scorer and detector restarts.
+
+mod common;
+
+use std::io::BufRead;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::Receiver;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::{gmmdet, sklearn_fixtures, unique_service, wait_until, ServeProcess};
+use gmmdet::ipc::schema::HEAD_SOFTMAX;
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use rustix::process::{kill_process, Pid, Signal};
+
+fn model() -> std::path::PathBuf {
+    sklearn_fixtures().join("sk_k5.safetensors")
+}
+
+fn signal(child: &Child, sig: Signal) {
+    kill_process(Pid::from_child(child), sig).unwrap();
+}
+
+/// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
+fn round_trip(det: &DetectorPublisher, sub: &mut VerdictSubscriber, frame_id: u64) -> bool {
+    let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
+    det.publish(&Frame {
+        frame_id,
+        capture_ns: monotonic_ns(),
+        boxes: &[[0.0, 0.0, 1.0, 1.0]],
+        scores: &[0.9],
+        labels: &[0],
+        logits: &logits,
+    })
+    .unwrap();
+    let end = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < end {
+        if let Some(b) = sub.wait(Duration::from_millis(50)).unwrap() {
+            if b.header().frame_id == frame_id {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// A `gmmdet serve` child whose first line is not necessarily `ready:` (a standby).
+fn spawn_serve(service: &str, extra: &[&str]) -> (Child, Receiver<String>) {
+    Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "serve",
+            "--model",
+            model().to_str().unwrap(),
+            "--service",
+            service,
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+        .pipe_lines()
+}
+
+fn lines(out: std::process::ChildStdout) -> Receiver<String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    rx
+}
+
+trait PipeLines {
+    fn pipe_lines(self) -> (Child, Receiver<String>);
+}
+impl PipeLines for Child {
+    fn pipe_lines(mut self) -> (Child, Receiver<String>) {
+        let rx = lines(self.stdout.take().expect("piped"));
+        (self, rx)
+    }
+}
+
+fn next_line(rx: &Receiver<String>) -> String {
+    rx.recv_timeout(Duration::from_secs(20))
+        .expect("a line from the child")
+}
+
+#[test]
+fn only_sigint_and_sigterm_stop_the_scorer_in_either_wait_mode() {
+    for wait in ["event", "spin"] {
+        let service = unique_service(&format!("signals-{wait}"));
+        let serve = ServeProcess::start(&model(), &service, &["--wait", wait]);
+        let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+        let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+        assert!(wait_until(10.0, || det.scorers() > 0));
+        let mut frame = 0;
+        let others = [
+            vec![Signal::USR1],
+            vec![Signal::USR2],
+            vec![Signal::QUIT],
+            vec![Signal::PROF],
+            vec![Signal::HUP],
+            vec![Signal::WINCH],
+            vec![Signal::URG],
+            vec![Signal::TSTP, Signal::CONT],
+            vec![Signal::STOP, Signal::CONT],
+            vec![Signal::TTIN, Signal::TTOU, Signal::CONT],
+        ];
+        for signals in others {
+            for s in &signals {
+                signal(&serve.child, *s);
+                std::thread::sleep(Duration::from_millis(30));
+            }
+            assert!(
+                round_trip(&det, &mut sub, frame),
+                "{wait}: serving after {signals:?}"
+            );
+            frame += 1;
+        }
+        let stderr = serve.stderr();
+        assert!(
+            stderr.contains("SIGHUP"),
+            "{wait}: SIGHUP is logged: {stderr}"
+        );
+        let totals = serve.stop(); // SIGTERM: exit 0 and the totals line
+        assert!(totals.contains(&format!("batches {frame} ")), "{totals}");
+    }
+    // SIGINT stops it too, and SIGTERM right after SIGCONT is not lost.
+    for last in [vec![Signal::INT], vec![Signal::TERM, Signal::CONT]] {
+        let service = unique_service("signals-int");
+        let mut serve = ServeProcess::start(&model(), &service, &[]);
+        for s in &last {
+            signal(&serve.child, *s);
+        }
+        let status = serve.child.wait().unwrap();
+        assert!(status.success(), "{last:?}: {status}");
+        let line = serve.stdout.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert!(line.starts_with("stopped:"), "{line}");
+    }
+}
+
+#[test]
+fn a_second_scorer_is_refused_naming_the_live_one() {
+    let service = unique_service("exclusive");
+    let first = ServeProcess::start(&model(), &service, &[]);
+    let second = gmmdet(&[
+        "serve",
+        "--model",
+        model().to_str().unwrap(),
+        "--service",
+        &service,
+    ]);
+    assert_eq!(second.code, 1, "{}", second.stderr);
+    let pid = first.child.id().to_string();
+    assert!(
+        second.stderr.contains(&service) && second.stderr.contains(&format!("pid {pid}")),
+        "{}",
+        second.stderr
+    );
+    // The first goes on serving, alone: one verdict batch per frame.
+    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    for f in 0..20 {
+        assert!(round_trip(&det, &mut sub, f));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(sub.receive().unwrap().is_none(), "one answer per frame");
+    assert_eq!(sub.scorers(), 1);
+    first.stop();
+}
+
+#[test]
+fn a_standby_takes_over_when_the_live_scorer_is_killed() {
+    let service = unique_service("standby");
+    let first = ServeProcess::start(&model(), &service, &[]);
+    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
+    let line = next_line(&out);
+    assert!(
+        line.starts_with("standby:") && line.contains(&first.child.id().to_string()),
+        "{line}"
+    );
+    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(round_trip(&det, &mut sub, 0));
+    assert!(round_trip(&det, &mut sub, 1));
+    signal(&first.child, Signal::KILL);
+    let line = next_line(&out);
+    assert!(line.starts_with("ready:"), "{line}");
+    let mut f = 2;
+    assert!(
+        (0..50).any(|_| {
+            f += 1;
+            round_trip(&det, &mut sub, f)
+        }),
+        "the standby answers"
+    );
+    assert_eq!(sub.scorer_restarts(), 1);
+    signal(&standby, Signal::TERM);
+    assert!(standby.wait().unwrap().success());
+    // And a scorer whose predecessor died starts cleanly without --standby.
+    let again = ServeProcess::start(&model(), &service, &[]);
+    assert!(round_trip(&det, &mut sub, 1000));
+    again.stop();
+}
+
+#[test]
+fn a_standby_stopped_before_taking_over_exits_cleanly() {
+    let service = unique_service("standby-stop");
+    let first = ServeProcess::start(&model(), &service, &[]);
+    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
+    assert!(next_line(&out).starts_with("standby:"));
+    signal(&standby, Signal::TERM);
+    assert!(standby.wait().unwrap().success());
+    first.stop();
+}
+
+#[test]
+fn a_closed_stdout_does_not_lose_the_totals() {
+    let service = unique_service("epipe");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "serve",
+            "--model",
+            model().to_str().unwrap(),
+            "--service",
+            &service,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut first = String::new();
+    out.read_line(&mut first).unwrap();
+    assert!(first.starts_with("ready:"), "{first}");
+    drop(out); // `serve | head -1`
+    signal(&child, Signal::TERM);
+    let done = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{:?}: {stderr}", done.status);
+    assert!(stderr.contains("stopped: batches 0"), "{stderr}");
+    assert!(
+        !stderr.contains("panic") && !stderr.contains("internal error"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn absurd_flags_are_usage_errors_not_panics() {
+    let m = model();
+    let m = m.to_str().unwrap();
+    let serve = |flag: &str, value: &str| {
+        gmmdet(&[
+            "serve",
+            "--model",
+            m,
+            "--service",
+            "never-opened",
+            flag,
+            value,
+        ])
+    };
+    for (flag, value) in [
+        ("--report-every", "inf"),
+        ("--report-every", "NaN"),
+        ("--report-every", "0"),
+        ("--max-detectors", "0"),
+        ("--max-subscribers", "0"),
+        ("--max-detectors", "100000"),
+        ("--buffer", "100000000"),
+        ("--buffer", "0"),
+        ("--second-core-from", "0"),
+    ] {
+        let r = serve(flag, value);
+        assert_eq!(r.code, 2, "serve {flag} {value}: {}", r.stderr);
+        assert!(
+            r.stderr.contains(flag),
+            "serve {flag} {value}: {}",
+            r.stderr
+        );
+    }
+    for cmd in ["demo", "synthetic-detector"] {
+        for (flag, value) in [
+            ("--rate", "1e-320"),
+            ("--rate", "inf"),
+            ("--detections", "0"),
+        ] {
+            let r = gmmdet(&[cmd, flag, value]);
+            assert_eq!(r.code, 2, "{cmd} {flag} {value}: {}", r.stderr);
+            assert!(
+                r.stderr.contains(flag),
+                "{cmd} {flag} {value}: {}",
+                r.stderr
+            );
+        }
+    }
+}
+
+/// A `gmmdet synthetic-detector` process; its last line says how many it published. 2000
+/// frames/s each: the scorer's input queue still overflows while it restarts, but the machine's
+/// two cores leave the subscribers time to drain theirs (a starved subscriber drops batches on
+/// the verdict leg, and one dropped after a detector's last frame is seen by no frame gap).
+struct Detector {
+    child: Child,
+    out: Receiver<String>,
+}
+
+impl Detector {
+    fn start(service: &str, id: u64) -> Self {
+        let (child, out) = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+            .args(["synthetic-detector", "--service", service, "--classes", "6"])
+            .args(["--detections", "4", "--rate", "2000"])
+            .args(["--detector-id", &id.to_string()])
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap()
+            .pipe_lines();
+        assert!(next_line(&out).starts_with("ready:"));
+        Self { child, out }
+    }
+
+    /// SIGTERM; returns the frames it published.
+    fn stop(mut self) -> u64 {
+        signal(&self.child, Signal::TERM);
+        assert!(self.child.wait().unwrap().success());
+        let line = next_line(&self.out);
+        line.strip_prefix("published ")
+            .and_then(|s| s.strip_suffix(" frames"))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("{line}"))
+    }
+}
+
+#[derive(Default)]
+struct Tally {
+    received: AtomicU64,
+    lost: AtomicU64,
+    lost_batches: AtomicU64,
+    scorer_restarts: AtomicU64,
+    detector_restarts: AtomicU64,
+}
+
+#[test]
+fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
+    let service = unique_service("balance");
+    let mut serve = ServeProcess::start(&model(), &service, &[]);
+    let stop = Arc::new(AtomicBool::new(false));
+    let tallies: Vec<Arc<Tally>> = (0..3).map(|_| Arc::default()).collect();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let subscribers: Vec<_> = tallies
+        .iter()
+        .map(|t| {
+            let (t, stop, service, ready) =
+                (t.clone(), stop.clone(), service.clone(), ready_tx.clone());
+            std::thread::spawn(move || {
+                let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+                ready.send(()).unwrap();
+                while !stop.load(Ordering::Relaxed) {
+                    if sub.wait(Duration::from_millis(20)).unwrap().is_some() {
+                        t.received.fetch_add(1, Ordering::Relaxed);
+                    }
+                    t.lost.store(sub.lost(), Ordering::Relaxed);
+                    t.lost_batches.store(sub.lost_batches(), Ordering::Relaxed);
+                    t.scorer_restarts
+                        .store(sub.scorer_restarts(), Ordering::Relaxed);
+                    t.detector_restarts
+                        .store(sub.detector_restarts(), Ordering::Relaxed);
+                }
+            })
+        })
+        .collect();
+    for _ in 0..3 {
+        ready_rx.recv_timeout(Duration::from_secs(10)).unwrap();
+    }
+    let received = || tallies[0].received.load(Ordering::Relaxed);
+    let d1 = Detector::start(&service, 1);
+    let mut d2 = Detector::start(&service, 2);
+    let mut published = 0;
+    for round in 0..2 {
+        let before = received();
+        assert!(
+            wait_until(20.0, || received() > before + 500),
+            "round {round} flows"
+        );
+        signal(&serve.child, Signal::KILL);
+        serve.child.wait().unwrap();
+        std::thread::sleep(Duration::from_millis(100)); // frames published to no scorer
+        serve = ServeProcess::start(&model(), &service, &[]);
+        if round == 0 {
+            let before = received();
+            assert!(wait_until(20.0, || received() > before + 500));
+            published += d2.stop(); // its ids start again at 0: a restart, not a gap
+            d2 = Detector::start(&service, 2);
+        }
+    }
+    let before = received();
+    assert!(wait_until(20.0, || received() > before + 500));
+    published += d1.stop() + d2.stop();
+    let balanced = |t: &Tally| {
+        t.received.load(Ordering::Relaxed) + t.lost.load(Ordering::Relaxed) == published
+    };
+    wait_until(20.0, || tallies.iter().all(|t| balanced(t)));
+    stop.store(true, Ordering::Relaxed);
+    for s in subscribers {
+        s.join().unwrap();
+    }
+    serve.stop();
+    for (i, t) in tallies.iter().enumerate() {
+        let (r, l) = (
+            t.received.load(Ordering::Relaxed),
+            t.lost.load(Ordering::Relaxed),
+        );
+        let verdict_leg = t.lost_batches.load(Ordering::Relaxed);
+        assert_eq!(
+            r + l,
+            published,
+            "subscriber {i}: {r} received + {l} lost ({verdict_leg} on the verdict leg)"
+        );
+        assert!(l > 0, "subscriber {i}: the scorer's downtime lost frames");
+        assert_eq!(
+            t.scorer_restarts.load(Ordering::Relaxed),
+            2,
+            "subscriber {i}"
+        );
+        assert_eq!(
+            t.detector_restarts.load(Ordering::Relaxed),
+            1,
+            "subscriber {i}"
+        );
+    }
+}
