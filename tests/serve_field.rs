@@ -434,3 +434,23 @@ fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
         );
     }
 }
+
+#[test]
+fn frame_ids_at_the_extremes_neither_wrap_nor_stop_the_scorer() {
+    let service = unique_service("extremes");
+    let serve = ServeProcess::start(&model(), &service, &[]);
+    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(wait_until(10.0, || det.scorers() > 0));
+    for f in [0, u64::MAX, 0, u64::MAX, 5, 4] {
+        assert!(round_trip(&det, &mut sub, f), "frame {f}");
+    }
+    assert_eq!(sub.lost(), u64::MAX, "saturates");
+    assert_eq!(sub.detector_restarts(), 3);
+    let totals = serve.stop();
+    assert!(totals.contains("detector restarts 3"), "{totals}");
+    assert!(
+        totals.contains(&format!("input gaps {}", u64::MAX)),
+        "{totals}"
+    );
+}

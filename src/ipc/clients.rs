@@ -283,9 +283,10 @@ impl VerdictSubscriber {
                 self.rejected_batches += 1;
                 continue;
             }
-            self.lost_batches += self.scorers.skipped(h.scorer_id, h.sequence);
+            let skipped = self.scorers.skipped(h.scorer_id, h.sequence);
+            self.lost_batches = self.lost_batches.saturating_add(skipped);
             let seen = self.detectors.observe(h.detector_id, h.frame_id, 0);
-            self.lost_frames += seen.gap;
+            self.lost_frames = self.lost_frames.saturating_add(seen.gap);
             self.detector_restarts += seen.restarted as u64;
             return Ok(Some(VerdictBatch { sample }));
         }

@@ -384,7 +384,7 @@ impl Server {
     fn note_detector(&mut self, h: &LogitBatchHeader, flags: u32, words: usize) {
         let seen = self.detectors.observe(h.detector_id, h.frame_id, flags);
         let t = &mut self.totals;
-        t.input_gaps += seen.gap;
+        t.input_gaps = t.input_gaps.saturating_add(seen.gap); // a detector's ids are its word
         t.detector_restarts += seen.restarted as u64;
         t.detectors_evicted = self.detectors.evicted();
         if !seen.first_warning {

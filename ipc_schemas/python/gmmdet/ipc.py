@@ -5,8 +5,10 @@
     det.publish_frame(frame_id, frame)                          # a gmmdet.frame.Frame
 
     sub = VerdictSubscriber("gmmdet")
-    with sub.wait(0.1) as batch:                               # None on timeout
-        batch.verdicts["max_log_likelihood"], batch.header.frame_id, batch.per_class
+    batch = sub.wait(0.1)                                       # None once the timeout passed
+    if batch is not None:
+        with batch:                                             # releases the sample on exit
+            batch.verdicts["max_log_likelihood"], batch.header.frame_id, batch.per_class
 
 A received batch views shared memory: use it inside the `with` block (or call `release()`), and
 never touch its arrays afterwards. Element counts come from the gmmdet headers, never from
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional
 
@@ -169,17 +172,40 @@ class VerdictBatch:
         self.release()
 
 
+class _Lru(OrderedDict):
+    """A dict of at most `size` entries that forgets the least recently used one."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def touch(self, key, value):
+        self[key] = value
+        self.move_to_end(key)
+        if len(self) > self.size:
+            self.popitem(last=False)
+
+
 class VerdictSubscriber:
-    """Receives verdict batches from NAME/verdicts and counts the ones it missed."""
+    """Receives verdict batches from NAME/verdicts and counts what it missed, as the Rust client
+    does: `lost` frames from gaps in each detector's frame ids (whatever the cause),
+    `lost_batches` from gaps in each scorer's sequence numbers (the verdict leg only). Frame ids
+    going backwards are a detector restart (`detector_restarts`), not a gap."""
+
+    DETECTORS = 1024
+    SCORERS = 4
 
     def __init__(self, service: str = "gmmdet", qos: Qos = Qos()):
         self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
         self._ps, self._ev = _services(self._node, service, "verdicts", qos)
         self._subscriber = self._ps.subscriber_builder().buffer_size(qos.buffer).create()
         self._listener = self._ev.listener_builder().create()
-        self._last = None
+        self._frames = _Lru(self.DETECTORS)  # detector id -> last frame id
+        self._sequences = _Lru(self.SCORERS)  # scorer id -> last sequence
         self.lost = 0
+        self.lost_batches = 0
         self.scorer_restarts = 0
+        self.detector_restarts = 0
         self.rejected_batches = 0
 
     def scorers(self) -> int:
@@ -196,20 +222,38 @@ class VerdictSubscriber:
                 self.rejected_batches += 1
                 sample.delete()
                 continue
-            if self._last is not None:
-                scorer, seq = self._last
-                if scorer == h.scorer_id:
-                    self.lost += max(0, h.sequence - seq - 1)
-                else:
-                    self.scorer_restarts += 1
-                    self.lost += h.sequence
-            self._last = (h.scorer_id, h.sequence)
+            self._count_sequence(h.scorer_id, h.sequence)
+            self._count_frame(h.detector_id, h.frame_id)
             return VerdictBatch(sample, h)
 
+    def _count_sequence(self, scorer: int, sequence: int) -> None:
+        last = self._sequences.get(scorer)
+        if last is not None:
+            self.lost_batches += max(0, sequence - last - 1)
+            sequence = max(sequence, last)
+        elif self._sequences:
+            self.scorer_restarts += 1
+            self.lost_batches += sequence  # the new scorer's batches before this one
+        self._sequences.touch(scorer, sequence)
+
+    def _count_frame(self, detector: int, frame: int) -> None:
+        last = self._frames.get(detector)
+        if last is not None:
+            if frame <= last:
+                self.detector_restarts += 1
+            else:
+                self.lost += frame - last - 1
+        self._frames.touch(detector, frame)
+
     def wait(self, timeout_s: float) -> Optional[VerdictBatch]:
-        """The next batch, sleeping on the verdict event service up to `timeout_s`."""
-        b = self.receive()
-        if b is not None:
-            return b
-        self._listener.timed_wait(iox2.Duration.from_micros(int(timeout_s * 1e6)))
-        return self.receive()
+        """The next batch, sleeping on the verdict event service; None only once `timeout_s`
+        has passed (a notification whose sample was already taken does not end the wait)."""
+        end = time.monotonic() + timeout_s
+        while True:
+            b = self.receive()
+            if b is not None:
+                return b
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            self._listener.timed_wait(iox2.Duration.from_micros(max(1, int(left * 1e6))))

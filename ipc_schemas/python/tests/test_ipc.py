@@ -109,3 +109,28 @@ def test_python_wrong_dimension_is_flagged(served):
         assert b.header.batch_flags & schema.BATCH_DIM_MISMATCH
         assert (b.verdicts["flags"] == schema.DIM_MISMATCH).all()
         assert b.verdicts["predicted_class"].tolist() == [0, 1]
+
+
+def test_python_lost_frames_from_frame_id_gaps_and_restarts_are_not_gaps(served):
+    service, _ = served
+    sub = VerdictSubscriber(service)
+    det = DetectorPublisher(service, detector_id=9, logit_dim=7)
+    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    one = (np.zeros((1, 4)), [0.9], [0], np.zeros((1, 7), np.float32))
+    for frame in [0, 1, 5, 6, 0, 1, 2**64 - 1, 3]:  # 3 missing, a restart, a jump, a restart
+        det.publish(frame, *one)
+        next_batch(sub).release()
+    assert (sub.lost, sub.detector_restarts, sub.lost_batches) == (3 + 2**64 - 3, 2, 0)
+
+
+def test_python_wait_returns_empty_only_after_its_timeout(served):
+    service, _ = served
+    sub = VerdictSubscriber(service)
+    det = DetectorPublisher(service, detector_id=10, logit_dim=7)
+    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    det.publish(0, np.zeros((1, 4)), [0.9], [0], np.zeros((1, 7), np.float32))
+    assert wait_for(lambda: (b := sub.receive()) is not None and (b.release() or True))
+    # The batch is taken but its notification is still pending: the wait must not end on it.
+    t0 = time.monotonic()
+    assert sub.wait(0.3) is None
+    assert time.monotonic() - t0 >= 0.3
