@@ -13,7 +13,7 @@ use iceoryx2::prelude::*;
 
 fn dead_nodes() -> usize {
     let mut dead = 0;
-    Node::<ipc::Service>::list(Config::global_config(), |s| {
+    Node::<ipc::Service>::list(gmmdet::ipc::Domain::get().unwrap().config(), |s| {
         dead += matches!(s, NodeState::Dead(_)) as usize;
         CallbackProgression::Continue
     })

@@ -13,7 +13,7 @@ use std::time::Duration;
 use rustix::fs::{flock, FlockOperation, Mode, OFlags};
 
 use super::schema::fnv1a;
-use super::IpcError;
+use super::{Domain, IpcError};
 use crate::signals::Signals;
 
 /// The held lock; dropping it (or dying) releases the service.
@@ -78,8 +78,8 @@ pub fn holder_pid(file: &mut File) -> Option<u32> {
 /// `<iceoryx2 root>/<prefix>gmmdet_<readable part>_<hash>.scorer.lock`: the same iceoryx2
 /// domain (root path and prefix) and service name give the same file, and nothing else does.
 fn lock_path(service: &str) -> Result<PathBuf, IpcError> {
-    let global = &iceoryx2::config::Config::global_config().global;
-    let root = PathBuf::from(global.root_path().as_str());
+    let domain = Domain::get()?;
+    let root = domain.root();
     std::fs::create_dir_all(&root).map_err(|e| lock_error(&root, e))?;
     let readable: String = service
         .chars()
@@ -88,7 +88,7 @@ fn lock_path(service: &str) -> Result<PathBuf, IpcError> {
         .collect();
     Ok(root.join(format!(
         "{}gmmdet_{readable}_{:016x}.scorer.lock",
-        global.prefix.as_str(),
+        domain.prefix(),
         fnv1a(service.as_bytes())
     )))
 }

@@ -7,6 +7,7 @@
 pub mod batch;
 mod clients;
 pub mod detectors;
+pub mod domain;
 mod exclusive;
 pub mod qos;
 pub mod schema;
@@ -14,6 +15,7 @@ mod serve;
 
 pub use batch::{BatchCounts, BatchPlan, BatchScorer};
 pub use clients::{DetectorPublisher, Frame, VerdictBatch, VerdictSubscriber};
+pub use domain::Domain;
 pub use exclusive::ScorerLock;
 pub use qos::Qos;
 pub use serve::{ServeOptions, ServeTotals, Server, WaitMode};
@@ -41,6 +43,8 @@ pub enum IpcError {
         path: std::path::PathBuf,
         cause: String,
     },
+    #[error("iceoryx2 domain: {0}")]
+    Domain(String),
     #[error("quality of service: {0}")]
     Qos(String),
     #[error(transparent)]
@@ -71,12 +75,17 @@ pub(crate) fn service_name(base: &str, leg: &str) -> Result<ServiceName, IpcErro
     ServiceName::new(&s).map_err(|_| IpcError::ServiceName(s))
 }
 
+/// A node in this process's [`Domain`].
 pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    let domain = Domain::get()?;
     let name = NodeName::new(name).map_err(|_| IpcError::ServiceName(name.into()))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&name)
+        .config(domain.config())
         .create::<ipc::Service>()
-        .map_err(iox("creating a node"))
+        .map_err(iox("creating a node"))?;
+    domain.close_global_files();
+    Ok(node)
 }
 
 /// CLOCK_MONOTONIC in nanoseconds: the clock every timestamp in the schema uses (Python's

@@ -18,6 +18,9 @@ never touch its arrays afterwards. Element counts come from the gmmdet headers, 
 from __future__ import annotations
 
 import ctypes
+import os
+import secrets
+import stat
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -43,6 +46,101 @@ class Qos:
 
 LOGIT_SUBSCRIBERS = 4
 VERDICT_PUBLISHERS = 2
+
+DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
+_domain = None
+
+
+def _private_dir(path: str) -> None:
+    """Creates `path` 0700, or checks that the one there is a directory of ours no one else can
+    enter (src/ipc/domain.rs, the same rules)."""
+    try:
+        os.mkdir(path, 0o700)
+        return
+    except FileExistsError:
+        pass
+    st = os.lstat(path)
+    why = None
+    if not stat.S_ISDIR(st.st_mode):
+        why = "not a directory"
+    elif st.st_uid != os.geteuid():
+        why = f"owned by uid {st.st_uid}, not {os.geteuid()}"
+    elif st.st_mode & 0o077:
+        why = f"mode {st.st_mode & 0o777:o} lets other users in"
+    if why:
+        raise PermissionError(f"{path}: {why}; remove it, or set {DOMAIN_VAR}=iceoryx2")
+
+
+def _domain_token(path: str) -> str:
+    """The token in `path`, or a new one linked there whole by whichever process comes first."""
+    def read():
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+        except FileNotFoundError:
+            return None
+        with os.fdopen(fd) as f:
+            token = f.read().strip()
+        if len(token) != 16 or any(c not in "0123456789abcdefABCDEF" for c in token):
+            raise ValueError(f"{path}: not a domain token: {token!r}")
+        return token
+
+    token = read()
+    if token is not None:
+        return token
+    tmp = f"{path}.{os.getpid()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(secrets.token_hex(8))
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        pass
+    finally:
+        os.unlink(tmp)
+    return read()
+
+
+def _config():
+    """The iceoryx2 configuration of gmmdet's domain: a private one per user unless
+    GMMDET_IPC_DOMAIN=iceoryx2 (src/ipc/domain.rs says why and where)."""
+    global _domain
+    if _domain is not None:
+        return _domain
+    mode = os.environ.get(DOMAIN_VAR, "")
+    cfg = iox2.config.default()
+    if mode == "iceoryx2":
+        _domain = (cfg, None)
+        return _domain
+    if mode:
+        raise ValueError(f'{DOMAIN_VAR}={mode!r}: expected unset (a private domain per user) or "iceoryx2"')
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    base = os.path.join(runtime, "gmmdet") if runtime else f"/tmp/gmmdet-{os.geteuid()}"
+    _private_dir(base)
+    root = os.path.join(base, "iceoryx2")
+    _private_dir(root)
+    prefix = f"iox2_{_domain_token(os.path.join(base, 'domain'))}_"
+    cfg.global_cfg.root_path = iox2.Path.new(root + "/")
+    cfg.global_cfg.prefix = iox2.FileName.new(prefix)
+    _domain = (cfg, prefix)
+    return _domain
+
+
+def _node():
+    """A node in gmmdet's domain; then the domain's global_mgmt files are made 0600 (iceoryx2
+    creates them writable by every user)."""
+    cfg, prefix = _config()
+    node = iox2.NodeBuilder.new().config(cfg).create(iox2.ServiceType.Ipc)
+    if prefix is not None:
+        for name in os.listdir("/dev/shm"):
+            if name.startswith(prefix) and name.endswith(".global_mgmt"):
+                path = os.path.join("/dev/shm", name)
+                try:
+                    st = os.stat(path)
+                    if st.st_uid == os.geteuid() and st.st_mode & 0o077:
+                        os.chmod(path, 0o600)
+                except OSError:
+                    pass
+    return node
 
 
 def _services(node, base: str, leg: str, qos: Qos):
@@ -86,7 +184,7 @@ class DetectorPublisher:
         if logit_dim <= 0:
             raise ValueError("logit_dim must be positive")
         self.detector_id, self.logit_dim, self.head = detector_id, logit_dim, head
-        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self._node = _node()
         self._ps, self._ev = _services(self._node, service, "logits", qos)
         self._publisher = (
             self._ps.publisher_builder()
@@ -196,7 +294,7 @@ class VerdictSubscriber:
     SCORERS = 4
 
     def __init__(self, service: str = "gmmdet", qos: Qos = Qos()):
-        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self._node = _node()
         self._ps, self._ev = _services(self._node, service, "verdicts", qos)
         self._subscriber = self._ps.subscriber_builder().buffer_size(qos.buffer).create()
         self._listener = self._ev.listener_builder().create()
