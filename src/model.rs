@@ -14,6 +14,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::gmm::{EmSettings, Gmm};
+use crate::output::{OutputError, OutputFile};
 
 /// Bumped on any change a reader of the previous version would misread.
 pub const FORMAT_VERSION: u32 = 1;
@@ -120,6 +121,8 @@ pub enum ModelError {
     Invalid { file: PathBuf, message: String },
     #[error("{}: model format version {found} is not supported (this gmmdet reads {FORMAT_VERSION})", file.display())]
     Version { file: PathBuf, found: u32 },
+    #[error(transparent)]
+    Output(#[from] OutputError),
 }
 
 /// Per-class mixtures and what is known about them.
@@ -261,15 +264,15 @@ impl Model {
             .expect("a few small tensors always fit a safetensors header")
     }
 
-    /// Writes atomically (temporary file + rename), so a crash never leaves half a model.
+    /// Writes atomically through [`crate::output`]: a crash or error never leaves half a model,
+    /// a symlink's target is replaced, a non-regular file is refused.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
-        let io = |source| ModelError::Io {
-            file: path.to_owned(),
-            source,
-        };
-        let tmp = path.with_extension("tmp-gmmdet");
-        std::fs::write(&tmp, self.to_bytes()).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        self.save_to(&OutputFile::check(path, &[])?)
+    }
+
+    /// Writes to an output checked before the work that made the model.
+    pub fn save_to(&self, out: &OutputFile) -> Result<(), ModelError> {
+        Ok(out.write_bytes(&self.to_bytes())?)
     }
 
     pub fn load(path: &Path) -> Result<Self, ModelError> {
