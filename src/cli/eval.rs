@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use gmmdet::data::{scores_of, DetectionType, Detections};
 use gmmdet::eval::measures::{self, Measure, Spherical};
+use gmmdet::eval::plots::Figures;
 use gmmdet::eval::report::{report, MeasureReport, OSR_TARGETS};
+use gmmdet::output::OutputFile;
 use gmmdet::{Model, Scorer, Verdict};
 
 #[derive(clap::Args)]
@@ -20,7 +22,7 @@ pub struct Args {
     /// Associated training detections: enables the `simple` ablation (one spherical Gaussian per class).
     #[arg(long)]
     train: Option<PathBuf>,
-    /// Also write the results as JSON (stable keys, ROC curves included).
+    /// Also write the results as JSON (stable keys, ROC curves included); replaced atomically.
     #[arg(long)]
     json: Option<PathBuf>,
     /// Ground truth of the test images, COCO instances JSON: with --detections, reports mAP at
@@ -38,12 +40,45 @@ pub struct Args {
     #[arg(long)]
     detections: Option<PathBuf>,
     /// Write the figures here: roc.png (all measures' ROC curves) and accepted.png (accepted
-    /// correct detections against accepted open-set errors as the threshold varies).
+    /// correct detections against accepted open-set errors as the threshold varies); each
+    /// replaced atomically.
     #[arg(long)]
     plots: Option<PathBuf>,
 }
 
+/// Every file eval reads.
+fn inputs(a: &Args) -> Vec<std::path::PathBuf> {
+    let image_set = a
+        .voc_root
+        .as_ref()
+        .map(|r| gmmdet::dataset::voc::image_set_file(r, &a.image_set));
+    [
+        Some(&a.model),
+        Some(&a.test),
+        a.train.as_ref(),
+        a.gt.as_ref(),
+    ]
+    .into_iter()
+    .flatten()
+    .cloned()
+    .chain(image_set)
+    .chain(a.detections.clone())
+    .collect()
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let inputs = inputs(&a);
+    let inputs: Vec<&std::path::Path> = inputs.iter().map(|p| p.as_path()).collect();
+    let json = a
+        .json
+        .as_ref()
+        .map(|p| OutputFile::check(p, &inputs).context("--json"))
+        .transpose()?;
+    let figures = a
+        .plots
+        .as_ref()
+        .map(|d| Figures::prepare(d, &inputs).context("--plots"))
+        .transpose()?;
     let model = Model::load(&a.model)?;
     let head = model.meta().head;
     let test = Detections::load(&a.test).context("reading the test set")?;
@@ -159,14 +194,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!(
         "TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses."
     );
-    if let Some(dir) = &a.plots {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    if let Some(figures) = &figures {
         let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
-        gmmdet::eval::plots::write_figures(dir, &series)?;
+        gmmdet::eval::plots::write_figures(figures, &series)?;
         println!(
-            "figures: {}/roc.png, {}/accepted.png",
-            dir.display(),
-            dir.display()
+            "figures: {}, {}",
+            figures.roc().display(),
+            figures.accepted().display()
         );
     }
     let map = match &a.detections {
@@ -188,15 +222,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => None,
     };
-    if let Some(path) = &a.json {
-        let file =
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    if let Some(json) = &json {
         let mut v = serde_json::to_value(&reports)?;
         if let Some(m) = map {
             v["map50"] = serde_json::to_value(m)?;
         }
-        serde_json::to_writer_pretty(std::io::BufWriter::new(file), &v)
-            .with_context(|| format!("writing {}", path.display()))?;
+        json.write_with(|w| Ok(serde_json::to_writer_pretty(w, &v)?))?;
     }
     Ok(())
 }

@@ -1,12 +1,14 @@
 //! The evaluation figures as PNG: ROC curves of every measure on one chart (the paper's Fig. 3)
 //! and accepted correct detections against accepted open-set errors as the threshold varies
 //! (Fig. 4). Text is drawn with a TrueType font found at run time (DejaVu Sans, or `GMMDET_FONT`).
+//! Each figure is drawn into a temporary file beside it and renamed into place ([`crate::output`]).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
 use super::report::MeasureReport;
+use crate::output::{OutputError, OutputFile};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -16,6 +18,43 @@ pub enum PlotError {
     NoFont,
     #[error("drawing {file}: {message}")]
     Draw { file: String, message: String },
+    #[error("creating the figure directory {}: {source}", dir.display())]
+    Dir {
+        dir: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Output(#[from] OutputError),
+}
+
+/// The two figure files of a directory, checked as outputs.
+#[derive(Debug, Clone)]
+pub struct Figures {
+    roc: OutputFile,
+    accepted: OutputFile,
+}
+
+impl Figures {
+    /// Creates `dir` if needed and checks `roc.png` and `accepted.png` in it as outputs of a
+    /// command reading `inputs`, before any work.
+    pub fn prepare(dir: &Path, inputs: &[&Path]) -> Result<Self, PlotError> {
+        std::fs::create_dir_all(dir).map_err(|source| PlotError::Dir {
+            dir: dir.to_owned(),
+            source,
+        })?;
+        Ok(Self {
+            roc: OutputFile::check(&dir.join("roc.png"), inputs)?,
+            accepted: OutputFile::check(&dir.join("accepted.png"), inputs)?,
+        })
+    }
+
+    pub fn roc(&self) -> &Path {
+        self.roc.path()
+    }
+
+    pub fn accepted(&self) -> &Path {
+        self.accepted.path()
+    }
 }
 
 const FONTS: [&str; 3] = [
@@ -61,15 +100,30 @@ struct Axes<'a> {
     y_max: f64,
 }
 
+/// Draws one figure into a temporary file, then renames it over `out`.
 fn draw(
-    file: &Path,
+    out: &OutputFile,
     ax: &Axes,
     series: &[Series],
     point: impl Fn(&MeasureReport, usize) -> (f64, f64),
 ) -> Result<(), PlotError> {
     register_font()?;
+    let pending = out.begin()?;
+    draw_into(pending.temp_path(), out.path(), ax, series, point)?;
+    Ok(pending.commit()?)
+}
+
+/// Draws into `file`; `shown` names the figure in errors. The backend is dropped on return, before
+/// the caller removes or renames `file` (a backend dropped unsaved writes the file again).
+fn draw_into(
+    file: &Path,
+    shown: &Path,
+    ax: &Axes,
+    series: &[Series],
+    point: impl Fn(&MeasureReport, usize) -> (f64, f64),
+) -> Result<(), PlotError> {
     let err = |e: &dyn std::fmt::Display| PlotError::Draw {
-        file: file.display().to_string(),
+        file: shown.display().to_string(),
         message: e.to_string(),
     };
     let root = BitMapBackend::new(file, (900, 700)).into_drawing_area();
@@ -110,8 +164,8 @@ fn draw(
     root.present().map_err(|e| err(&e))
 }
 
-/// Writes `roc.png` and `accepted.png` into `dir`.
-pub fn write_figures(dir: &Path, series: &[Series]) -> Result<(), PlotError> {
+/// Writes the ROC and accepted-detections figures.
+pub fn write_figures(files: &Figures, series: &[Series]) -> Result<(), PlotError> {
     let roc = Axes {
         title: "ROC: correct (type 0) vs open-set errors (type 2)",
         x: "open-set error rate (FPR)",
@@ -119,7 +173,7 @@ pub fn write_figures(dir: &Path, series: &[Series]) -> Result<(), PlotError> {
         x_max: 1.0,
         y_max: 1.0,
     };
-    draw(&dir.join("roc.png"), &roc, series, |r, j| {
+    draw(&files.roc, &roc, series, |r, j| {
         (r.roc.fpr[j], r.roc.tpr[j])
     })?;
     let n_neg = series.iter().map(|s| s.1.negatives).max().unwrap_or(1) as f64;
@@ -131,7 +185,7 @@ pub fn write_figures(dir: &Path, series: &[Series]) -> Result<(), PlotError> {
         x_max: n_neg,
         y_max: n_pos,
     };
-    draw(&dir.join("accepted.png"), &accepted, series, |r, j| {
+    draw(&files.accepted, &accepted, series, |r, j| {
         (
             r.roc.fpr[j] * r.negatives as f64,
             r.roc.tpr[j] * r.positives as f64,
