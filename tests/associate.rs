@@ -78,12 +78,14 @@ fn coco_results_with_logits_become_training_and_evaluation_files() {
 
     // A detection naming a category the dataset does not have: an error naming it.
     std::fs::write(&d, json!([{"image_id": 1, "category_id": 99, "bbox": [0, 0, 1, 1], "score": 0.9, "logits": [0.0]}]).to_string()).unwrap();
-    let o = associate("eval", std::path::Path::new("/dev/null"));
+    let bad = dir.path().join("bad.json");
+    let o = associate("eval", &bad);
     let err = &o.stderr;
     assert!(
         !o.ok() && err.contains("detection 0: unknown category_id 99"),
         "{err}"
     );
+    assert!(!bad.exists(), "a failed run writes no output");
 }
 
 #[test]

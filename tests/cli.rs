@@ -393,5 +393,13 @@ fn corrupt_models_are_refused() {
         "--out",
         "/nonexistent/dir/o.json",
     ]);
-    assert_error(&r, &["creating /nonexistent/dir/o.json"]);
+    assert_error(
+        &r,
+        &[
+            "--out",
+            "/nonexistent/dir/o.json",
+            "its directory",
+            "No such file",
+        ],
+    );
 }

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use gmmdet::dataset::{coco, voc};
 use gmmdet::eval::associate::{associate_eval, associate_train, AssociateSettings};
+use gmmdet::output::OutputFile;
 use serde::Serialize;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -39,7 +40,7 @@ pub struct Args {
     known: usize,
     #[arg(long, value_enum)]
     mode: Mode,
-    /// Where to write the associated detections (the authors' JSON format).
+    /// Where to write the associated detections (the authors' JSON format); replaced atomically.
     #[arg(long)]
     out: PathBuf,
     /// Detections scoring below this are not valid detections.
@@ -65,6 +66,16 @@ struct Out {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let image_set = a
+        .voc_root
+        .as_ref()
+        .map(|r| voc::image_set_file(r, &a.image_set));
+    let inputs: Vec<&std::path::Path> = [a.gt.as_deref(), image_set.as_deref()]
+        .into_iter()
+        .flatten()
+        .chain([a.detections.as_path()])
+        .collect();
+    let file = OutputFile::check(&a.out, &inputs).context("--out")?;
     let (gt, source) = match (&a.gt, &a.voc_root) {
         (Some(g), _) => (coco::load(g)?, g.clone()),
         (None, Some(root)) => (voc::load(root, &a.image_set)?, root.clone()),
@@ -123,10 +134,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let file =
-        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    serde_json::to_writer(std::io::BufWriter::new(file), &out)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    file.write_with(|w| Ok(serde_json::to_writer(w, &out)?))?;
     println!(
         "wrote {} detections to {}",
         out.logits.len(),

@@ -5,11 +5,13 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use gmmdet::data::{scores_of, DetectionType, Detections};
 use gmmdet::eval::{roc_curve, threshold_for_tpr};
+use gmmdet::output::OutputFile;
 use gmmdet::{Model, Scorer, Verdict};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model file; the threshold is written into it (or into --out).
+    /// Model file; the threshold is written into it (or into --out): read whole, then replaced
+    /// atomically.
     #[arg(long)]
     model: PathBuf,
     /// Associated validation detections (logits, type).
@@ -25,12 +27,17 @@ pub struct Args {
     /// Lowest fraction of correct detections that must be accepted.
     #[arg(long)]
     target_tpr: Option<f64>,
-    /// Write the calibrated model here instead of over --model.
+    /// Write the calibrated model here instead of over --model (never over --val).
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    // Over --model is the documented default: it is read whole before the replacement.
+    let out = match &a.out {
+        Some(p) => OutputFile::check(p, &[&a.val]).context("--out")?,
+        None => OutputFile::check(&a.model, &[&a.val]).context("--model, written in place")?,
+    };
     let mut model = Model::load(&a.model)?;
     let val = Detections::load(&a.val).context("reading the validation set")?;
     anyhow::ensure!(
@@ -90,8 +97,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     model
         .set_threshold(Some(threshold))
         .map_err(anyhow::Error::msg)?;
-    let out = a.out.as_ref().unwrap_or(&a.model);
-    model.save(out)?;
+    model.save_to(&out)?;
     println!(
         "calibrated on {} correct detections against {} {what}",
         pos.len(),
@@ -101,7 +107,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "threshold {threshold:.4}: expected TPR {:.4}, open-set error rate {:.4}; written to {}",
         accepted(threshold, &pos),
         accepted(threshold, &neg),
-        out.display()
+        out.path().display()
     );
     Ok(())
 }

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use gmmdet::dataset::split::{known_only, train_val, SplitReport};
 use gmmdet::dataset::{coco, voc, GroundTruth};
+use gmmdet::output::OutputFile;
 
 #[derive(clap::Subcommand)]
 pub enum Command {
@@ -42,7 +43,7 @@ pub struct SplitArgs {
     /// Seed of the train/val split.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output directory.
+    /// Output directory; created if needed, its files replaced atomically (never over an input).
     #[arg(long)]
     out: PathBuf,
     /// Print the report as JSON.
@@ -91,7 +92,66 @@ fn known_first(
     Ok((gt, known))
 }
 
+/// The files a split writes, checked before any input is read.
+enum Outputs {
+    Coco {
+        train: OutputFile,
+        val: Option<OutputFile>,
+    },
+    /// One image-set list per VOC root.
+    Voc(Vec<OutputFile>),
+}
+
+/// Creates the output directories and checks every output against the inputs.
+fn check_outputs(a: &SplitArgs) -> anyhow::Result<Outputs> {
+    let dir = |d: &std::path::Path| {
+        std::fs::create_dir_all(d).with_context(|| format!("--out: creating {}", d.display()))
+    };
+    dir(&a.out)?;
+    let check =
+        |p: PathBuf, inputs: &[&std::path::Path]| OutputFile::check(&p, inputs).context("--out");
+    if let Some(ann) = &a.annotations {
+        return Ok(Outputs::Coco {
+            train: check(a.out.join("train.json"), &[ann])?,
+            val: match a.val_fraction {
+                Some(_) => Some(check(a.out.join("val.json"), &[ann])?),
+                None => None,
+            },
+        });
+    }
+    let lists: Vec<PathBuf> = a
+        .voc_root
+        .iter()
+        .map(|r| voc::image_set_file(r, &a.image_set))
+        .collect();
+    let inputs: Vec<&std::path::Path> = lists.iter().map(|p| p.as_path()).collect();
+    let mut outs: Vec<OutputFile> = Vec::with_capacity(a.voc_root.len());
+    for root in &a.voc_root {
+        let d = match a.voc_root.len() > 1 {
+            true => a.out.join(root.file_name().unwrap_or(root.as_os_str())),
+            false => a.out.clone(),
+        };
+        dir(&d)?;
+        let out = check(d.join(format!("{}.txt", a.image_set)), &inputs)?;
+        if let Some(i) = outs.iter().position(|o| o.target() == out.target()) {
+            anyhow::bail!(
+                "--voc-root {} and {} would both write {}",
+                a.voc_root[i].display(),
+                root.display(),
+                out.path().display()
+            );
+        }
+        outs.push(out);
+    }
+    Ok(Outputs::Voc(outs))
+}
+
 fn split(a: SplitArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.annotations.is_some() || a.val_fraction.is_none(),
+        "--val-fraction is for COCO; VOC has its own val lists"
+    );
+    let outputs = check_outputs(&a)?;
     // VOC roots merge into one ground truth; `origin[i]` says which root and id image i was.
     // The COCO file is read once: parsed here, written back filtered below.
     let mut coco_bytes = Vec::new();
@@ -116,10 +176,6 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
                     m.images.push(im);
                 }
             }
-            anyhow::ensure!(
-                a.val_fraction.is_none(),
-                "--val-fraction is for COCO; VOC has its own val lists"
-            );
             (merged.context("no --voc-root")?, origin, 15)
         }
     };
@@ -144,40 +200,30 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
         anyhow::ensure!((0.0..1.0).contains(&f), "--val-fraction must be in [0, 1)");
     }
     let (ids, report) = known_only(&gt, known);
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    match &a.annotations {
-        Some(ann) => write_coco(
-            ann,
+    match &outputs {
+        Outputs::Coco { train, val } => write_coco(
+            &source,
             &coco_bytes,
-            &a.out,
+            train,
+            a.val_fraction.zip(val.as_ref()),
             &ids,
-            a.val_fraction,
             a.seed,
             &report,
         )?,
-        None => {
-            let several = a.voc_root.len() > 1;
-            for (r, root) in a.voc_root.iter().enumerate() {
+        Outputs::Voc(outs) => {
+            for (r, (root, out)) in a.voc_root.iter().zip(outs).enumerate() {
                 let lines: Vec<&str> = ids
                     .iter()
                     .map(|&i| &origin[i as usize])
                     .filter(|(rr, _)| *rr == r)
                     .map(|(_, id)| id.as_str())
                     .collect();
-                let dir = if several {
-                    a.out.join(root.file_name().unwrap_or(root.as_os_str()))
-                } else {
-                    a.out.clone()
-                };
-                std::fs::create_dir_all(&dir)?;
-                let path = dir.join(format!("{}.txt", a.image_set));
-                std::fs::write(&path, lines.join("\n") + "\n")
-                    .with_context(|| format!("writing {}", path.display()))?;
+                out.write_bytes((lines.join("\n") + "\n").as_bytes())?;
                 eprintln!(
                     "{}: {} of its images kept -> {}",
                     root.display(),
                     lines.len(),
-                    path.display()
+                    out.path().display()
                 );
             }
         }
@@ -189,15 +235,15 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
 fn write_coco(
     ann: &std::path::Path,
     bytes: &[u8],
-    out: &std::path::Path,
+    train_out: &OutputFile,
+    val: Option<(f64, &OutputFile)>,
     ids: &[u64],
-    val_fraction: Option<f64>,
     seed: u64,
     report: &SplitReport,
 ) -> anyhow::Result<()> {
     let raw: serde_json::Value =
         serde_json::from_slice(bytes).with_context(|| format!("{}: not JSON", ann.display()))?;
-    let write = |name: &str, keep: &[u64]| -> anyhow::Result<()> {
+    let write = |out: &OutputFile, keep: &[u64]| -> anyhow::Result<()> {
         let keep: HashSet<u64> = keep.iter().copied().collect();
         let mut v = raw.clone();
         let kept =
@@ -208,15 +254,13 @@ fn write_coco(
         if let Some(anns) = v["annotations"].as_array_mut() {
             anns.retain(|an| kept(an, "image_id"));
         }
-        let path = out.join(name);
-        std::fs::write(&path, serde_json::to_vec(&v)?)
-            .with_context(|| format!("writing {}", path.display()))
+        Ok(out.write_with(|w| Ok(serde_json::to_writer(w, &v)?))?)
     };
-    match val_fraction {
-        Some(f) => {
+    match val {
+        Some((f, val_out)) => {
             let (train, val) = train_val(ids, f, seed);
-            write("train.json", &train)?;
-            write("val.json", &val)?;
+            write(train_out, &train)?;
+            write(val_out, &val)?;
             eprintln!(
                 "{} images: {} kept, {} train + {} val",
                 report.images,
@@ -226,7 +270,7 @@ fn write_coco(
             );
         }
         None => {
-            write("train.json", ids)?;
+            write(train_out, ids)?;
             eprintln!("{} images: {} kept", report.images, report.kept_images);
         }
     }

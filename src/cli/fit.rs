@@ -7,6 +7,7 @@ use gmmdet::data::Detections;
 use gmmdet::fit::{self, FitSettings};
 use gmmdet::gmm::EmSettings;
 use gmmdet::model::{Head, Model};
+use gmmdet::output::OutputFile;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum HeadArg {
@@ -33,7 +34,7 @@ pub struct Args {
     /// Associated validation detections (.json or .npz): logits, type. Required to choose k.
     #[arg(long)]
     val: Option<PathBuf>,
-    /// Where to write the model (safetensors).
+    /// Where to write the model (safetensors); replaced atomically, checked before fitting.
     #[arg(long)]
     out: PathBuf,
     /// Components per class GMM: one k ("5"), an inclusive range ("3..15") or a list ("3,5,8").
@@ -108,17 +109,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             seed: a.seed,
         },
     };
-    let out_dir = a
-        .out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    anyhow::ensure!(
-        out_dir.is_dir(),
-        "--out {}: directory {} does not exist",
-        a.out.display(),
-        out_dir.display()
-    );
+    let inputs: Vec<&std::path::Path> = [Some(&a.train), a.val.as_ref()]
+        .into_iter()
+        .flatten()
+        .map(|p| p.as_path())
+        .collect();
+    // Before the fit: a long fit must not fail at the end on its output.
+    let out = OutputFile::check(&a.out, &inputs).context("--out")?;
     let train = Detections::load(&a.train).context("reading the training set")?;
     let classes = settings.head.known_classes(train.dim);
     tracing::info!(rows = train.len(), dim = train.dim, classes, "training set");
@@ -159,7 +156,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
         }
     }
-    model.save(&a.out)?;
+    model.save_to(&out)?;
     println!(
         "wrote {} (k = {}, {} of {} classes with a GMM)",
         a.out.display(),

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gmmdet::data::Detections;
+use gmmdet::output::OutputFile;
 use gmmdet::{Model, Scorer, Verdict};
 use serde::Serialize;
 
@@ -15,7 +16,7 @@ pub struct Args {
     /// Detections to score (.json or .npz with a "logits" key); rows with NaN/Inf are reported invalid.
     #[arg(long)]
     input: PathBuf,
-    /// Where to write the scores (JSON, one list per key, in input order).
+    /// Where to write the scores (JSON, one list per key, in input order); replaced atomically.
     #[arg(long)]
     out: PathBuf,
     /// Also write every class's log-likelihood (`per_class`, null for classes without a GMM).
@@ -39,9 +40,8 @@ fn finite(v: f32) -> Option<f64> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    // Open the output first: a bad path fails before any work.
-    let file =
-        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    // Check the output first: a bad path fails before any work.
+    let file = OutputFile::check(&a.out, &[&a.model, &a.input]).context("--out")?;
     let model = Model::load(&a.model)?;
     let mut scorer = Scorer::new(&model)?;
     let input = Detections::load(&a.input).context("reading the detections to score")?;
@@ -86,8 +86,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .collect()
         }),
     };
-    serde_json::to_writer(std::io::BufWriter::new(file), &out)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    file.write_with(|w| Ok(serde_json::to_writer(w, &out)?))?;
     let accepted = verdicts.iter().filter(|v| v.accept()).count();
     match scorer.has_threshold() {
         true => println!("scored {n} detections ({invalid} invalid): {accepted} accepted, {} rejected", n - accepted),

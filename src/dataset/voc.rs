@@ -29,9 +29,14 @@ pub const CLASSES: [&str; 20] = [
     "tvmonitor",
 ];
 
+/// The file listing an image set's ids.
+pub fn image_set_file(root: &Path, set: &str) -> std::path::PathBuf {
+    root.join("ImageSets/Main").join(format!("{set}.txt"))
+}
+
 /// The ids of an image set (`ImageSets/Main/<set>.txt`).
 pub fn image_set(root: &Path, set: &str) -> Result<Vec<String>, DatasetError> {
-    let file = root.join("ImageSets/Main").join(format!("{set}.txt"));
+    let file = image_set_file(root, set);
     let text = std::fs::read_to_string(&file).map_err(|source| DatasetError::Io {
         file: file.clone(),
         source,
