@@ -476,3 +476,43 @@ fn eval_associate_and_split_never_write_over_an_input() {
         assert_eq!(&std::fs::read(p).unwrap(), bytes, "{}", p.display());
     }
 }
+
+#[test]
+fn fit_refuses_a_dimension_the_scorer_cannot_take_before_fitting() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // One past the scorer's limit; 20 rows of one class, enough for a k = 1 GMM.
+    let dim = gmmdet::kernel::MAX_DIM + 1;
+    let rows: Vec<String> = (0..20)
+        .map(|i| {
+            let row: Vec<String> = (0..dim).map(|j| ((i * 31 + j) % 17).to_string()).collect();
+            format!("[{}]", row.join(","))
+        })
+        .collect();
+    let ones = vec!["1"; 20].join(",");
+    let text = format!(
+        r#"{{"logits": [{}], "labels": [{}], "scores": [{ones}], "ious": [{ones}]}}"#,
+        rows.join(","),
+        vec!["0"; 20].join(",")
+    );
+    let train = d.join("wide.json");
+    std::fs::write(&train, text).unwrap();
+    let out = d.join("m.safetensors");
+    let t0 = Instant::now();
+    let r = gmmdet_within(
+        60,
+        &[
+            "fit",
+            "--train",
+            s(&train),
+            "--out",
+            s(&out),
+            "--components",
+            "1",
+        ],
+    );
+    let took = t0.elapsed();
+    assert_refused(&r, &["wide.json", "logit dimension 4097", "limit of 4096"]);
+    assert!(took < Duration::from_secs(5), "took {took:?}");
+    assert!(!out.exists());
+}

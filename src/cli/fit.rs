@@ -117,6 +117,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // Before the fit: a long fit must not fail at the end on its output.
     let out = OutputFile::check(&a.out, &inputs).context("--out")?;
     let train = Detections::load(&a.train).context("reading the training set")?;
+    fit::check_scorable(&train)?;
     let classes = settings.head.known_classes(train.dim);
     tracing::info!(rows = train.len(), dim = train.dim, classes, "training set");
     let bar = super::progress_bar((ks.len() * classes) as u64, "fitting class GMMs");

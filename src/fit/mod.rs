@@ -63,6 +63,20 @@ pub enum PipelineError {
     },
     #[error("no component count to try")]
     NoComponents,
+    #[error("{}: {source}; a model of it could not be scored", file.display())]
+    Unscorable {
+        file: std::path::PathBuf,
+        source: crate::kernel::KernelError,
+    },
+}
+
+/// Refuses a training set whose logit dimension the scorer cannot take: before fitting, which
+/// at such a dimension would run for many minutes only to make an unusable model.
+pub fn check_scorable(set: &Detections) -> Result<(), PipelineError> {
+    crate::kernel::check_dim(set.dim).map_err(|source| PipelineError::Unscorable {
+        file: set.file.clone(),
+        source,
+    })
 }
 
 /// Called once per fitted (class, k) GMM, from any thread; drives a progress bar.
@@ -79,6 +93,7 @@ pub struct Training<'a> {
 
 impl<'a> Training<'a> {
     pub fn check(set: &'a Detections, head: Head) -> Result<Self, PipelineError> {
+        check_scorable(set)?;
         let classes = head.known_classes(set.dim);
         if classes == 0 {
             return Err(PipelineError::NoClasses { dim: set.dim, head });

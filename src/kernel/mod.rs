@@ -114,10 +114,19 @@ impl Isa {
 pub enum KernelError {
     #[error("class {class} has {k} components; the kernel takes at most {MAX_COMPONENTS}")]
     TooManyComponents { class: usize, k: usize },
-    #[error("logit dimension {0} is larger than the kernel's {MAX_DIM}")]
+    #[error("logit dimension {0} is larger than the scorer's limit of {MAX_DIM}")]
     TooLarge(usize),
     #[error("this CPU does not support the {0} kernel")]
     Unsupported(&'static str),
+}
+
+/// Refuses a logit dimension the kernel cannot take (`fit` checks its training set with it, so
+/// that nothing is fitted that could not be scored).
+pub fn check_dim(d: usize) -> Result<(), KernelError> {
+    match d > MAX_DIM {
+        true => Err(KernelError::TooLarge(d)),
+        false => Ok(()),
+    }
 }
 
 /// One class's components.
@@ -247,9 +256,7 @@ impl Kernel {
             return Err(KernelError::Unsupported(isa.name()));
         }
         let d = model.dim();
-        if d > MAX_DIM {
-            return Err(KernelError::TooLarge(d));
-        }
+        check_dim(d)?;
         let dp = padded(d);
         let half_log_2pi = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
         let mut classes = Vec::new();
