@@ -1,6 +1,7 @@
 //! What every writing command does with its outputs, through the real binary: never over an
 //! input, atomically (a failed run changes nothing and leaves no temporary file), through
-//! symlinks to their targets, never into a device or fifo.
+//! symlinks to their targets, never into a device or fifo; and numeric flags out of range are
+//! usage errors naming the flag.
 //!
 //! Never `--out /dev/null` for `fit` or `calibrate` here: a gmmdet that renames over its output
 //! would replace the machine's /dev/null. A fifo in a temporary directory tests the same refusal.
@@ -475,6 +476,93 @@ fn eval_associate_and_split_never_write_over_an_input() {
     for (p, bytes) in &keep {
         assert_eq!(&std::fs::read(p).unwrap(), bytes, "{}", p.display());
     }
+}
+
+#[test]
+fn bad_numeric_flags_are_usage_errors_naming_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let train = sklearn_fixtures().join("train.json");
+    let model = copy(d, "sk_k5.safetensors");
+    let val = sklearn_fixtures().join("val.json");
+    let out = d.join("out");
+    let fit = ["fit", "--train", s(&train), "--out", s(&out)];
+    let calibrate = ["calibrate", "--model", s(&model), "--val", s(&val)];
+    let associate = [
+        "associate",
+        "--gt",
+        s(&train),
+        "--detections",
+        s(&train),
+        "--mode",
+        "eval",
+        "--out",
+        s(&out),
+    ];
+    let split = [
+        "dataset",
+        "split",
+        "--annotations",
+        s(&train),
+        "--out",
+        s(d),
+    ];
+    let cases: &[(&[&str], &str, &str)] = &[
+        (&fit, "--components", "3..18446744073709551615"),
+        (&fit, "--components", "65"),
+        (&fit, "--components", "0"),
+        (&fit, "--components", "3,99"),
+        (&fit, "--iou-thresh", "NaN"),
+        (&fit, "--iou-thresh", "1.5"),
+        (&fit, "--conf-thresh", "-0.1"),
+        (&fit, "--conf-thresh", "inf"),
+        (&fit, "--tol", "inf"),
+        (&fit, "--tol", "NaN"),
+        (&fit, "--tol", "0"),
+        (&fit, "--reg-covar", "-1"),
+        (&fit, "--reg-covar", "NaN"),
+        (&fit, "--n-init", "0"),
+        (&fit, "--n-init", "-1"),
+        (&fit, "--n-init", "1000000"),
+        (&fit, "--max-iter", "0"),
+        (&fit, "--max-iter", "18446744073709551615"),
+        (&calibrate, "--target-osr", "NaN"),
+        (&calibrate, "--target-osr", "1.01"),
+        (&calibrate, "--target-tpr", "-0.5"),
+        (&calibrate, "--target-tpr", "inf"),
+        (&associate, "--known", "0"),
+        (&associate, "--known", "-3"),
+        (&associate, "--known", "1000000"),
+        (&associate, "--score-thresh", "NaN"),
+        (&associate, "--iou-thresh", "1.1"),
+        (&split, "--known", "0"),
+        (&split, "--val-fraction", "1"),
+        (&split, "--val-fraction", "NaN"),
+    ];
+    for &(base, flag, value) in cases {
+        let mut args = base.to_vec();
+        args.extend([flag, value]);
+        // The rest of the command line is valid, so only the flag under test can fail it.
+        match base[0] {
+            "fit" if flag != "--components" => args.extend(["--components", "1"]),
+            "associate" if flag != "--known" => args.extend(["--known", "1"]),
+            _ => {}
+        }
+        let r = gmmdet_within(20, &args);
+        assert_eq!(
+            r.code, 2,
+            "{args:?}: a usage error, got {}: {}",
+            r.code, r.stderr
+        );
+        let first = r.stderr.lines().next().unwrap_or_default();
+        assert!(
+            first.starts_with("error: invalid value")
+                && first.contains(&format!("'{value}'"))
+                && first.contains(&format!("'{flag}")),
+            "{args:?}: {first}"
+        );
+    }
+    assert!(!out.exists());
 }
 
 #[test]

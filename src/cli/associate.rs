@@ -5,8 +5,11 @@ use std::path::PathBuf;
 use anyhow::Context;
 use gmmdet::dataset::{coco, voc};
 use gmmdet::eval::associate::{associate_eval, associate_train, AssociateSettings};
+use gmmdet::kernel::MAX_DIM;
 use gmmdet::output::OutputFile;
 use serde::Serialize;
+
+use super::value::{count, unit_interval};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum Mode {
@@ -35,19 +38,20 @@ pub struct Args {
     /// form, an object from image (id, file name or VOC id) to rows [logits..., x1, y1, x2, y2, score].
     #[arg(long)]
     detections: PathBuf,
-    /// Known classes: the first N of the class order; the rest are unknown.
-    #[arg(long)]
+    /// Known classes: the first N of the class order; the rest are unknown. At most 4096 (the
+    /// scorer's logit dimension limit).
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, MAX_DIM as u64))]
     known: usize,
     #[arg(long, value_enum)]
     mode: Mode,
     /// Where to write the associated detections (the authors' JSON format); replaced atomically.
     #[arg(long)]
     out: PathBuf,
-    /// Detections scoring below this are not valid detections.
-    #[arg(long, default_value_t = 0.2)]
+    /// Detections scoring below this are not valid detections; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.2, value_parser = unit_interval)]
     score_thresh: f64,
-    /// IoU needed to match an object.
-    #[arg(long, default_value_t = 0.5)]
+    /// IoU needed to match an object; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.5, value_parser = unit_interval)]
     iou_thresh: f64,
     /// Use the authors' +1 pixel IoU convention ((x2 - x1 + 1)(y2 - y1 + 1)); COCO uses none.
     #[arg(long)]

@@ -8,6 +8,8 @@ use gmmdet::eval::{roc_curve, threshold_for_tpr};
 use gmmdet::output::OutputFile;
 use gmmdet::{Model, Scorer, Verdict};
 
+use super::value::unit_interval;
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Model file; the threshold is written into it (or into --out): read whole, then replaced
@@ -17,15 +19,17 @@ pub struct Args {
     /// Associated validation detections (logits, type).
     #[arg(long)]
     val: PathBuf,
-    /// Highest fraction of open-set errors (or their proxy) that may be accepted.
+    /// Highest fraction of open-set errors (or their proxy) that may be accepted; in [0, 1].
     #[arg(
         long,
         conflicts_with = "target_tpr",
-        required_unless_present = "target_tpr"
+        required_unless_present = "target_tpr",
+        allow_negative_numbers = true,
+        value_parser = unit_interval
     )]
     target_osr: Option<f64>,
-    /// Lowest fraction of correct detections that must be accepted.
-    #[arg(long)]
+    /// Lowest fraction of correct detections that must be accepted; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, value_parser = unit_interval)]
     target_tpr: Option<f64>,
     /// Write the calibrated model here instead of over --model (never over --val).
     #[arg(long)]
@@ -71,7 +75,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         |t: f64, s: &[f64]| s.iter().filter(|&&x| x >= t).count() as f64 / s.len() as f64;
     let threshold = match (a.target_osr, a.target_tpr) {
         (Some(osr), _) => {
-            anyhow::ensure!((0.0..=1.0).contains(&osr), "--target-osr must be in [0, 1]");
             // The most permissive ROC point whose open-set rate stays within the target.
             let roc = roc_curve(&pos, &neg)?;
             let i = (0..roc.fpr.len())
@@ -90,7 +93,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         }
         (None, Some(tpr)) => {
-            threshold_for_tpr(&pos, tpr).context("--target-tpr must be in [0, 1]")?
+            // The target is in [0, 1] and there are positives: only a non-finite score is left.
+            threshold_for_tpr(&pos, tpr)
+                .context("--target-tpr: a correct detection's log-likelihood is not finite")?
         }
         (None, None) => unreachable!("clap requires one"),
     };

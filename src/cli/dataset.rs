@@ -6,7 +6,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use gmmdet::dataset::split::{known_only, train_val, SplitReport};
 use gmmdet::dataset::{coco, voc, GroundTruth};
+use gmmdet::kernel::MAX_DIM;
 use gmmdet::output::OutputFile;
+
+use super::value::{count, fraction_below_one};
 
 #[derive(clap::Subcommand)]
 pub enum Command {
@@ -32,13 +35,15 @@ pub struct SplitArgs {
     #[arg(long, default_value = "trainval")]
     image_set: String,
     /// Known classes: the first N in the dataset's class order (default: 15 for VOC, 50 for COCO).
-    #[arg(long, conflicts_with = "known_classes")]
+    /// At most 4096 (the scorer's logit dimension limit).
+    #[arg(long, allow_negative_numbers = true, conflicts_with = "known_classes", value_parser = count(1, MAX_DIM as u64))]
     known: Option<usize>,
     /// Known classes by name, comma-separated, instead of the first N.
     #[arg(long, value_delimiter = ',')]
     known_classes: Option<Vec<String>>,
-    /// COCO: also split the kept images into train and val with this fraction in val (the paper: 0.2).
-    #[arg(long)]
+    /// COCO: also split the kept images into train and val with this fraction in val (the paper:
+    /// 0.2); in [0, 1).
+    #[arg(long, allow_negative_numbers = true, value_parser = fraction_below_one)]
     val_fraction: Option<f64>,
     /// Seed of the train/val split.
     #[arg(long, default_value_t = 0)]
@@ -196,9 +201,6 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
             (gt, n)
         }
     };
-    if let Some(f) = a.val_fraction {
-        anyhow::ensure!((0.0..1.0).contains(&f), "--val-fraction must be in [0, 1)");
-    }
     let (ids, report) = known_only(&gt, known);
     match &outputs {
         Outputs::Coco { train, val } => write_coco(

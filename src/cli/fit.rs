@@ -6,8 +6,16 @@ use anyhow::{bail, Context};
 use gmmdet::data::Detections;
 use gmmdet::fit::{self, FitSettings};
 use gmmdet::gmm::EmSettings;
+use gmmdet::kernel::MAX_COMPONENTS;
 use gmmdet::model::{Head, Model};
 use gmmdet::output::OutputFile;
+
+use super::value::{count, non_negative_finite, positive_finite, unit_interval};
+
+/// Most EM starts per GMM: each is a whole EM run.
+const MAX_N_INIT: u64 = 100;
+/// Most EM iterations per start.
+const MAX_ITER: u64 = 100_000;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum HeadArg {
@@ -39,13 +47,14 @@ pub struct Args {
     out: PathBuf,
     /// Components per class GMM: one k ("5"), an inclusive range ("3..15") or a list ("3,5,8").
     /// With more than one, the k with the best validation AUROC (type 0 vs 1) is kept.
+    /// k is at most 64: the most components per class the scoring kernel takes.
     #[arg(long, default_value = "3..15", value_parser = parse_components)]
     components: Components,
-    /// theta_iou: fit only on detections whose IoU with their ground truth is at least this.
-    #[arg(long, default_value_t = 0.6)]
+    /// theta_iou: fit only on detections whose IoU with their ground truth is at least this; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.6, value_parser = unit_interval)]
     iou_thresh: f64,
-    /// theta_conf: fit only on detections whose score is at least this.
-    #[arg(long, default_value_t = 0.7)]
+    /// theta_conf: fit only on detections whose score is at least this; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.7, value_parser = unit_interval)]
     conf_thresh: f64,
     /// Classification head of the detector: fixes how many logits are classes.
     #[arg(long, value_enum, default_value_t = HeadArg::Softmax)]
@@ -53,17 +62,17 @@ pub struct Args {
     /// Seed of the k-means initialisation (numpy RandomState seed, as scikit-learn's random_state).
     #[arg(long, default_value_t = 0)]
     seed: u32,
-    /// EM starts per GMM; the one with the best lower bound is kept.
-    #[arg(long, default_value_t = 2)]
+    /// EM starts per GMM; the one with the best lower bound is kept. 1 to 100.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 2, value_parser = count(1, MAX_N_INIT))]
     n_init: usize,
-    /// EM iterations at most per start.
-    #[arg(long, default_value_t = 200)]
+    /// EM iterations at most per start. 1 to 100000.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 200, value_parser = count(1, MAX_ITER))]
     max_iter: usize,
-    /// Stop EM when the mean log-likelihood changes by less than this.
-    #[arg(long, default_value_t = 1e-3)]
+    /// Stop EM when the mean log-likelihood changes by less than this; finite, above 0.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 1e-3, value_parser = positive_finite)]
     tol: f64,
-    /// Added to every covariance diagonal; raise it for ill-conditioned classes.
-    #[arg(long, default_value_t = 1e-6)]
+    /// Added to every covariance diagonal; raise it for ill-conditioned classes. Finite, at least 0.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 1e-6, value_parser = non_negative_finite)]
     reg_covar: f64,
     /// Class names, comma-separated, one per known class (stored in the model).
     #[arg(long, value_delimiter = ',')]
@@ -73,12 +82,21 @@ pub struct Args {
 #[derive(Clone, Debug, PartialEq)]
 struct Components(Vec<usize>);
 
-/// "5", "3..15" (inclusive) or "3,5,8".
+/// "5", "3..15" (inclusive) or "3,5,8"; every k in 1..=MAX_COMPONENTS, checked before a range
+/// is expanded.
 fn parse_components(s: &str) -> Result<Components, String> {
     let num = |t: &str| {
-        t.trim()
+        let k = t
+            .trim()
             .parse::<usize>()
-            .map_err(|_| format!("\"{t}\" is not a whole number"))
+            .map_err(|_| format!("\"{t}\" is not a whole number"))?;
+        match k {
+            0 => Err("k must be at least 1".to_string()),
+            k if k > MAX_COMPONENTS => Err(format!(
+                "k = {k} is more than {MAX_COMPONENTS}, the most components per class the scorer takes"
+            )),
+            k => Ok(k),
+        }
     };
     let ks: Vec<usize> = if let Some((a, b)) = s.split_once("..") {
         let (a, b) = (num(a)?, num(b.trim_start_matches('='))?);
@@ -89,8 +107,12 @@ fn parse_components(s: &str) -> Result<Components, String> {
     } else {
         s.split(',').map(num).collect::<Result<_, _>>()?
     };
-    if ks.contains(&0) {
-        return Err("k must be at least 1".into());
+    if let Some(k) = ks
+        .iter()
+        .enumerate()
+        .find_map(|(i, k)| ks[..i].contains(k).then_some(k))
+    {
+        return Err(format!("k = {k} is listed twice"));
     }
     Ok(Components(ks))
 }
@@ -195,5 +217,9 @@ mod tests {
         assert!(parse_components("6..3").is_err());
         assert!(parse_components("0").is_err());
         assert!(parse_components("x").is_err());
+        assert_eq!(parse_components("64"), Ok(Components(vec![64])));
+        assert!(parse_components("65").is_err(), "the cap the help states");
+        assert!(parse_components("3..18446744073709551615").is_err());
+        assert!(parse_components("3,5,3").is_err());
     }
 }

@@ -11,6 +11,7 @@ mod fit;
 mod inspect;
 mod score;
 mod serve;
+mod value;
 
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
