@@ -5,7 +5,11 @@ use std::path::PathBuf;
 use anyhow::Context;
 use gmmdet::dataset::{coco, voc};
 use gmmdet::eval::associate::{associate_eval, associate_train, AssociateSettings};
+use gmmdet::kernel::MAX_DIM;
+use gmmdet::output::OutputFile;
 use serde::Serialize;
+
+use super::value::{count, unit_interval};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum Mode {
@@ -34,19 +38,20 @@ pub struct Args {
     /// form, an object from image (id, file name or VOC id) to rows [logits..., x1, y1, x2, y2, score].
     #[arg(long)]
     detections: PathBuf,
-    /// Known classes: the first N of the class order; the rest are unknown.
-    #[arg(long)]
+    /// Known classes: the first N of the class order; the rest are unknown. At most 4096 (the
+    /// scorer's logit dimension limit).
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, MAX_DIM as u64))]
     known: usize,
     #[arg(long, value_enum)]
     mode: Mode,
-    /// Where to write the associated detections (the authors' JSON format).
+    /// Where to write the associated detections (the authors' JSON format); replaced atomically.
     #[arg(long)]
     out: PathBuf,
-    /// Detections scoring below this are not valid detections.
-    #[arg(long, default_value_t = 0.2)]
+    /// Detections scoring below this are not valid detections; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.2, value_parser = unit_interval)]
     score_thresh: f64,
-    /// IoU needed to match an object.
-    #[arg(long, default_value_t = 0.5)]
+    /// IoU needed to match an object; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.5, value_parser = unit_interval)]
     iou_thresh: f64,
     /// Use the authors' +1 pixel IoU convention ((x2 - x1 + 1)(y2 - y1 + 1)); COCO uses none.
     #[arg(long)]
@@ -65,6 +70,16 @@ struct Out {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let image_set = a
+        .voc_root
+        .as_ref()
+        .map(|r| voc::image_set_file(r, &a.image_set));
+    let inputs: Vec<&std::path::Path> = [a.gt.as_deref(), image_set.as_deref()]
+        .into_iter()
+        .flatten()
+        .chain([a.detections.as_path()])
+        .collect();
+    let file = OutputFile::check(&a.out, &inputs).context("--out")?;
     let (gt, source) = match (&a.gt, &a.voc_root) {
         (Some(g), _) => (coco::load(g)?, g.clone()),
         (None, Some(root)) => (voc::load(root, &a.image_set)?, root.clone()),
@@ -123,10 +138,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let file =
-        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    serde_json::to_writer(std::io::BufWriter::new(file), &out)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    file.write_with(|w| Ok(serde_json::to_writer(w, &out)?))?;
     println!(
         "wrote {} detections to {}",
         out.logits.len(),

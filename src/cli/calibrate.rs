@@ -5,32 +5,43 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use gmmdet::data::{scores_of, DetectionType, Detections};
 use gmmdet::eval::{roc_curve, threshold_for_tpr};
+use gmmdet::output::OutputFile;
 use gmmdet::{Model, Scorer, Verdict};
+
+use super::value::unit_interval;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model file; the threshold is written into it (or into --out).
+    /// Model file; the threshold is written into it (or into --out): read whole, then replaced
+    /// atomically.
     #[arg(long)]
     model: PathBuf,
     /// Associated validation detections (logits, type).
     #[arg(long)]
     val: PathBuf,
-    /// Highest fraction of open-set errors (or their proxy) that may be accepted.
+    /// Highest fraction of open-set errors (or their proxy) that may be accepted; in [0, 1].
     #[arg(
         long,
         conflicts_with = "target_tpr",
-        required_unless_present = "target_tpr"
+        required_unless_present = "target_tpr",
+        allow_negative_numbers = true,
+        value_parser = unit_interval
     )]
     target_osr: Option<f64>,
-    /// Lowest fraction of correct detections that must be accepted.
-    #[arg(long)]
+    /// Lowest fraction of correct detections that must be accepted; in [0, 1].
+    #[arg(long, allow_negative_numbers = true, value_parser = unit_interval)]
     target_tpr: Option<f64>,
-    /// Write the calibrated model here instead of over --model.
+    /// Write the calibrated model here instead of over --model (never over --val).
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    // Over --model is the documented default: it is read whole before the replacement.
+    let out = match &a.out {
+        Some(p) => OutputFile::check(p, &[&a.val]).context("--out")?,
+        None => OutputFile::check(&a.model, &[&a.val]).context("--model, written in place")?,
+    };
     let mut model = Model::load(&a.model)?;
     let val = Detections::load(&a.val).context("reading the validation set")?;
     anyhow::ensure!(
@@ -64,7 +75,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         |t: f64, s: &[f64]| s.iter().filter(|&&x| x >= t).count() as f64 / s.len() as f64;
     let threshold = match (a.target_osr, a.target_tpr) {
         (Some(osr), _) => {
-            anyhow::ensure!((0.0..=1.0).contains(&osr), "--target-osr must be in [0, 1]");
             // The most permissive ROC point whose open-set rate stays within the target.
             let roc = roc_curve(&pos, &neg)?;
             let i = (0..roc.fpr.len())
@@ -83,15 +93,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         }
         (None, Some(tpr)) => {
-            threshold_for_tpr(&pos, tpr).context("--target-tpr must be in [0, 1]")?
+            // The target is in [0, 1] and there are positives: only a non-finite score is left.
+            threshold_for_tpr(&pos, tpr)
+                .context("--target-tpr: a correct detection's log-likelihood is not finite")?
         }
         (None, None) => unreachable!("clap requires one"),
     };
     model
         .set_threshold(Some(threshold))
         .map_err(anyhow::Error::msg)?;
-    let out = a.out.as_ref().unwrap_or(&a.model);
-    model.save(out)?;
+    model.save_to(&out)?;
     println!(
         "calibrated on {} correct detections against {} {what}",
         pos.len(),
@@ -101,7 +112,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "threshold {threshold:.4}: expected TPR {:.4}, open-set error rate {:.4}; written to {}",
         accepted(threshold, &pos),
         accepted(threshold, &neg),
-        out.display()
+        out.path().display()
     );
     Ok(())
 }

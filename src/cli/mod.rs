@@ -12,6 +12,7 @@ mod inspect;
 mod ranges;
 mod score;
 mod serve;
+mod value;
 
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
