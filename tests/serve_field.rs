@@ -454,3 +454,23 @@ fn frame_ids_at_the_extremes_neither_wrap_nor_stop_the_scorer() {
         "{totals}"
     );
 }
+
+#[test]
+fn every_command_survives_a_closed_stdout() {
+    let m = model();
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader); // every write to stdout now fails with EPIPE
+    let done = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(["inspect", m.to_str().unwrap()])
+        .stdout(writer)
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{:?}: {stderr}", done.status);
+    assert!(
+        stderr.contains("class"),
+        "the report went to stderr: {stderr}"
+    );
+    assert!(!stderr.contains("internal error"), "{stderr}");
+}

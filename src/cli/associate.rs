@@ -94,7 +94,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     let (dets, elsewhere) = super::detections::load(&a.detections, &gt, a.known)?;
     if elsewhere > 0 {
-        println!(
+        out!(
             "{elsewhere} detections on images not in {} skipped",
             source.display()
         );
@@ -122,9 +122,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             for k in &kept {
                 counts[k.kind as usize] += 1;
             }
-            println!(
+            out!(
                 "types: {} correct, {} misclassified, {} open-set, {} background",
-                counts[0], counts[1], counts[2], counts[3]
+                counts[0],
+                counts[1],
+                counts[2],
+                counts[3]
             );
             Out {
                 logits: kept
@@ -139,7 +142,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     };
     file.write_with(|w| Ok(serde_json::to_writer(w, &out)?))?;
-    println!(
+    out!(
         "wrote {} detections to {}",
         out.logits.len(),
         a.out.display()

@@ -103,12 +103,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .set_threshold(Some(threshold))
         .map_err(anyhow::Error::msg)?;
     model.save_to(&out)?;
-    println!(
+    out!(
         "calibrated on {} correct detections against {} {what}",
         pos.len(),
         neg.len()
     );
-    println!(
+    out!(
         "threshold {threshold:.4}: expected TPR {:.4}, open-set error rate {:.4}; written to {}",
         accepted(threshold, &pos),
         accepted(threshold, &neg),

@@ -281,12 +281,15 @@ fn write_coco(
 
 fn print_report(r: &SplitReport, json: bool) -> anyhow::Result<()> {
     if json {
-        println!("{}", serde_json::to_string_pretty(r)?);
+        out!("{}", serde_json::to_string_pretty(r)?);
         return Ok(());
     }
-    println!(
+    out!(
         "{:<24} {:>9} {:>9} {:>7}",
-        "known class", "instances", "kept", "ratio"
+        "known class",
+        "instances",
+        "kept",
+        "ratio"
     );
     for c in &r.classes {
         let flag = if c.below_recommended {
@@ -294,9 +297,12 @@ fn print_report(r: &SplitReport, json: bool) -> anyhow::Result<()> {
         } else {
             String::new()
         };
-        println!(
+        out!(
             "{:<24} {:>9} {:>9} {:>7.3}{flag}",
-            c.class, c.instances, c.kept, c.ratio
+            c.class,
+            c.instances,
+            c.kept,
+            c.ratio
         );
     }
     Ok(())

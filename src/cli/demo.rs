@@ -18,8 +18,8 @@ use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber
 use gmmdet::synthetic::{FrameArrays, World};
 use hdrhistogram::Histogram;
 
-use super::ranges::{count, finite_in};
 use super::serve::WaitArg;
+use super::value::{count, finite_in};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -91,7 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .map_err(anyhow::Error::msg)?;
     let model_path = dir.path().join("demo.safetensors");
     model.save(&model_path)?;
-    println!(
+    out!(
         "model: {} classes, D = {}, k = {}, fitted on {} detections in {:.2} s; threshold {threshold:.2} (95% of correct detections accepted)",
         a.classes,
         world.dim(),
@@ -128,7 +128,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let _ = serve.kill();
         bail!("gmmdet serve did not start: {line}");
     }
-    println!(
+    out!(
         "scorer: gmmdet serve --wait {wait} (pid {}) on {service}",
         serve.id()
     );
@@ -264,16 +264,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let elapsed = start.elapsed().as_secs_f64();
     let m = &subs[1];
-    println!("{}", status(published, start, &rtt, m));
+    out!("{}", status(published, start, &rtt, m));
     let h = rtt.lock().expect("threads joined");
     let q = |p: f64| h.value_at_quantile(p) as f64 / 1000.0;
-    println!(
+    out!(
         "summary: {published} frames in {elapsed:.2} s ({:.0} frames/s), {} detections each",
         published as f64 / elapsed,
         a.detections
     );
-    println!("  round trip detector -> scorer -> subscriber: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", q(0.5), q(0.99), q(0.999), h.max() as f64 / 1000.0);
-    println!(
+    out!("  round trip detector -> scorer -> subscriber: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", q(0.5), q(0.99), q(0.999), h.max() as f64 / 1000.0);
+    out!(
         "  open-set errors caught: {} of {} ({:.1}%); correct detections rejected: {} of {} ({:.1}%)",
         m.open_set_caught.load(Relaxed),
         m.open_set.load(Relaxed),
@@ -283,13 +283,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         pct(m.correct_rejected.load(Relaxed), m.correct.load(Relaxed))
     );
     for (name, s) in ["planner", "monitor"].iter().zip(&subs) {
-        println!(
+        out!(
             "  {name}: {} verdict batches, {} lost",
             s.batches.load(Relaxed),
             s.lost.load(Relaxed)
         );
     }
-    println!("  scorer {serve_totals}");
+    out!("  scorer {serve_totals}");
     if !status_code.success() {
         bail!("gmmdet serve exited with {status_code}");
     }
@@ -300,7 +300,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         bail!("not every frame got its verdicts at both subscribers");
     }
     if interrupted {
-        println!("interrupted after {published} frames; every published frame got its verdicts");
+        out!("interrupted after {published} frames; every published frame got its verdicts");
     }
     std::io::stdout().flush()?;
     Ok(())

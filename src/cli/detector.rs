@@ -6,9 +6,9 @@ use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame};
 use gmmdet::synthetic::{FrameArrays, World};
 
-use super::ranges::{count, finite_in};
 use super::say;
 use super::serve::QosArgs;
+use super::value::{count, finite_in};
 use gmmdet::ipc::schema::MAX_DETECTIONS;
 
 #[derive(clap::Args)]

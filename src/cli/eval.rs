@@ -166,13 +166,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         order.push(m.key());
     }
     let r0 = &reports[order[0]];
-    println!(
+    out!(
         "{} correct detections (type 0) against {} open-set errors (type 2)",
-        r0.positives, r0.negatives
+        r0.positives,
+        r0.negatives
     );
-    println!(
+    out!(
         "{:<10} {:>7} {:>13} {:>13} {:>13} {:>7}",
-        "measure", "AUROC", "TPR@5%OSR", "TPR@10%OSR", "TPR@20%OSR", "MUE"
+        "measure",
+        "AUROC",
+        "TPR@5%OSR",
+        "TPR@10%OSR",
+        "TPR@20%OSR",
+        "MUE"
     );
     for key in &order {
         let r = &reports[key];
@@ -182,7 +188,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 r.tpr_at_osr[k], r.tpr_at_osr_interpolated[k]
             )
         };
-        println!(
+        out!(
             "{key:<10} {:>7.4} {:>13} {:>13} {:>13} {:>7.4}",
             r.auroc,
             t("0.05"),
@@ -191,13 +197,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             r.min_uncertainty_error
         );
     }
-    println!(
-        "TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses."
-    );
+    out!("TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses.");
     if let Some(figures) = &figures {
         let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
         gmmdet::eval::plots::write_figures(figures, &series)?;
-        println!(
+        out!(
             "figures: {}, {}",
             figures.roc().display(),
             figures.accepted().display()
@@ -211,7 +215,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 g.roc.thresholds[gmmdet::eval::report::nearest_point(&g.roc, 0.2)]
             });
             let m = mean_ap(&model, &a, dets, theta)?;
-            println!(
+            out!(
                 "mAP@0.5 over the {} known classes: closed-set images {:.4}; all images {:.4} with every detection, {:.4} after rejecting below {theta:.3}",
                 model.num_classes(),
                 m.closed_set,

@@ -154,14 +154,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let val = Detections::load(val_path).context("reading the validation set")?;
             let sel = fit::select(&train, &val, &ks, &settings, &tick)?;
             bar.finish_and_clear();
-            println!("{:>4}  {:>10}", "k", "val AUROC");
+            out!("{:>4}  {:>10}", "k", "val AUROC");
             for row in &sel.table {
                 let mark = if row.k == sel.best_k {
                     "  <- chosen"
                 } else {
                     ""
                 };
-                println!("{:>4}  {:>10.4}{mark}", row.k, row.val_auroc);
+                out!("{:>4}  {:>10.4}{mark}", row.k, row.val_auroc);
             }
             sel.model
         }
@@ -180,7 +180,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     model.save_to(&out)?;
-    println!(
+    out!(
         "wrote {} (k = {}, {} of {} classes with a GMM)",
         a.out.display(),
         model.meta().components.unwrap_or(0),

@@ -17,47 +17,55 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let model = Model::load(&a.model)?;
     let m = model.meta();
     if a.json {
-        println!("{}", serde_json::to_string_pretty(m)?);
+        out!("{}", serde_json::to_string_pretty(m)?);
         return Ok(());
     }
-    println!("model      {}", a.model.display());
-    println!(
+    out!("model      {}", a.model.display());
+    out!(
         "producer   {} (format version {})",
-        m.producer, m.format_version
+        m.producer,
+        m.format_version
     );
-    println!(
+    out!(
         "head       {:?}, logit dimension D = {}, {} known classes",
-        m.head, m.dim, m.num_classes
+        m.head,
+        m.dim,
+        m.num_classes
     );
     let with = model.gmms().iter().filter(|g| g.is_some()).count();
     match m.components {
-        Some(k) => println!("GMMs       {with} classes, k = {k} full-covariance components each"),
-        None => println!("GMMs       {with} classes, k varies per class"),
+        Some(k) => out!("GMMs       {with} classes, k = {k} full-covariance components each"),
+        None => out!("GMMs       {with} classes, k varies per class"),
     }
     match m.threshold {
-        Some(t) => println!("threshold  {t:.4} (reject when max log-likelihood is below)"),
-        None => println!("threshold  none (run `gmmdet calibrate`); scores only, no accept/reject"),
+        Some(t) => out!("threshold  {t:.4} (reject when max log-likelihood is below)"),
+        None => out!("threshold  none (run `gmmdet calibrate`); scores only, no accept/reject"),
     }
     if let Some(f) = &m.fit {
-        println!(
+        out!(
             "fit        iou >= {}, score >= {}, n_init {}, max_iter {}, tol {:e}, reg_covar {:e}, seed {}",
             f.iou_thresh, f.conf_thresh, f.em.n_init, f.em.max_iter, f.em.tol, f.em.reg_covar, f.em.seed
         );
     }
     if !m.selection.is_empty() {
-        println!("selection  k: validation AUROC (type 0 vs 1)");
+        out!("selection  k: validation AUROC (type 0 vs 1)");
         for r in &m.selection {
             let mark = if Some(r.k) == m.components {
                 "  <- chosen"
             } else {
                 ""
             };
-            println!("           {:>3}: {:.4}{mark}", r.k, r.val_auroc);
+            out!("           {:>3}: {:.4}{mark}", r.k, r.val_auroc);
         }
     }
-    println!(
+    out!(
         "\n{:>5}  {:<16} {:>4} {:>9} {:>7}  {:<12} weights",
-        "class", "name", "k", "correct", "fit on", "fit set"
+        "class",
+        "name",
+        "k",
+        "correct",
+        "fit on",
+        "fit set"
     );
     let opt = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
     for (i, (c, g)) in m.classes.iter().zip(model.gmms()).enumerate() {
@@ -69,7 +77,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .join(" ")
         });
         let rule = c.fit_set.map_or("-".to_string(), |r| format!("{r:?}"));
-        println!(
+        out!(
             "{i:>5}  {:<16} {:>4} {:>9} {:>7}  {rule:<12} {weights}",
             c.name.as_deref().unwrap_or("-"),
             g.as_ref()

@@ -1,5 +1,12 @@
 //! Subcommands, one file each.
 
+/// `println!` that never panics: [`say`] a formatted line.
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::cli::say(&format!($($arg)*))
+    };
+}
+
 mod associate;
 mod calibrate;
 mod dataset;
@@ -9,7 +16,6 @@ mod detector;
 mod eval;
 mod fit;
 mod inspect;
-mod ranges;
 mod score;
 mod serve;
 mod value;

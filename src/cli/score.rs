@@ -89,8 +89,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     file.write_with(|w| Ok(serde_json::to_writer(w, &out)?))?;
     let accepted = verdicts.iter().filter(|v| v.accept()).count();
     match scorer.has_threshold() {
-        true => println!("scored {n} detections ({invalid} invalid): {accepted} accepted, {} rejected", n - accepted),
-        false => println!("scored {n} detections ({invalid} invalid); the model has no threshold, so no accept/reject"),
+        true => out!("scored {n} detections ({invalid} invalid): {accepted} accepted, {} rejected", n - accepted),
+        false => out!("scored {n} detections ({invalid} invalid); the model has no threshold, so no accept/reject"),
     }
     Ok(())
 }

@@ -9,8 +9,8 @@ use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
 use gmmdet::signals::Signals;
 use gmmdet::Model;
 
-use super::ranges::{count, finite_in};
 use super::say;
+use super::value::{count, finite_in};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum WaitArg {

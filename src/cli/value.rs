@@ -38,6 +38,17 @@ pub fn fraction_below_one(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A finite number in `[min, max]`: a rate in Hz or a duration in seconds.
+pub fn finite_in(min: f64, max: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+    move |s: &str| {
+        let v = finite(s)?;
+        match (min..=max).contains(&v) {
+            true => Ok(v),
+            false => Err(format!("{s} is not in [{min}, {max}]")),
+        }
+    }
+}
+
 /// A finite number above 0.
 pub fn positive_finite(s: &str) -> Result<f64, String> {
     let v = finite(s)?;
@@ -78,6 +89,11 @@ mod tests {
             }
         }
         assert!(unit_interval("1.0000001").is_err());
+        let rate = finite_in(0.01, 100.0);
+        assert_eq!(rate("5"), Ok(5.0));
+        for bad in ["NaN", "inf", "-1", "1e-320", "101", "x"] {
+            assert!(rate(bad).is_err(), "{bad}");
+        }
         assert!(unit_interval("-0.1").is_err());
         assert!(fraction_below_one("1").is_err());
         assert!(positive_finite("0").is_err());
