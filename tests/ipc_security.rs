@@ -46,7 +46,11 @@ impl Drop for OtherUser {
     fn drop(&mut self) {
         let _ = Command::new("userdel").arg(&self.name).status();
         let _ = std::fs::remove_dir_all(format!("/tmp/gmmdet-{}", self.uid));
-        for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        for e in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
             if e.metadata().is_ok_and(|m| m.uid() == self.uid) {
                 let _ = std::fs::remove_file(e.path());
             }
@@ -88,7 +92,11 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
     }
     let root = domain.root();
     let r = other.sh(&format!("ls {}", root.display()));
-    assert!(!r.status.success(), "the other user lists the domain: {}", text(&r));
+    assert!(
+        !r.status.success(),
+        "the other user lists the domain: {}",
+        text(&r)
+    );
 
     // It cannot read or write any of the service's shared memory, though it sees the names.
     let r = other.sh(&format!(
@@ -116,10 +124,8 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
 
     // It tries to deny the service: squats iceoryx2's default root, overwrites every file in
     // /dev/shm it can write (the default domain's 0666 global_mgmt among them).
-    let r = other.sh(
-        "mkdir -p /tmp/iceoryx2 2>/dev/null; \
-         for f in /dev/shm/*; do [ -w \"$f\" ] && head -c 64 /dev/urandom > \"$f\"; done; true",
-    );
+    let r = other.sh("mkdir -p /tmp/iceoryx2 2>/dev/null; \
+         for f in /dev/shm/*; do [ -w \"$f\" ] && head -c 64 /dev/urandom > \"$f\"; done; true");
     assert!(r.status.success(), "{}", text(&r));
 
     // Our side still works: a new detector node starts, and only its frames were scored.
