@@ -4,20 +4,25 @@
 //! - `class_{i}.means`                f64 `[k, D]`
 //! - `class_{i}.precisions_cholesky`  f64 `[k, D, D]`, upper triangular (scikit-learn's layout)
 //!
-//! and, under the safetensors metadata key `gmmdet`, a JSON [`ModelMeta`]. Loading validates every
-//! field and tensor and refuses anything else; f64 on disk so a round trip scores identically.
+//! and, under the safetensors metadata key `gmmdet`, a JSON [`ModelMeta`]; under `gmmdet.sha256`,
+//! the [`content_hash`] of both. Loading verifies the hash, validates every field and tensor and
+//! refuses anything else; f64 on disk so a round trip scores identically.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use crate::gmm::{EmSettings, Gmm};
 
 /// Bumped on any change a reader of the previous version would misread.
 pub const FORMAT_VERSION: u32 = 1;
 const META_KEY: &str = "gmmdet";
+/// Lowercase hex [`content_hash`]; files written before it existed have none (loaded with a
+/// warning: README, "The model file").
+pub const HASH_KEY: &str = "gmmdet.sha256";
 
 /// The detector's classification head, which fixes how logits relate to classes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -120,6 +125,46 @@ pub enum ModelError {
     Invalid { file: PathBuf, message: String },
     #[error("{}: model format version {found} is not supported (this gmmdet reads {FORMAT_VERSION})", file.display())]
     Version { file: PathBuf, found: u32 },
+    #[error("{}: corrupt model: its content hashes to sha256 {computed}, but the file records {stored:?}", file.display())]
+    HashMismatch {
+        file: PathBuf,
+        stored: String,
+        computed: String,
+    },
+}
+
+/// One tensor as the content hash sees it: name, dtype, shape, little-endian bytes.
+pub type HashedTensor<'a> = (&'a str, Dtype, &'a [usize], &'a [u8]);
+
+/// SHA-256 (lowercase hex) over, each item preceded by its length in bytes as a little-endian
+/// u64: the `gmmdet` metadata string (UTF-8, as stored), then for every tensor in ascending
+/// byte order of name: its name, its dtype's safetensors name ("F64"), its shape (each
+/// dimension a little-endian u64) and its data. Independent of the file's layout, so any
+/// language that reads safetensors can recompute it (README, "The model file").
+pub fn content_hash<'a>(
+    meta_json: &str,
+    tensors: impl IntoIterator<Item = HashedTensor<'a>>,
+) -> String {
+    let mut tensors: Vec<HashedTensor> = tensors.into_iter().collect();
+    // str's order is byte order, so Python's sorted() over the names agrees.
+    tensors.sort_by(|a, b| a.0.cmp(b.0));
+    let mut h = Sha256::new();
+    let mut item = |bytes: &[u8]| {
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    item(meta_json.as_bytes());
+    for (name, dtype, shape, data) in tensors {
+        item(name.as_bytes());
+        item(dtype.to_string().as_bytes());
+        let dims: Vec<u8> = shape
+            .iter()
+            .flat_map(|&d| (d as u64).to_le_bytes())
+            .collect();
+        item(&dims);
+        item(data);
+    }
+    format!("{:x}", h.finalize())
 }
 
 /// Per-class mixtures and what is known about them.
@@ -235,10 +280,11 @@ impl Model {
         best
     }
 
-    pub fn to_bytes(&self) -> Vec<u8> {
+    /// The tensors as written: name, shape, little-endian f64 bytes.
+    fn tensor_bytes(&self) -> Vec<(String, Vec<usize>, Vec<u8>)> {
         let bytes_of = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
         let d = self.meta.dim;
-        let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut buffers = Vec::new();
         for (i, g) in self.gmms.iter().enumerate() {
             if let Some(g) = g {
                 let k = g.n_components();
@@ -251,13 +297,26 @@ impl Model {
                 ));
             }
         }
+        buffers
+    }
+
+    /// The [`content_hash`] of this model as [`Model::to_bytes`] writes it.
+    pub fn content_hash(&self) -> String {
+        let meta = serde_json::to_string(&self.meta).expect("metadata serialises");
+        hash_of(&meta, &self.tensor_bytes())
+    }
+
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let buffers = self.tensor_bytes();
+        let meta = serde_json::to_string(&self.meta).expect("metadata serialises");
+        let hash = hash_of(&meta, &buffers);
         let views = buffers.iter().map(|(name, shape, data)| {
             let view = safetensors::tensor::TensorView::new(Dtype::F64, shape.clone(), data)
                 .expect("shape matches data by construction");
             (name.clone(), view)
         });
-        let meta = serde_json::to_string(&self.meta).expect("metadata serialises");
-        safetensors::serialize(views, Some(HashMap::from([(META_KEY.to_string(), meta)])))
+        let metadata = HashMap::from([(META_KEY.to_string(), meta), (HASH_KEY.to_string(), hash)]);
+        safetensors::serialize(views, Some(metadata))
             .expect("a few small tensors always fit a safetensors header")
     }
 
@@ -272,16 +331,31 @@ impl Model {
         std::fs::rename(&tmp, path).map_err(io)
     }
 
+    /// Reads, verifies and validates; a file without a content hash loads with a warning.
     pub fn load(path: &Path) -> Result<Self, ModelError> {
+        let (model, integrity) = Self::load_checked(path)?;
+        warn_if_unhashed(integrity, path);
+        Ok(model)
+    }
+
+    /// As [`Model::load`], saying whether the content hash was verified instead of warning.
+    pub fn load_checked(path: &Path) -> Result<(Self, Integrity), ModelError> {
         let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
             file: path.to_owned(),
             source,
         })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes_checked(&bytes, path)
     }
 
-    /// Parses and validates; `file` only names the source in errors.
+    /// Parses, verifies and validates; `file` only names the source in errors and the warning.
     pub fn from_bytes(bytes: &[u8], file: &Path) -> Result<Self, ModelError> {
+        let (model, integrity) = Self::from_bytes_checked(bytes, file)?;
+        warn_if_unhashed(integrity, file);
+        Ok(model)
+    }
+
+    /// As [`Model::from_bytes`], saying whether the content hash was verified.
+    pub fn from_bytes_checked(bytes: &[u8], file: &Path) -> Result<(Self, Integrity), ModelError> {
         let invalid = |message: String| ModelError::Invalid {
             file: file.to_owned(),
             message,
@@ -301,6 +375,17 @@ impl Model {
                     "no \"{META_KEY}\" metadata: a safetensors file, but not a gmmdet model"
                 ))
             })?;
+        // Only our two keys: a changed byte in the hash's key must not pass for a file without one.
+        if let Some(other) = header
+            .metadata()
+            .iter()
+            .flat_map(|m| m.keys())
+            .find(|k| *k != META_KEY && *k != HASH_KEY)
+        {
+            return Err(invalid(format!("unexpected metadata key {other:?}")));
+        }
+        let stored_hash = header.metadata().as_ref().and_then(|m| m.get(HASH_KEY));
+        let integrity = verify_content_hash(meta_json, stored_hash, &tensors, file)?;
         // Read the version alone first, so a newer file gets a version error, not a field error.
         #[derive(Deserialize)]
         struct Version {
@@ -372,8 +457,66 @@ impl Model {
         {
             return Err(invalid(format!("unexpected tensor \"{extra}\"")));
         }
-        Model::new(meta, gmms).map_err(invalid)
+        let model = Model::new(meta, gmms).map_err(invalid)?;
+        Ok((model, integrity))
     }
+}
+
+/// Whether a loaded file's content hash was checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Integrity {
+    /// The stored hash matched the content.
+    Verified,
+    /// The file has none (written before gmmdet recorded one): corruption goes undetected.
+    NoHash,
+}
+
+fn warn_if_unhashed(integrity: Integrity, file: &Path) {
+    if integrity == Integrity::NoHash {
+        tracing::warn!(
+            "{}: model has no content hash, so corruption cannot be detected; `gmmdet rehash` \
+             adds one",
+            file.display()
+        );
+    }
+}
+
+fn hash_of(meta_json: &str, buffers: &[(String, Vec<usize>, Vec<u8>)]) -> String {
+    content_hash(
+        meta_json,
+        buffers.iter().map(|(name, shape, data)| {
+            (name.as_str(), Dtype::F64, shape.as_slice(), data.as_slice())
+        }),
+    )
+}
+
+/// Compares the stored hash with the content's; a file without one (written before hashes
+/// existed) is [`Integrity::NoHash`], so models already in the field keep working.
+fn verify_content_hash(
+    meta_json: &str,
+    stored: Option<&String>,
+    tensors: &SafeTensors,
+    file: &Path,
+) -> Result<Integrity, ModelError> {
+    let Some(stored) = stored else {
+        return Ok(Integrity::NoHash);
+    };
+    let views = tensors.tensors();
+    let computed = content_hash(
+        meta_json,
+        views
+            .iter()
+            .map(|(name, t)| (name.as_str(), t.dtype(), t.shape(), t.data())),
+    );
+    // Exact string comparison: an upper-case or padded digit is a changed byte too.
+    if *stored != computed {
+        return Err(ModelError::HashMismatch {
+            file: file.to_owned(),
+            stored: stored.clone(),
+            computed,
+        });
+    }
+    Ok(Integrity::Verified)
 }
 
 #[cfg(test)]
@@ -449,10 +592,10 @@ mod tests {
                 let _ = Model::from_bytes(&b, Path::new("m"));
             }
         }
-        // Overwrite the first weight with NaN: refused by name.
-        let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        let m = tiny_model();
-        let mut b = m.to_bytes();
+        // Overwrite the first weight with NaN in a file without a hash (which would refuse it
+        // first): validation refuses it by name.
+        let mut b = without_hash(&tiny_model().to_bytes());
+        let header_len = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
         let (_, meta) = SafeTensors::read_metadata(&b).unwrap();
         let off = meta.tensors()["class_0.weights"].data_offsets.0;
         b[8 + header_len + off..8 + header_len + off + 8].copy_from_slice(&f64::NAN.to_le_bytes());
@@ -460,6 +603,70 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("class 0") && e.contains("weights"), "{e}");
+    }
+
+    /// The same file as written before content hashes existed.
+    fn without_hash(bytes: &[u8]) -> Vec<u8> {
+        let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+        let mut metadata = header.metadata().clone().unwrap();
+        assert!(metadata.remove(HASH_KEY).is_some());
+        safetensors::serialize(
+            SafeTensors::deserialize(bytes).unwrap().tensors(),
+            Some(metadata),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn every_flipped_byte_is_refused_naming_the_file() {
+        let bytes = tiny_model().to_bytes();
+        let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header = std::str::from_utf8(&bytes[8..8 + header_len]).unwrap();
+        // The gmmdet metadata as it sits in the header: a JSON-escaped string value.
+        let escaped = serde_json::to_string(tiny_model().meta()).unwrap();
+        let escaped = serde_json::to_string(&escaped).unwrap();
+        let meta_at = 8 + header.find(&escaped).expect("metadata in the header");
+        let meta_region = meta_at + 1..meta_at + escaped.len() - 1;
+        for i in 0..bytes.len() {
+            let mut b = bytes.clone();
+            b[i] ^= 0x01;
+            let Err(e) = Model::from_bytes(&b, Path::new("m.safetensors")) else {
+                panic!(
+                    "byte {i} flipped: loads ({:?})",
+                    String::from_utf8_lossy(
+                        &bytes[i.saturating_sub(20)..(i + 20).min(bytes.len())]
+                    )
+                );
+            };
+            assert!(
+                e.to_string().starts_with("m.safetensors: "),
+                "byte {i}: {e}"
+            );
+            // Tensor data: the hash catches it, whatever the value became. Metadata: the hash,
+            // unless the flip broke the header's JSON around it (an escaped quote, say).
+            let caught_by_hash = matches!(e, ModelError::HashMismatch { .. });
+            if i >= 8 + header_len {
+                assert!(caught_by_hash, "byte {i}: {e}");
+            }
+            if meta_region.contains(&i) {
+                assert!(
+                    caught_by_hash || matches!(e, ModelError::Container { .. }),
+                    "byte {i}: {e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn files_without_a_hash_load_and_gain_one_when_written() {
+        let m = tiny_model();
+        let old = without_hash(&m.to_bytes());
+        let (back, integrity) = Model::from_bytes_checked(&old, Path::new("m")).unwrap();
+        assert_eq!((&back, integrity), (&m, Integrity::NoHash));
+        let (_, integrity) = Model::from_bytes_checked(&m.to_bytes(), Path::new("m")).unwrap();
+        assert_eq!(integrity, Integrity::Verified);
+        let (_, header) = SafeTensors::read_metadata(&back.to_bytes()).unwrap();
+        assert!(header.metadata().as_ref().unwrap().contains_key(HASH_KEY));
     }
 
     #[test]

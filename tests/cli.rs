@@ -395,3 +395,73 @@ fn corrupt_models_are_refused() {
     ]);
     assert_error(&r, &["creating /nonexistent/dir/o.json"]);
 }
+
+/// `bytes` re-serialised without the content hash, as files were written before it existed.
+fn strip_hash(bytes: &[u8]) -> Vec<u8> {
+    use safetensors::SafeTensors;
+    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+    let mut metadata = header.metadata().clone().unwrap();
+    assert!(metadata.remove(gmmdet::model::HASH_KEY).is_some());
+    safetensors::serialize(
+        SafeTensors::deserialize(bytes).unwrap().tensors(),
+        Some(metadata),
+    )
+    .unwrap()
+}
+
+#[test]
+fn models_without_a_hash_load_with_a_warning_and_rehash_adds_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let old = dir.path().join("old.safetensors");
+    let good = std::fs::read(fixture("sk_k5.safetensors")).unwrap();
+    std::fs::write(&old, strip_hash(&good)).unwrap();
+    let r = gmmdet(&["inspect", s(&old)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stderr
+            .contains("old.safetensors: model has no content hash")
+            && r.stderr.contains("`gmmdet rehash` adds one"),
+        "{}",
+        r.stderr
+    );
+    let new = dir.path().join("new.safetensors");
+    let r = gmmdet(&["rehash", s(&old), "--out", s(&new)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stdout.contains("content hash sha256") && r.stdout.contains("added"),
+        "{}",
+        r.stdout
+    );
+    let r = gmmdet(&["inspect", s(&new)]);
+    assert_eq!((r.code, r.stderr.as_str()), (0, ""), "hashed: no warning");
+    assert_eq!(
+        Model::load(&new).unwrap().gmms(),
+        Model::load(&old).unwrap().gmms()
+    );
+    // The fixture itself was written by Python with a hash that Rust verifies.
+    let r = gmmdet(&["inspect", s(&fixture("sk_k5.safetensors"))]);
+    assert_eq!((r.code, r.stderr.as_str()), (0, ""));
+}
+
+#[test]
+fn models_with_a_changed_byte_are_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = std::fs::read(fixture("sk_k5.safetensors")).unwrap();
+    let data_start = 8 + u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+    let bad = dir.path().join("flipped.safetensors");
+    // A dense sample of the tensor data (the unit test flips every byte of a small model).
+    for i in (data_start..good.len()).step_by((good.len() - data_start) / 40) {
+        let mut b = good.clone();
+        b[i] ^= 0x10;
+        std::fs::write(&bad, &b).unwrap();
+        let r = gmmdet(&["inspect", s(&bad)]);
+        assert_error(
+            &r,
+            &[
+                "flipped.safetensors",
+                "corrupt model",
+                "content hashes to sha256",
+            ],
+        );
+    }
+}

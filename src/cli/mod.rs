@@ -9,6 +9,7 @@ mod detector;
 mod eval;
 mod fit;
 mod inspect;
+mod rehash;
 mod score;
 mod serve;
 
@@ -37,6 +38,8 @@ enum Command {
     Score(score::Args),
     /// Print a readable summary of a model file.
     Inspect(inspect::Args),
+    /// Add a content hash to a model file written before gmmdet recorded one.
+    Rehash(rehash::Args),
     /// Build open-set datasets.
     #[command(subcommand)]
     Dataset(dataset::Command),
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => fit::run(a),
         Command::Score(a) => score::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Rehash(a) => rehash::run(a),
         Command::Dataset(c) => dataset::run(c),
         Command::Associate(a) => associate::run(a),
         Command::Calibrate(a) => calibrate::run(a),

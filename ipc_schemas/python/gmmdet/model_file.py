@@ -4,13 +4,17 @@ Tensors, per known class ``i`` that has a GMM (all float64):
   class_{i}.weights             [k]
   class_{i}.means               [k, D]
   class_{i}.precisions_cholesky [k, D, D], upper triangular (scikit-learn's precisions_cholesky_)
-The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match.
+The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match. Under the key
+"gmmdet.sha256", the content hash (``content_hash``; README, "The model file"), written by
+``save_sklearn`` and verified by ``load``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
-from typing import Optional, Sequence
+import warnings
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
@@ -18,6 +22,31 @@ from safetensors import safe_open
 
 FORMAT_VERSION = 1
 META_KEY = "gmmdet"
+HASH_KEY = "gmmdet.sha256"
+# numpy dtype -> safetensors dtype name, as the hash spells it.
+_DTYPE_NAMES = {np.dtype(np.float64): "F64", np.dtype(np.float32): "F32", np.dtype(np.int64): "I64",
+                np.dtype(np.int32): "I32", np.dtype(np.uint8): "U8", np.dtype(np.bool_): "BOOL"}
+
+
+def content_hash(meta_json: str, tensors: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 (lowercase hex) over, each item preceded by its length in bytes as a little-endian
+    u64: the metadata string (UTF-8), then for every tensor in ascending byte order of name: its
+    name, its safetensors dtype name, its shape (each dimension a little-endian u64) and its data
+    (little-endian, C order). The same definition as ``content_hash`` in src/model.rs."""
+    h = hashlib.sha256()
+
+    def item(b: bytes) -> None:
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+
+    item(meta_json.encode("utf-8"))
+    for name in sorted(tensors, key=lambda n: n.encode("utf-8")):
+        a = np.asarray(tensors[name])
+        item(name.encode("utf-8"))
+        item(_DTYPE_NAMES[a.dtype].encode("ascii"))
+        item(b"".join(int(d).to_bytes(8, "little") for d in a.shape))
+        item(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes())
+    return h.hexdigest()
 
 
 def _known_classes(head: str, dim: int) -> int:
@@ -81,19 +110,33 @@ def save_sklearn(
         "threshold": None if threshold is None else float(threshold),
         "producer": f"scikit-learn {sklearn.__version__}",
     }
-    save_file(tensors, path, metadata={META_KEY: json.dumps(meta)})
+    meta_json = json.dumps(meta)
+    save_file(tensors, path, metadata={META_KEY: meta_json, HASH_KEY: content_hash(meta_json, tensors)})
 
 
 def load(path: str) -> dict:
     """Read a model file: ``{"meta": dict, "gmms": [None | {"weights", "means", "precisions_cholesky"}]}``."""
     with safe_open(path, framework="numpy") as f:
-        raw = (f.metadata() or {}).get(META_KEY)
+        metadata = f.metadata() or {}
+    raw = metadata.get(META_KEY)
     if raw is None:
         raise ValueError(f"{path}: not a gmmdet model file")
+    extra = sorted(set(metadata) - {META_KEY, HASH_KEY})
+    if extra:
+        # A changed byte in the hash's key must not pass for a file without one.
+        raise ValueError(f"{path}: invalid model: unexpected metadata key {extra[0]!r}")
+    t = load_file(path)
+    stored = metadata.get(HASH_KEY)
+    if stored is None:
+        # Files written before the hash existed; `gmmdet rehash` adds one.
+        warnings.warn(f"{path}: model has no content hash, so corruption cannot be detected; "
+                      "`gmmdet rehash` adds one", stacklevel=2)
+    elif stored != (computed := content_hash(raw, t)):
+        raise ValueError(f"{path}: corrupt model: its content hashes to sha256 {computed}, "
+                         f"but the file records {stored!r}")
     meta = json.loads(raw)
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: format version {meta.get('format_version')} != {FORMAT_VERSION}")
-    t = load_file(path)
     gmms = []
     for i, c in enumerate(meta["classes"]):
         if not c["has_gmm"]:
