@@ -465,3 +465,57 @@ fn models_with_a_changed_byte_are_refused_naming_the_file() {
         );
     }
 }
+
+/// A 1e39 logit: finite as f64, infinite as the f32 the scorer computes in.
+fn with_f32_overflow(dir: &Path, name: &str, from: &str) -> PathBuf {
+    let mut v: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture(from)).unwrap()).unwrap();
+    v["logits"][3][2] = serde_json::json!(1e39);
+    write(dir, name, &v.to_string())
+}
+
+#[test]
+fn logits_beyond_f32_are_refused_by_fit_and_calibrate_and_invalid_in_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let needles = ["\"logits\", row 3", "1e39 is infinite as f32"];
+    let train = with_f32_overflow(d, "train.json", "train.json");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&d.join("m")),
+        "--components",
+        "1",
+    ]);
+    assert_error(&r, &[&["train.json"][..], &needles].concat());
+    let val = with_f32_overflow(d, "val.json", "val.json");
+    let r = gmmdet(&[
+        "calibrate",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--val",
+        s(&val),
+        "--target-osr",
+        "0.2",
+        "--out",
+        s(&d.join("c")),
+    ]);
+    assert_error(&r, &[&["val.json"][..], &needles].concat());
+    let test = with_f32_overflow(d, "test.json", "test.json");
+    let out = d.join("o.json");
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--input",
+        s(&test),
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(got["valid"][3], false, "row 3 has an f32-infinite logit");
+    assert_eq!(got["valid"][2], true);
+}

@@ -90,6 +90,8 @@ pub enum Problem {
     EmptyRow,
     Ragged { got: usize, expected: usize },
     NotFinite,
+    /// Finite in f64 but not in f32, where the scorer computes.
+    BeyondF32(f64),
     NotInteger(f64),
     UnknownType(i64),
     LabelOutOfRange { label: usize, classes: usize },
@@ -103,6 +105,11 @@ impl fmt::Display for Problem {
                 write!(f, "{got} values, but row 0 has {expected} (ragged logits)")
             }
             Problem::NotFinite => write!(f, "value is NaN, infinite or null"),
+            Problem::BeyondF32(v) => write!(
+                f,
+                "{v:e} is infinite as f32 (|x| > {:e}), where logits are scored",
+                f32::MAX
+            ),
             Problem::NotInteger(v) => write!(f, "{v} is not a non-negative integer"),
             Problem::UnknownType(t) => {
                 write!(f, "unknown detection type {t} (expected 0, 1, 2 or 3)")
@@ -301,9 +308,19 @@ impl Detections {
         }
     }
 
-    /// Every logit finite (fitting and selection need this; scoring does not).
+    /// Every logit finite, in f64 and in f32 (fitting, selection and calibration score with the
+    /// f32 kernel; `score` does not need this: it reports such rows invalid).
     pub fn require_finite_logits(&self) -> Result<(), DataError> {
-        self.first_non_finite("logits", &self.logits, self.dim)
+        self.first_non_finite("logits", &self.logits, self.dim)?;
+        match self.logits.iter().position(|&v| !(v as f32).is_finite()) {
+            Some(i) => Err(DataError::Row {
+                file: self.file.clone(),
+                key: "logits",
+                row: i / self.dim,
+                problem: Problem::BeyondF32(self.logits[i]),
+            }),
+            None => Ok(()),
+        }
     }
 
     /// A column that must be present and finite.
@@ -390,6 +407,19 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("row 1: value is NaN"));
+        let big =
+            Detections::from_rows("b.json", &[vec![1.0], vec![-1e39]], None, None, None, None)
+                .unwrap();
+        assert_eq!(
+            big.require_finite_logits().unwrap_err().to_string(),
+            "b.json: key \"logits\", row 1: -1e39 is infinite as f32 (|x| > 3.4028235e38), \
+             where logits are scored"
+        );
+        // f32::MAX itself is finite as f32.
+        let edge =
+            Detections::from_rows("e.json", &[vec![f32::MAX as f64]], None, None, None, None)
+                .unwrap();
+        assert!(edge.require_finite_logits().is_ok());
         assert!(d
             .require_column("scores")
             .unwrap_err()
