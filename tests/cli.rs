@@ -396,6 +396,161 @@ fn corrupt_models_are_refused() {
     assert_error(&r, &["creating /nonexistent/dir/o.json"]);
 }
 
+/// Where member `name`'s bytes start in a zip archive (after its local header).
+fn member_data_offset(zip: &[u8], name: &str) -> usize {
+    let at = zip
+        .windows(name.len())
+        .position(|w| w == name.as_bytes())
+        .unwrap_or_else(|| panic!("{name} not in the archive"));
+    let header = at - 30;
+    assert_eq!(
+        &zip[header..header + 4],
+        b"PK\x03\x04",
+        "a local file header"
+    );
+    let extra = u16::from_le_bytes([zip[header + 28], zip[header + 29]]) as usize;
+    at + name.len() + extra
+}
+
+#[test]
+fn corrupt_npz_members_are_refused_by_crc() {
+    let dir = tempfile::tempdir().unwrap();
+    // numpy's np.savez (stored, so the zeroed bytes decode as plausible wrong values).
+    let mut npz = std::fs::read(fixture("train.npz")).unwrap();
+    let start = member_data_offset(&npz, "logits.npy") + 400;
+    npz[start..start + 100].fill(0);
+    let bad = dir.path().join("zeroed.npz");
+    std::fs::write(&bad, &npz).unwrap();
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&bad),
+        "--out",
+        s(&dir.path().join("m")),
+        "--components",
+        "1",
+    ]);
+    assert_error(&r, &["zeroed.npz", "key \"logits\"", "CRC-32 mismatch"]);
+}
+
+/// An npz of one member whose npy header text is `header` (padded as numpy pads it), followed
+/// by `data`, written with the zip crate.
+fn npz_with_header(path: &Path, key: &str, header: &str, data: &[u8]) {
+    use std::io::Write;
+    let mut text = header.to_string();
+    while !(10 + text.len() + 1).is_multiple_of(64) {
+        text.push(' ');
+    }
+    text.push('\n');
+    let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+    npy.extend_from_slice(&(text.len() as u16).to_le_bytes());
+    npy.extend_from_slice(text.as_bytes());
+    npy.extend_from_slice(data);
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    let opts =
+        zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    zip.start_file(format!("{key}.npy"), opts).unwrap();
+    zip.write_all(&npy).unwrap();
+    zip.finish().unwrap();
+}
+
+#[test]
+fn npz_headers_that_disagree_with_their_data_are_refused_before_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let max = u64::MAX;
+    let cases = [
+        (
+            "huge.npz",
+            format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({max}, {max}), }}"),
+            vec!["huge.npz", "key \"logits\"", "overflows 64 bits"],
+        ),
+        (
+            "short.npz",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (1000, 7), }".to_string(),
+            vec!["short.npz", "(56000 bytes), but the member holds 56 bytes"],
+        ),
+        (
+            "dtype.npz",
+            "{'descr': '<c16', 'fortran_order': False, 'shape': (1, 7), }".to_string(),
+            vec!["dtype.npz", "unsupported dtype <c16"],
+        ),
+        (
+            "rank.npz",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (7,), }".to_string(),
+            vec!["rank.npz", "expected a 2-D array, got shape [7]"],
+        ),
+    ];
+    for (name, header, needles) in cases {
+        let p = dir.path().join(name);
+        npz_with_header(&p, "logits", &header, &[0u8; 56]);
+        let out = dir.path().join("o.json");
+        let r = gmmdet(&[
+            "score",
+            "--model",
+            s(&fixture("sk_k5.safetensors")),
+            "--input",
+            s(&p),
+            "--out",
+            s(&out),
+        ]);
+        assert_error(&r, &needles);
+    }
+}
+
+/// A 1e39 logit: finite as f64, infinite as the f32 the scorer computes in.
+fn with_f32_overflow(dir: &Path, name: &str, from: &str) -> PathBuf {
+    let mut v: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture(from)).unwrap()).unwrap();
+    v["logits"][3][2] = serde_json::json!(1e39);
+    write(dir, name, &v.to_string())
+}
+
+#[test]
+fn logits_beyond_f32_are_refused_by_fit_and_calibrate_and_invalid_in_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let needles = ["\"logits\", row 3", "1e39 is infinite as f32"];
+    let train = with_f32_overflow(d, "train.json", "train.json");
+    let r = gmmdet(&[
+        "fit",
+        "--train",
+        s(&train),
+        "--out",
+        s(&d.join("m")),
+        "--components",
+        "1",
+    ]);
+    assert_error(&r, &[&["train.json"][..], &needles].concat());
+    let val = with_f32_overflow(d, "val.json", "val.json");
+    let r = gmmdet(&[
+        "calibrate",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--val",
+        s(&val),
+        "--target-osr",
+        "0.2",
+        "--out",
+        s(&d.join("c")),
+    ]);
+    assert_error(&r, &[&["val.json"][..], &needles].concat());
+    let test = with_f32_overflow(d, "test.json", "test.json");
+    let out = d.join("o.json");
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--input",
+        s(&test),
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(got["valid"][3], false, "row 3 has an f32-infinite logit");
+    assert_eq!(got["valid"][2], true);
+}
+
 /// `bytes` re-serialised without the content hash, as files were written before it existed.
 fn strip_hash(bytes: &[u8]) -> Vec<u8> {
     use safetensors::SafeTensors;
@@ -464,58 +619,4 @@ fn models_with_a_changed_byte_are_refused_naming_the_file() {
             ],
         );
     }
-}
-
-/// A 1e39 logit: finite as f64, infinite as the f32 the scorer computes in.
-fn with_f32_overflow(dir: &Path, name: &str, from: &str) -> PathBuf {
-    let mut v: Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture(from)).unwrap()).unwrap();
-    v["logits"][3][2] = serde_json::json!(1e39);
-    write(dir, name, &v.to_string())
-}
-
-#[test]
-fn logits_beyond_f32_are_refused_by_fit_and_calibrate_and_invalid_in_score() {
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
-    let needles = ["\"logits\", row 3", "1e39 is infinite as f32"];
-    let train = with_f32_overflow(d, "train.json", "train.json");
-    let r = gmmdet(&[
-        "fit",
-        "--train",
-        s(&train),
-        "--out",
-        s(&d.join("m")),
-        "--components",
-        "1",
-    ]);
-    assert_error(&r, &[&["train.json"][..], &needles].concat());
-    let val = with_f32_overflow(d, "val.json", "val.json");
-    let r = gmmdet(&[
-        "calibrate",
-        "--model",
-        s(&fixture("sk_k5.safetensors")),
-        "--val",
-        s(&val),
-        "--target-osr",
-        "0.2",
-        "--out",
-        s(&d.join("c")),
-    ]);
-    assert_error(&r, &[&["val.json"][..], &needles].concat());
-    let test = with_f32_overflow(d, "test.json", "test.json");
-    let out = d.join("o.json");
-    let r = gmmdet(&[
-        "score",
-        "--model",
-        s(&fixture("sk_k5.safetensors")),
-        "--input",
-        s(&test),
-        "--out",
-        s(&out),
-    ]);
-    assert_eq!(r.code, 0, "{}", r.stderr);
-    let got: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    assert_eq!(got["valid"][3], false, "row 3 has an f32-infinite logit");
-    assert_eq!(got["valid"][2], true);
 }

@@ -9,6 +9,7 @@ mod json;
 mod npz;
 
 use std::fmt;
+use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 
 /// How a detection was associated with ground truth (REFERENCE.md, "Words").
@@ -62,6 +63,14 @@ pub enum DataError {
         key: String,
         message: String,
     },
+    #[error("{}: not a readable npz (zip) archive: {message}", file.display())]
+    Zip { file: PathBuf, message: String },
+    #[error("{}: key \"{key}\": more than {limit} bytes of values, over the input limit", file.display())]
+    TooLarge {
+        file: PathBuf,
+        key: &'static str,
+        limit: u64,
+    },
     #[error("{}: unknown extension, expected .json or .npz", file.display())]
     Extension { file: PathBuf },
     #[error("{}: missing key \"{key}\"", file.display())]
@@ -88,13 +97,19 @@ pub enum DataError {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Problem {
     EmptyRow,
-    Ragged { got: usize, expected: usize },
+    Ragged {
+        got: usize,
+        expected: usize,
+    },
     NotFinite,
     /// Finite in f64 but not in f32, where the scorer computes.
     BeyondF32(f64),
     NotInteger(f64),
     UnknownType(i64),
-    LabelOutOfRange { label: usize, classes: usize },
+    LabelOutOfRange {
+        label: usize,
+        classes: usize,
+    },
 }
 
 impl fmt::Display for Problem {
@@ -136,12 +151,62 @@ pub struct Detections {
     pub ious: Option<Vec<f64>>,
 }
 
+/// What a load may allocate (README, "Inputs").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Decoded values of all keys together, counted as f64: 8 bytes each.
+    pub max_bytes: u64,
+}
+
+impl Limits {
+    /// 8 GiB: a billion values, e.g. 12 million detections of an 81-logit COCO head.
+    pub const DEFAULT_MAX_BYTES: u64 = 8 << 30;
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_bytes: Self::DEFAULT_MAX_BYTES,
+        }
+    }
+}
+
+/// The rows of `logits` as a file gives them: how many, the first row's length, and the first
+/// row whose length differs from it (so ragged JSON is reported without keeping every length).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct RowShape {
+    rows: usize,
+    dim: usize,
+    /// (row, length) of the first row whose length is not `dim`.
+    first_odd: Option<(usize, usize)>,
+}
+
+impl RowShape {
+    fn uniform(rows: usize, dim: usize) -> Self {
+        Self {
+            rows,
+            dim,
+            first_odd: None,
+        }
+    }
+
+    /// Records one more row of `len` values.
+    fn push(&mut self, len: usize) {
+        if self.rows == 0 {
+            self.dim = len;
+        } else if len != self.dim && self.first_odd.is_none() {
+            self.first_odd = Some((self.rows, len));
+        }
+        self.rows += 1;
+    }
+}
+
 /// The columns as a file gives them, before checks.
 #[derive(Debug, Default)]
 struct Columns {
-    /// Row-major values and the length of every row (so ragged JSON can be reported).
+    /// Row-major values; `shape` says how the file split them into rows.
     logits: Vec<f64>,
-    row_lens: Vec<usize>,
+    shape: RowShape,
     labels: Option<Vec<f64>>,
     types: Option<Vec<f64>>,
     scores: Option<Vec<f64>>,
@@ -149,19 +214,50 @@ struct Columns {
 }
 
 impl Detections {
-    /// Reads `.json` or `.npz` by extension.
+    /// Reads `.json` or `.npz` by extension, within the default [`Limits`].
     pub fn load(path: &Path) -> Result<Self, DataError> {
+        Self::load_within(path, &Limits::default())
+    }
+
+    /// Reads `.json` or `.npz` by extension.
+    pub fn load_within(path: &Path, limits: &Limits) -> Result<Self, DataError> {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-        let columns = match ext.to_ascii_lowercase().as_str() {
-            "json" => json::read(path)?,
-            "npz" => npz::read(path)?,
-            _ => {
-                return Err(DataError::Extension {
-                    file: path.to_owned(),
-                })
-            }
-        };
-        Self::from_columns(path, columns)
+        let ext = ext.to_ascii_lowercase();
+        if ext != "json" && ext != "npz" {
+            return Err(DataError::Extension {
+                file: path.to_owned(),
+            });
+        }
+        let file = std::fs::File::open(path).map_err(|source| DataError::Io {
+            file: path.to_owned(),
+            source,
+        })?;
+        // Buffered: both parsers read in small pieces (the zip directory, JSON byte by byte).
+        let reader = BufReader::with_capacity(1 << 16, file);
+        match ext.as_str() {
+            "json" => Self::from_json_reader(reader, path, limits),
+            _ => Self::from_npz_reader(reader, path, limits),
+        }
+    }
+
+    /// Parses the authors' JSON from `reader`; `file` only names the source in errors.
+    pub fn from_json_reader(
+        reader: impl Read,
+        file: &Path,
+        limits: &Limits,
+    ) -> Result<Self, DataError> {
+        let columns = json::read(reader, file, limits)?;
+        Self::from_columns(file, columns)
+    }
+
+    /// Parses an `.npz` archive from `reader`; `file` only names the source in errors.
+    pub fn from_npz_reader(
+        reader: impl Read + Seek,
+        file: &Path,
+        limits: &Limits,
+    ) -> Result<Self, DataError> {
+        let columns = npz::read(reader, file, limits)?;
+        Self::from_columns(file, columns)
     }
 
     /// Builds a set in memory (tests, synthetic data); the same checks as a file gets.
@@ -173,9 +269,11 @@ impl Detections {
         scores: Option<Vec<f64>>,
         ious: Option<Vec<f64>>,
     ) -> Result<Self, DataError> {
+        let mut shape = RowShape::default();
+        logits.iter().for_each(|row| shape.push(row.len()));
         let columns = Columns {
             logits: logits.iter().flatten().copied().collect(),
-            row_lens: logits.iter().map(Vec::len).collect(),
+            shape,
             labels: labels.map(|v| v.into_iter().map(|l| l as f64).collect()),
             types: types.map(|v| v.into_iter().map(|t| t as u8 as f64).collect()),
             scores,
@@ -192,25 +290,28 @@ impl Detections {
             row,
             problem,
         };
-        let n = c.row_lens.len();
+        let RowShape {
+            rows: n,
+            dim,
+            first_odd,
+        } = c.shape;
         if n == 0 {
             return Err(DataError::Empty { file });
         }
-        let dim = c.row_lens[0];
-        for (row, &len) in c.row_lens.iter().enumerate() {
-            if len == 0 {
-                return Err(row_err("logits", row, Problem::EmptyRow));
-            }
-            if len != dim {
+        // The first row that is empty or differs from row 0, as a row-by-row scan finds it.
+        if dim == 0 {
+            return Err(row_err("logits", 0, Problem::EmptyRow));
+        }
+        match first_odd {
+            Some((row, 0)) => return Err(row_err("logits", row, Problem::EmptyRow)),
+            Some((row, got)) => {
                 return Err(row_err(
                     "logits",
                     row,
-                    Problem::Ragged {
-                        got: len,
-                        expected: dim,
-                    },
-                ));
+                    Problem::Ragged { got, expected: dim },
+                ))
             }
+            None => debug_assert_eq!(c.logits.len(), n * dim, "rows of equal length fill logits"),
         }
         for (key, col) in [
             ("labels", &c.labels),
