@@ -539,3 +539,111 @@ mod tests {
         assert!(d.require_types().is_err());
     }
 }
+
+#[cfg(test)]
+mod limit_tests {
+    use std::io::{Cursor, Write};
+
+    use npyz::WriterBuilder;
+
+    use super::*;
+
+    fn json(text: &str, max_bytes: u64) -> Result<Detections, DataError> {
+        Detections::from_json_reader(text.as_bytes(), Path::new("j.json"), &Limits { max_bytes })
+    }
+
+    /// The DOM struct the streaming reader replaced, as the reference for its messages.
+    #[derive(serde::Deserialize)]
+    #[allow(dead_code)]
+    struct RawFile {
+        logits: Option<Vec<Vec<Option<f64>>>>,
+        labels: Option<Vec<Option<f64>>>,
+        #[serde(rename = "type")]
+        types: Option<Vec<Option<f64>>>,
+        scores: Option<Vec<Option<f64>>>,
+        ious: Option<Vec<Option<f64>>>,
+    }
+
+    #[test]
+    fn json_errors_are_those_of_the_former_derived_struct() {
+        let d = json(
+            r#"{"x": {"logits": 1}, "logits": [[1, null], [NaN, 2]], "scores": null}"#,
+            1 << 20,
+        )
+        .unwrap();
+        assert_eq!((d.len(), d.dim, d.scores.is_none()), (2, 2, true));
+        assert!(d.logits[1].is_nan() && d.logits[2].is_nan() && d.logits[3] == 2.0);
+        for text in [
+            r#"{"logits": [[1]], "logits": [[2]]}"#,
+            r#"{"logits": [[1, "a"]]}"#,
+            r#"{"logits": [[1]]} x"#,
+            r#"{"logits": 5}"#,
+            r#"{"logits": [null]}"#,
+            r#"{"labels": {"a": 1}}"#,
+            r#"[[[1, 2]], null, [3]]"#,
+            r#"[[[1]], null, null, null, null, null]"#,
+            "42",
+            r#"{"logits": [[1e999]]}"#,
+            r#"{"logits": [[1, 2]"#,
+        ] {
+            // Exactly the struct's message when read as a stream; the former whole-file read
+            // (from_slice) placed some errors one column earlier (serde_json's stream reader
+            // counts the byte it peeked), with the same words.
+            let want = serde_json::from_reader::<_, RawFile>(text.as_bytes())
+                .err()
+                .unwrap();
+            let slice = serde_json::from_str::<RawFile>(text)
+                .err()
+                .unwrap()
+                .to_string();
+            let words = |m: &str| m.split(" at line ").next().unwrap().to_string();
+            assert_eq!(words(&want.to_string()), words(&slice), "{text}");
+            let got = json(text, 1 << 20).unwrap_err().to_string();
+            assert_eq!(
+                got,
+                format!("j.json: not an associated-detections JSON object: {want}"),
+                "{text}"
+            );
+        }
+    }
+
+    #[test]
+    fn values_past_the_limit_are_refused() {
+        let text = r#"{"logits": [[1, 2], [3, 4]], "scores": [1, 2]}"#;
+        assert!(json(text, 6 * 8).is_ok());
+        let e = json(text, 5 * 8).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "j.json: key \"scores\": more than 40 bytes of values, over the input limit"
+        );
+        // npz: refused from the header, before the member is read.
+        let mut zip = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        zip.start_file("logits.npy", zip::write::FileOptions::default())
+            .unwrap();
+        let mut npy = Vec::new();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[2, 2])
+            .writer(&mut npy)
+            .begin_nd()
+            .unwrap();
+        w.extend([1.0f64, 2.0, 3.0, 4.0]).unwrap();
+        w.finish().unwrap();
+        zip.write_all(&npy).unwrap();
+        let bytes = zip.finish().unwrap().into_inner();
+        let npz = |max_bytes| {
+            Detections::from_npz_reader(
+                Cursor::new(&bytes),
+                Path::new("n.npz"),
+                &Limits { max_bytes },
+            )
+        };
+        assert_eq!(npz(4 * 8).unwrap().logits, [1.0, 2.0, 3.0, 4.0]);
+        let e = npz(3 * 8).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("decodes to 32 bytes of f64, over the input limit of 24"),
+            "{e}"
+        );
+    }
+}
