@@ -9,6 +9,7 @@ mod json;
 mod npz;
 
 use std::fmt;
+use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 
 /// How a detection was associated with ground truth (REFERENCE.md, "Words").
@@ -62,6 +63,14 @@ pub enum DataError {
         key: String,
         message: String,
     },
+    #[error("{}: not a readable npz (zip) archive: {message}", file.display())]
+    Zip { file: PathBuf, message: String },
+    #[error("{}: key \"{key}\": more than {limit} bytes of values, over the input limit", file.display())]
+    TooLarge {
+        file: PathBuf,
+        key: &'static str,
+        limit: u64,
+    },
     #[error("{}: unknown extension, expected .json or .npz", file.display())]
     Extension { file: PathBuf },
     #[error("{}: missing key \"{key}\"", file.display())]
@@ -88,11 +97,19 @@ pub enum DataError {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Problem {
     EmptyRow,
-    Ragged { got: usize, expected: usize },
+    Ragged {
+        got: usize,
+        expected: usize,
+    },
     NotFinite,
+    /// Finite in f64 but not in f32, where the scorer computes.
+    BeyondF32(f64),
     NotInteger(f64),
     UnknownType(i64),
-    LabelOutOfRange { label: usize, classes: usize },
+    LabelOutOfRange {
+        label: usize,
+        classes: usize,
+    },
 }
 
 impl fmt::Display for Problem {
@@ -103,6 +120,11 @@ impl fmt::Display for Problem {
                 write!(f, "{got} values, but row 0 has {expected} (ragged logits)")
             }
             Problem::NotFinite => write!(f, "value is NaN, infinite or null"),
+            Problem::BeyondF32(v) => write!(
+                f,
+                "{v:e} is infinite as f32 (|x| > {:e}), where logits are scored",
+                f32::MAX
+            ),
             Problem::NotInteger(v) => write!(f, "{v} is not a non-negative integer"),
             Problem::UnknownType(t) => {
                 write!(f, "unknown detection type {t} (expected 0, 1, 2 or 3)")
@@ -129,12 +151,62 @@ pub struct Detections {
     pub ious: Option<Vec<f64>>,
 }
 
+/// What a load may allocate (README, "Inputs").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Decoded values of all keys together, counted as f64: 8 bytes each.
+    pub max_bytes: u64,
+}
+
+impl Limits {
+    /// 8 GiB: a billion values, e.g. 12 million detections of an 81-logit COCO head.
+    pub const DEFAULT_MAX_BYTES: u64 = 8 << 30;
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_bytes: Self::DEFAULT_MAX_BYTES,
+        }
+    }
+}
+
+/// The rows of `logits` as a file gives them: how many, the first row's length, and the first
+/// row whose length differs from it (so ragged JSON is reported without keeping every length).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct RowShape {
+    rows: usize,
+    dim: usize,
+    /// (row, length) of the first row whose length is not `dim`.
+    first_odd: Option<(usize, usize)>,
+}
+
+impl RowShape {
+    fn uniform(rows: usize, dim: usize) -> Self {
+        Self {
+            rows,
+            dim,
+            first_odd: None,
+        }
+    }
+
+    /// Records one more row of `len` values.
+    fn push(&mut self, len: usize) {
+        if self.rows == 0 {
+            self.dim = len;
+        } else if len != self.dim && self.first_odd.is_none() {
+            self.first_odd = Some((self.rows, len));
+        }
+        self.rows += 1;
+    }
+}
+
 /// The columns as a file gives them, before checks.
 #[derive(Debug, Default)]
 struct Columns {
-    /// Row-major values and the length of every row (so ragged JSON can be reported).
+    /// Row-major values; `shape` says how the file split them into rows.
     logits: Vec<f64>,
-    row_lens: Vec<usize>,
+    shape: RowShape,
     labels: Option<Vec<f64>>,
     types: Option<Vec<f64>>,
     scores: Option<Vec<f64>>,
@@ -142,19 +214,50 @@ struct Columns {
 }
 
 impl Detections {
-    /// Reads `.json` or `.npz` by extension.
+    /// Reads `.json` or `.npz` by extension, within the default [`Limits`].
     pub fn load(path: &Path) -> Result<Self, DataError> {
+        Self::load_within(path, &Limits::default())
+    }
+
+    /// Reads `.json` or `.npz` by extension.
+    pub fn load_within(path: &Path, limits: &Limits) -> Result<Self, DataError> {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-        let columns = match ext.to_ascii_lowercase().as_str() {
-            "json" => json::read(path)?,
-            "npz" => npz::read(path)?,
-            _ => {
-                return Err(DataError::Extension {
-                    file: path.to_owned(),
-                })
-            }
-        };
-        Self::from_columns(path, columns)
+        let ext = ext.to_ascii_lowercase();
+        if ext != "json" && ext != "npz" {
+            return Err(DataError::Extension {
+                file: path.to_owned(),
+            });
+        }
+        let file = std::fs::File::open(path).map_err(|source| DataError::Io {
+            file: path.to_owned(),
+            source,
+        })?;
+        // Buffered: both parsers read in small pieces (the zip directory, JSON byte by byte).
+        let reader = BufReader::with_capacity(1 << 16, file);
+        match ext.as_str() {
+            "json" => Self::from_json_reader(reader, path, limits),
+            _ => Self::from_npz_reader(reader, path, limits),
+        }
+    }
+
+    /// Parses the authors' JSON from `reader`; `file` only names the source in errors.
+    pub fn from_json_reader(
+        reader: impl Read,
+        file: &Path,
+        limits: &Limits,
+    ) -> Result<Self, DataError> {
+        let columns = json::read(reader, file, limits)?;
+        Self::from_columns(file, columns)
+    }
+
+    /// Parses an `.npz` archive from `reader`; `file` only names the source in errors.
+    pub fn from_npz_reader(
+        reader: impl Read + Seek,
+        file: &Path,
+        limits: &Limits,
+    ) -> Result<Self, DataError> {
+        let columns = npz::read(reader, file, limits)?;
+        Self::from_columns(file, columns)
     }
 
     /// Builds a set in memory (tests, synthetic data); the same checks as a file gets.
@@ -166,9 +269,11 @@ impl Detections {
         scores: Option<Vec<f64>>,
         ious: Option<Vec<f64>>,
     ) -> Result<Self, DataError> {
+        let mut shape = RowShape::default();
+        logits.iter().for_each(|row| shape.push(row.len()));
         let columns = Columns {
             logits: logits.iter().flatten().copied().collect(),
-            row_lens: logits.iter().map(Vec::len).collect(),
+            shape,
             labels: labels.map(|v| v.into_iter().map(|l| l as f64).collect()),
             types: types.map(|v| v.into_iter().map(|t| t as u8 as f64).collect()),
             scores,
@@ -185,25 +290,28 @@ impl Detections {
             row,
             problem,
         };
-        let n = c.row_lens.len();
+        let RowShape {
+            rows: n,
+            dim,
+            first_odd,
+        } = c.shape;
         if n == 0 {
             return Err(DataError::Empty { file });
         }
-        let dim = c.row_lens[0];
-        for (row, &len) in c.row_lens.iter().enumerate() {
-            if len == 0 {
-                return Err(row_err("logits", row, Problem::EmptyRow));
-            }
-            if len != dim {
+        // The first row that is empty or differs from row 0, as a row-by-row scan finds it.
+        if dim == 0 {
+            return Err(row_err("logits", 0, Problem::EmptyRow));
+        }
+        match first_odd {
+            Some((row, 0)) => return Err(row_err("logits", row, Problem::EmptyRow)),
+            Some((row, got)) => {
                 return Err(row_err(
                     "logits",
                     row,
-                    Problem::Ragged {
-                        got: len,
-                        expected: dim,
-                    },
-                ));
+                    Problem::Ragged { got, expected: dim },
+                ))
             }
+            None => debug_assert_eq!(c.logits.len(), n * dim, "rows of equal length fill logits"),
         }
         for (key, col) in [
             ("labels", &c.labels),
@@ -301,9 +409,19 @@ impl Detections {
         }
     }
 
-    /// Every logit finite (fitting and selection need this; scoring does not).
+    /// Every logit finite, in f64 and in f32 (fitting, selection and calibration score with the
+    /// f32 kernel; `score` does not need this: it reports such rows invalid).
     pub fn require_finite_logits(&self) -> Result<(), DataError> {
-        self.first_non_finite("logits", &self.logits, self.dim)
+        self.first_non_finite("logits", &self.logits, self.dim)?;
+        match self.logits.iter().position(|&v| !(v as f32).is_finite()) {
+            Some(i) => Err(DataError::Row {
+                file: self.file.clone(),
+                key: "logits",
+                row: i / self.dim,
+                problem: Problem::BeyondF32(self.logits[i]),
+            }),
+            None => Ok(()),
+        }
     }
 
     /// A column that must be present and finite.
@@ -390,6 +508,19 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("row 1: value is NaN"));
+        let big =
+            Detections::from_rows("b.json", &[vec![1.0], vec![-1e39]], None, None, None, None)
+                .unwrap();
+        assert_eq!(
+            big.require_finite_logits().unwrap_err().to_string(),
+            "b.json: key \"logits\", row 1: -1e39 is infinite as f32 (|x| > 3.4028235e38), \
+             where logits are scored"
+        );
+        // f32::MAX itself is finite as f32.
+        let edge =
+            Detections::from_rows("e.json", &[vec![f32::MAX as f64]], None, None, None, None)
+                .unwrap();
+        assert!(edge.require_finite_logits().is_ok());
         assert!(d
             .require_column("scores")
             .unwrap_err()
@@ -406,5 +537,113 @@ mod tests {
             "{e}"
         );
         assert!(d.require_types().is_err());
+    }
+}
+
+#[cfg(test)]
+mod limit_tests {
+    use std::io::{Cursor, Write};
+
+    use npyz::WriterBuilder;
+
+    use super::*;
+
+    fn json(text: &str, max_bytes: u64) -> Result<Detections, DataError> {
+        Detections::from_json_reader(text.as_bytes(), Path::new("j.json"), &Limits { max_bytes })
+    }
+
+    /// The DOM struct the streaming reader replaced, as the reference for its messages.
+    #[derive(serde::Deserialize)]
+    #[allow(dead_code)]
+    struct RawFile {
+        logits: Option<Vec<Vec<Option<f64>>>>,
+        labels: Option<Vec<Option<f64>>>,
+        #[serde(rename = "type")]
+        types: Option<Vec<Option<f64>>>,
+        scores: Option<Vec<Option<f64>>>,
+        ious: Option<Vec<Option<f64>>>,
+    }
+
+    #[test]
+    fn json_errors_are_those_of_the_former_derived_struct() {
+        let d = json(
+            r#"{"x": {"logits": 1}, "logits": [[1, null], [NaN, 2]], "scores": null}"#,
+            1 << 20,
+        )
+        .unwrap();
+        assert_eq!((d.len(), d.dim, d.scores.is_none()), (2, 2, true));
+        assert!(d.logits[1].is_nan() && d.logits[2].is_nan() && d.logits[3] == 2.0);
+        for text in [
+            r#"{"logits": [[1]], "logits": [[2]]}"#,
+            r#"{"logits": [[1, "a"]]}"#,
+            r#"{"logits": [[1]]} x"#,
+            r#"{"logits": 5}"#,
+            r#"{"logits": [null]}"#,
+            r#"{"labels": {"a": 1}}"#,
+            r#"[[[1, 2]], null, [3]]"#,
+            r#"[[[1]], null, null, null, null, null]"#,
+            "42",
+            r#"{"logits": [[1e999]]}"#,
+            r#"{"logits": [[1, 2]"#,
+        ] {
+            // Exactly the struct's message when read as a stream; the former whole-file read
+            // (from_slice) placed some errors one column earlier (serde_json's stream reader
+            // counts the byte it peeked), with the same words.
+            let want = serde_json::from_reader::<_, RawFile>(text.as_bytes())
+                .err()
+                .unwrap();
+            let slice = serde_json::from_str::<RawFile>(text)
+                .err()
+                .unwrap()
+                .to_string();
+            let words = |m: &str| m.split(" at line ").next().unwrap().to_string();
+            assert_eq!(words(&want.to_string()), words(&slice), "{text}");
+            let got = json(text, 1 << 20).unwrap_err().to_string();
+            assert_eq!(
+                got,
+                format!("j.json: not an associated-detections JSON object: {want}"),
+                "{text}"
+            );
+        }
+    }
+
+    #[test]
+    fn values_past_the_limit_are_refused() {
+        let text = r#"{"logits": [[1, 2], [3, 4]], "scores": [1, 2]}"#;
+        assert!(json(text, 6 * 8).is_ok());
+        let e = json(text, 5 * 8).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "j.json: key \"scores\": more than 40 bytes of values, over the input limit"
+        );
+        // npz: refused from the header, before the member is read.
+        let mut zip = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        zip.start_file("logits.npy", zip::write::FileOptions::default())
+            .unwrap();
+        let mut npy = Vec::new();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[2, 2])
+            .writer(&mut npy)
+            .begin_nd()
+            .unwrap();
+        w.extend([1.0f64, 2.0, 3.0, 4.0]).unwrap();
+        w.finish().unwrap();
+        zip.write_all(&npy).unwrap();
+        let bytes = zip.finish().unwrap().into_inner();
+        let npz = |max_bytes| {
+            Detections::from_npz_reader(
+                Cursor::new(&bytes),
+                Path::new("n.npz"),
+                &Limits { max_bytes },
+            )
+        };
+        assert_eq!(npz(4 * 8).unwrap().logits, [1.0, 2.0, 3.0, 4.0]);
+        let e = npz(3 * 8).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("decodes to 32 bytes of f64, over the input limit of 24"),
+            "{e}"
+        );
     }
 }
