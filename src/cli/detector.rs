@@ -1,6 +1,11 @@
 //! `gmmdet synthetic-detector`: a detector process publishing synthetic frames.
 
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+
+use anyhow::Context;
 
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame};
@@ -37,12 +42,19 @@ pub struct Args {
     /// Seed of the synthetic world.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Before publishing each frame, write its id into FILE (20 decimal digits and a newline, at
+    /// offset 0): a detector killed with SIGKILL cannot say what it published, but FILE then
+    /// holds the last id it attempted, A, and a successor started with --first-frame A+1
+    /// leaves no frame uncounted (one attempted but not sent is a gap every subscriber counts).
+    #[arg(long, value_name = "FILE")]
+    pub progress: Option<PathBuf>,
     #[command(flatten)]
     pub qos: QosArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     gmmdet::ipc::quiet_iceoryx_logs();
+    let progress = a.progress.as_deref().map(Progress::create).transpose()?;
     let mut world = World::new(a.classes, a.seed);
     let d = world.dim();
     let det = DetectorPublisher::new(
@@ -62,6 +74,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     ));
     while a.frames == 0 || published < a.frames {
         let f = FrameArrays::new(&world.frame(a.detections));
+        if let Some(p) = &progress {
+            p.record(frame_id)?;
+        }
         det.publish(&Frame {
             frame_id,
             capture_ns: monotonic_ns(),
@@ -79,4 +94,35 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     say(&format!("published {published} frames"));
     Ok(())
+}
+
+/// The `--progress` file: opened once, then one fixed-width write at offset 0 per frame.
+struct Progress {
+    file: File,
+    path: PathBuf,
+}
+
+impl Progress {
+    fn create(path: &Path) -> anyhow::Result<Self> {
+        let file = File::create(path)
+            .with_context(|| format!("--progress: creating {}", path.display()))?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Writes `frame_id`; fixed width, so a shorter id never leaves digits of a longer one.
+    fn record(&self, frame_id: u64) -> anyhow::Result<()> {
+        let mut text = [b'0'; 21];
+        text[20] = b'\n';
+        let mut v = frame_id;
+        for digit in text[..20].iter_mut().rev() {
+            *digit = b'0' + (v % 10) as u8;
+            v /= 10;
+        }
+        self.file
+            .write_all_at(&text, 0)
+            .with_context(|| format!("--progress: writing {}", self.path.display()))
+    }
 }
