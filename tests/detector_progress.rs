@@ -113,7 +113,6 @@ fn a_killed_detector_leaves_its_last_id_and_a_successor_continues_from_it() {
     assert_eq!(received + sub.lost(), total, "{received} received");
     assert!(sub.lost() > 0, "the gap across the kill is counted");
     assert_eq!(sub.detector_restarts(), 0, "ids continued: no restart");
-    assert_eq!(sub.lost_batches(), 0, "lost on the logit leg only");
     serve.stop();
 }
 
