@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import os
 import shutil
+import struct
 import sys
 
 import numpy as np
@@ -95,14 +96,38 @@ def model_seeds(r: np.random.Generator) -> None:
     os.remove(tmp)
 
 
+def serve_batch_seeds(r: np.random.Generator) -> None:
+    """Logit batches as `checks.rs`'s serve_batch decodes them: a mode byte (odd: the header as
+    given), the 48-byte header (little endian), then the payload words."""
+
+    def batch(n: int, d: int, logits: np.ndarray, version: int = 1, head: int = 0) -> bytes:
+        header = b"\x01" + struct.pack("<IIQQQQII", version, head, 7, 1, 0, 0, n, d)
+        meta = np.zeros((n, 6), "<u4")
+        meta[:, 5] = np.arange(n) % 3  # labels
+        return header + meta.tobytes() + logits.astype("<f4").tobytes()
+
+    near = np.full((5, 4), -5.0) + r.normal(0, 0.5, (5, 4))
+    near[np.arange(5), np.arange(5) % 3] += 10
+    out("serve_batch", "ok_five.bin", batch(5, 4, near))
+    with_nan = near.copy()
+    with_nan[1, 2] = np.nan
+    with_nan[3, 0] = 1e20  # finite, but its likelihood overflows f32
+    out("serve_batch", "ok_invalid_rows.bin", batch(5, 4, with_nan))
+    out("serve_batch", "ok_empty.bin", batch(0, 4, np.zeros((0, 4))))
+    out("serve_batch", "mismatch.bin", batch(2, 5, np.zeros((2, 5))))
+    out("serve_batch", "malformed.bin", batch(9, 4, np.zeros((2, 4))))
+    out("serve_batch", "version.bin", batch(1, 4, np.zeros((1, 4)), version=2))
+
+
 def main() -> None:
-    for t in ["model_loader", "json_loader", "npz_loader"]:
+    for t in ["model_loader", "json_loader", "npz_loader", "serve_batch"]:
         shutil.rmtree(os.path.join(CORPUS, t), ignore_errors=True)
         os.makedirs(os.path.join(CORPUS, t))
     r = np.random.default_rng(0)
     npz_seeds(r)
     json_seeds()
     model_seeds(r)
+    serve_batch_seeds(r)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ mod checks;
 
 use std::path::Path;
 
-const TARGETS: [&str; 3] = ["model_loader", "json_loader", "npz_loader"];
+const TARGETS: [&str; 4] = ["model_loader", "json_loader", "npz_loader", "serve_batch"];
 
 /// (file name, loaded) for every file in `dir`, after its checks passed.
 fn check_all(target: &str, dir: &Path) -> Vec<(String, bool)> {
@@ -49,6 +49,9 @@ fn seed_corpus_loads_where_it_is_valid() {
         "dup",
         "strings",
         "ragged_len",
+        "mismatch",
+        "malformed",
+        "version",
     ];
     for t in TARGETS {
         let results = check_all(t, &root.join(t));

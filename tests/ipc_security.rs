@@ -122,11 +122,15 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
     assert!(r.status.success(), "its own private domain: {}", text(&r));
     publish("GMMDET_IPC_DOMAIN=iceoryx2");
 
-    // It tries to deny the service: squats iceoryx2's default root, overwrites every file in
-    // /dev/shm it can write (the default domain's 0666 global_mgmt among them).
-    let r = other.sh("mkdir -p /tmp/iceoryx2 2>/dev/null; \
-         for f in /dev/shm/*; do [ -w \"$f\" ] && head -c 64 /dev/urandom > \"$f\"; done; true");
-    assert!(r.status.success(), "{}", text(&r));
+    // It tries to deny the service: squats iceoryx2's default root, and overwrites every file
+    // of the domain's prefix it can write (only ours: other programs' files on this machine are
+    // not this test's to break; iceoryx2's own 0666 global_mgmt would be one of them).
+    let r = other.sh(&format!(
+        "mkdir -p /tmp/iceoryx2 2>/dev/null; for f in /dev/shm/{p}*; do \
+         [ -w \"$f\" ] && head -c 64 /dev/urandom > \"$f\" && echo overwrote \"$f\"; done; true",
+        p = domain.prefix()
+    ));
+    assert!(!text(&r).contains("overwrote"), "{}", text(&r));
 
     // Our side still works: a new detector node starts, and only its frames were scored.
     let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();

@@ -22,7 +22,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Integrity::NoHash => "added",
         Integrity::Verified => "rewritten (the input's hash was verified)",
     };
-    println!(
+    out!(
         "wrote {}: content hash sha256 {} {was}",
         out.display(),
         model.content_hash()
