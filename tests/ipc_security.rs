@@ -6,11 +6,10 @@ mod common;
 
 use std::os::unix::fs::MetadataExt;
 use std::process::{Command, Output};
-use std::time::Duration;
 
-use common::{sklearn_fixtures, unique_service, wait_until, ServeProcess};
+use common::{round_trip, sklearn_fixtures, unique_service, wait_until, ServeProcess};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Domain, Frame, Qos, VerdictSubscriber};
+use gmmdet::ipc::{DetectorPublisher, Domain, Qos, VerdictSubscriber};
 
 /// A user made for this test and removed (with what it left behind) afterwards.
 struct OtherUser {
@@ -136,19 +135,8 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
     let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() > 0));
-    let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
     for frame_id in 0..10 {
-        det.publish(&Frame {
-            frame_id,
-            capture_ns: monotonic_ns(),
-            boxes: &[[0.0, 0.0, 1.0, 1.0]],
-            scores: &[0.9],
-            labels: &[0],
-            logits: &logits,
-        })
-        .unwrap();
-        let got = (0..200).find_map(|_| sub.wait(Duration::from_millis(20)).unwrap());
-        assert_eq!(got.map(|b| b.header().frame_id), Some(frame_id));
+        assert!(round_trip(&det, &mut sub, frame_id), "frame {frame_id}");
     }
     let totals = serve.stop();
     assert!(totals.contains("batches 10 "), "{totals}");

@@ -9,11 +9,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::Receiver;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use common::{gmmdet, sklearn_fixtures, unique_service, wait_until, ServeProcess};
+use common::{gmmdet, round_trip, sklearn_fixtures, unique_service, wait_until, ServeProcess};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::ipc::{DetectorPublisher, Qos, VerdictSubscriber};
 use rustix::process::{kill_process, Pid, Signal};
 
 fn model() -> std::path::PathBuf {
@@ -22,29 +22,6 @@ fn model() -> std::path::PathBuf {
 
 fn signal(child: &Child, sig: Signal) {
     kill_process(Pid::from_child(child), sig).unwrap();
-}
-
-/// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
-fn round_trip(det: &DetectorPublisher, sub: &mut VerdictSubscriber, frame_id: u64) -> bool {
-    let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
-    det.publish(&Frame {
-        frame_id,
-        capture_ns: monotonic_ns(),
-        boxes: &[[0.0, 0.0, 1.0, 1.0]],
-        scores: &[0.9],
-        labels: &[0],
-        logits: &logits,
-    })
-    .unwrap();
-    let end = Instant::now() + Duration::from_secs(10);
-    while Instant::now() < end {
-        if let Some(b) = sub.wait(Duration::from_millis(50)).unwrap() {
-            if b.header().frame_id == frame_id {
-                return true;
-            }
-        }
-    }
-    false
 }
 
 /// A `gmmdet serve` child whose first line is not necessarily `ready:` (a standby).

@@ -69,7 +69,7 @@ impl ScorerLock {
 }
 
 /// The pid the lock holder wrote, if it is there yet.
-pub fn holder_pid(file: &mut File) -> Option<u32> {
+fn holder_pid(file: &mut File) -> Option<u32> {
     let mut s = String::new();
     file.read_to_string(&mut s).ok()?;
     s.trim().parse().ok()

@@ -174,3 +174,31 @@ pub fn wait_until(secs: f64, mut f: impl FnMut() -> bool) -> bool {
     }
     f()
 }
+
+/// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
+pub fn round_trip(
+    det: &gmmdet::ipc::DetectorPublisher,
+    sub: &mut gmmdet::ipc::VerdictSubscriber,
+    frame_id: u64,
+) -> bool {
+    use std::time::{Duration, Instant};
+    let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
+    det.publish(&gmmdet::ipc::Frame {
+        frame_id,
+        capture_ns: gmmdet::ipc::monotonic_ns(),
+        boxes: &[[0.0, 0.0, 1.0, 1.0]],
+        scores: &[0.9],
+        labels: &[0],
+        logits: &logits,
+    })
+    .unwrap();
+    let end = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < end {
+        if let Some(b) = sub.wait(Duration::from_millis(50)).unwrap() {
+            if b.header().frame_id == frame_id {
+                return true;
+            }
+        }
+    }
+    false
+}
