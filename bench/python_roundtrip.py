@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "ipc_schemas", "python"))
+sys.path.insert(0, os.path.join(ROOT, "python"))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 from gmmdet.ipc import DetectorPublisher, VerdictSubscriber  # noqa: E402
 from gmmdet import model_file  # noqa: E402

@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from sklearn.mixture import GaussianMixture  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "ipc_schemas", "python"))
+sys.path.insert(0, os.path.join(ROOT, "python"))
 from gmmdet import model_file  # noqa: E402
 
 MODELS = [("VOC-sized k=5", 15, 5), ("VOC-sized k=15", 15, 15), ("COCO-sized k=5", 50, 5), ("COCO-sized k=15", 50, 15)]

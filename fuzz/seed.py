@@ -22,7 +22,7 @@ from safetensors.numpy import load_file, save_file
 from sklearn.mixture import GaussianMixture
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "..", "ipc_schemas", "python"))
+sys.path.insert(0, os.path.join(HERE, "..", "python"))
 from gmmdet import model_file  # noqa: E402
 
 CORPUS = os.path.join(HERE, "corpus")

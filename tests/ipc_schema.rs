@@ -1,5 +1,5 @@
 //! The three bindings of the message contract agree: Rust (src/ipc/schema.rs), C
-//! (ipc_schemas/c/gmmdet_ipc.h, compiled here with cc) and Python (ipc_schemas/python/gmmdet/schema.py).
+//! (ipc_schemas/c/gmmdet_ipc.h, compiled here with cc) and Python (python/gmmdet/schema.py).
 //! Each prints one line per type (name, iceoryx2 type name, size, alignment, field offsets) and
 //! one per constant; the lines must be identical.
 
@@ -198,7 +198,7 @@ fn python_ctypes_match_rust() {
     let out = Command::new(&python)
         .arg("-c")
         .arg(PY_PROGRAM)
-        .env("PYTHONPATH", root().join("ipc_schemas/python"))
+        .env("PYTHONPATH", root().join("python"))
         .output()
         .unwrap();
     assert_eq!(lines(out, "the Python program"), rust_lines());
