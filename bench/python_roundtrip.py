@@ -21,16 +21,19 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "python"))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
-from gmmdet.ipc import DetectorPublisher, VerdictSubscriber  # noqa: E402
-from gmmdet import model_file  # noqa: E402
 from python_side_by_side import fit_models, logits_for  # noqa: E402
+
+from gmmdet import Head, model_file  # noqa: E402
+from gmmdet.ipc import DetectorPublisher, VerdictSubscriber, configure_logging  # noqa: E402
 
 BATCH = 100
 
 
 def run(binary, model, classes, frames, wait, spin_client):
     service = f"gmmdet-pyrt-{os.getpid()}-{time.monotonic_ns()}"
-    p = subprocess.Popen([binary, "serve", "--model", model, "--service", service, "--wait", wait], stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [binary, "serve", "--model", model, "--service", service, "--wait", wait], stdout=subprocess.PIPE, text=True
+    )
     assert p.stdout.readline().startswith("ready")
     det = DetectorPublisher(service, detector_id=1, logit_dim=classes + 1)
     sub = VerdictSubscriber(service)
@@ -39,7 +42,11 @@ def run(binary, model, classes, frames, wait, spin_client):
         time.sleep(0.001)
     rng = np.random.default_rng(0)
     pool = [logits_for(classes, BATCH, rng, spread=2.0)[0].astype(np.float32) for _ in range(16)]
-    boxes, scores, labels = np.zeros((BATCH, 4), np.float32), np.full(BATCH, 0.9, np.float32), np.zeros(BATCH, np.uint32)
+    boxes, scores, labels = (
+        np.zeros((BATCH, 4), np.float32),
+        np.full(BATCH, 0.9, np.float32),
+        np.zeros(BATCH, np.uint32),
+    )
     rtt = []
     for i in range(frames + 100):
         t = time.monotonic_ns()
@@ -56,8 +63,13 @@ def run(binary, model, classes, frames, wait, spin_client):
     p.send_signal(signal.SIGTERM)
     p.wait(10)
     us = np.array(rtt) / 1000.0
-    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "p999_us": float(np.percentile(us, 99.9)),
-            "max_us": float(us.max()), "frames": len(us)}
+    return {
+        "p50_us": float(np.percentile(us, 50)),
+        "p99_us": float(np.percentile(us, 99)),
+        "p999_us": float(np.percentile(us, 99.9)),
+        "max_us": float(us.max()),
+        "frames": len(us),
+    }
 
 
 def main():
@@ -66,6 +78,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "results"))
     a = ap.parse_args()
+    configure_logging()  # iceoryx2: errors only (or IOX2_LOG_LEVEL)
     frames = 300 if a.quick else a.frames
     binary = os.path.join(ROOT, "target", "release", "gmmdet")
     subprocess.run(["cargo", "build", "--release", "-q"], cwd=ROOT, check=True)
@@ -74,17 +87,30 @@ def main():
     rng = np.random.default_rng(1)
     for name, classes in [("VOC-sized k=5", 15), ("COCO-sized k=5", 50)]:
         path = os.path.join(tmp, f"{classes}.safetensors")
-        model_file.save_sklearn(path, fit_models(classes, 5, rng), head="softmax")
+        model_file.save_sklearn(path, fit_models(classes, 5, rng), head=Head.SOFTMAX)
         for wait, spin in [("spin", True), ("event", False)]:
             r = run(binary, path, classes, frames, wait, spin)
             r.update({"model": name, "wait": wait})
             rows.append(r)
-            print(f"{name}, --wait {wait}: p50 {r['p50_us']:.1f} us, p99 {r['p99_us']:.1f} us, p99.9 {r['p999_us']:.1f} us", flush=True)
+            print(
+                f"{name}, --wait {wait}: p50 {r['p50_us']:.1f} us, p99 {r['p99_us']:.1f} us, "
+                f"p99.9 {r['p999_us']:.1f} us",
+                flush=True,
+            )
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "python_roundtrip.json"), "w") as f:
         json.dump({"frames": frames, "batch": BATCH, "results": rows}, f, indent=2)
-    md = [f"{frames} frames of {BATCH} detections from the Python client.", "", "| model | wait | p50 us | p99 us | p99.9 us | max us |", "|---|---|---|---|---|---|"]
-    md += [f"| {r['model']} | {r['wait']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} | {r['max_us']:.1f} |" for r in rows]
+    md = [
+        f"{frames} frames of {BATCH} detections from the Python client.",
+        "",
+        "| model | wait | p50 us | p99 us | p99.9 us | max us |",
+        "|---|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {r['model']} | {r['wait']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} "
+        f"| {r['max_us']:.1f} |"
+        for r in rows
+    ]
     with open(os.path.join(a.out, "python_roundtrip.md"), "w") as f:
         f.write("\n".join(md) + "\n")
     print("\n".join(md))

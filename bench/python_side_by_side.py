@@ -27,7 +27,7 @@ from sklearn.mixture import GaussianMixture  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "python"))
-from gmmdet import model_file  # noqa: E402
+from gmmdet import Head, model_file  # noqa: E402
 
 MODELS = [("VOC-sized k=5", 15, 5), ("VOC-sized k=15", 15, 15), ("COCO-sized k=5", 50, 5), ("COCO-sized k=15", 50, 15)]
 BATCH = 100
@@ -76,17 +76,22 @@ class NumpyScorer:
         self.shape = (len(gmms), gmms[0].n_components)
 
     def __call__(self, x):
-        y = np.matmul(x[None, :, :] - self.mu[:, None, :], self.p)      # (K, n, D)
-        comp = self.c[:, None] - 0.5 * np.einsum("knd,knd->kn", y, y)    # (K, n)
-        comp = comp.reshape(self.shape[0], self.shape[1], -1)            # (classes, k, n)
+        y = np.matmul(x[None, :, :] - self.mu[:, None, :], self.p)  # (K, n, D)
+        comp = self.c[:, None] - 0.5 * np.einsum("knd,knd->kn", y, y)  # (K, n)
+        comp = comp.reshape(self.shape[0], self.shape[1], -1)  # (classes, k, n)
         m = comp.max(axis=1)
         ll = m + np.log(np.exp(comp - m[:, None, :]).sum(axis=1))
         return ll.max(axis=0)
 
 
 def gmmdet_time(model_path, logits_path, seconds):
-    out = subprocess.run(["cargo", "bench", "-q", "--bench", "score_file", "--", model_path, logits_path, str(BATCH), str(seconds)],
-                         cwd=ROOT, check=True, capture_output=True, text=True).stdout
+    out = subprocess.run(
+        ["cargo", "bench", "-q", "--bench", "score_file", "--", model_path, logits_path, str(BATCH), str(seconds)],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -97,7 +102,7 @@ def scoring(quick):
     for name, classes, k in MODELS:
         gmms = fit_models(classes, k, rng)
         path = os.path.join(tmp, f"{classes}_{k}.safetensors")
-        model_file.save_sklearn(path, gmms, head="softmax")
+        model_file.save_sklearn(path, gmms, head=Head.SOFTMAX)
         frames = [logits_for(classes, BATCH, rng, spread=2.0)[0] for _ in range(10)]
         data = os.path.join(tmp, f"{classes}_{k}.npz")
         np.savez(data, logits=np.concatenate(frames).astype(np.float32))
@@ -114,14 +119,29 @@ def scoring(quick):
             ns(x32[next(it) % 10])
 
         # The three agree (gmmdet within its documented f32 bound is tested elsewhere).
-        np.testing.assert_allclose(ns(x32[0]), np.max([g.score_samples(frames[0]) for g in gmms], axis=0), rtol=1e-3, atol=1e-2)
+        np.testing.assert_allclose(
+            ns(x32[0]), np.max([g.score_samples(frames[0]) for g in gmms], axis=0), rtol=1e-3, atol=1e-2
+        )
         t_sk, t_np = timeit(sk, secs), timeit(npy, secs)
         g = gmmdet_time(path, data, secs)
-        rows.append({"model": name, "batch": BATCH, "sklearn_us": t_sk, "numpy_us": t_np, "gmmdet_us": g["median_us"],
-                     "gmmdet_p999_us": g["p999_us"], "gmmdet_kernel": g["kernel"],
-                     "speedup_vs_sklearn": t_sk / g["median_us"], "speedup_vs_numpy": t_np / g["median_us"]})
-        print(f"{name}: sklearn {t_sk:.0f} us, numpy {t_np:.0f} us, gmmdet {g['median_us']:.1f} us "
-              f"-> {t_sk / g['median_us']:.0f}x vs sklearn, {t_np / g['median_us']:.1f}x vs numpy", flush=True)
+        rows.append(
+            {
+                "model": name,
+                "batch": BATCH,
+                "sklearn_us": t_sk,
+                "numpy_us": t_np,
+                "gmmdet_us": g["median_us"],
+                "gmmdet_p999_us": g["p999_us"],
+                "gmmdet_kernel": g["kernel"],
+                "speedup_vs_sklearn": t_sk / g["median_us"],
+                "speedup_vs_numpy": t_np / g["median_us"],
+            }
+        )
+        print(
+            f"{name}: sklearn {t_sk:.0f} us, numpy {t_np:.0f} us, gmmdet {g['median_us']:.1f} us "
+            f"-> {t_sk / g['median_us']:.0f}x vs sklearn, {t_np / g['median_us']:.1f}x vs numpy",
+            flush=True,
+        )
     return rows
 
 
@@ -136,13 +156,20 @@ def fitting(coco, quick):
         d = classes + 1
         xs = []
         for i in range(classes):
-            x = np.full((per_class, d), -5.0) + rng.normal(0, 1.0, (per_class, d)) @ (np.eye(d) + 0.3 * rng.normal(0, 1, (d, d)))
+            x = np.full((per_class, d), -5.0) + rng.normal(0, 1.0, (per_class, d)) @ (
+                np.eye(d) + 0.3 * rng.normal(0, 1, (d, d))
+            )
             x[:, i] += 10 + rng.normal(0, 1, per_class)
             xs.append(x)
         tmp = tempfile.mkdtemp()
         train = os.path.join(tmp, "train.npz")
-        np.savez(train, logits=np.concatenate(xs), labels=np.repeat(np.arange(classes), per_class),
-                 scores=np.full(classes * per_class, 0.9), ious=np.full(classes * per_class, 0.9))
+        np.savez(
+            train,
+            logits=np.concatenate(xs),
+            labels=np.repeat(np.arange(classes), per_class),
+            scores=np.full(classes * per_class, 0.9),
+            ious=np.full(classes * per_class, 0.9),
+        )
         val_x = np.concatenate([xs[i][:40] for i in range(classes)] + [rng.normal(0, 3, (40 * classes, d))])
         val = os.path.join(tmp, "val.npz")
         np.savez(val, logits=val_x, type=np.array([0] * (40 * classes) + [1] * (40 * classes)))
@@ -171,8 +198,11 @@ def fitting(coco, quick):
             subprocess.run(args, check=True, env=env, capture_output=True)
             return time.perf_counter() - t
 
-        for label, ks, cls, comp in [("one class, k=5", [5], [0], None), ("all classes, k=5", [5], range(classes), "5"),
-                                     (f"sweep k={sweep.start}..{sweep.stop - 1}", sweep, range(classes), f"{sweep.start}..{sweep.stop - 1}")]:
+        for label, ks, cls, comp in [
+            ("one class, k=5", [5], [0], None),
+            ("all classes, k=5", [5], range(classes), "5"),
+            (f"sweep k={sweep.start}..{sweep.stop - 1}", sweep, range(classes), f"{sweep.start}..{sweep.stop - 1}"),
+        ]:
             t = time.perf_counter()
             sk_fit(ks, cls)
             t_sk = time.perf_counter() - t
@@ -180,12 +210,25 @@ def fitting(coco, quick):
                 continue  # one class alone is not a CLI run; reported through "all classes"
             t1, t2 = gm_fit(comp, 1), gm_fit(comp, 2)
             k, dll = quality(cls)
-            rows.append({"data": name, "fit": label, "sklearn_s": t_sk, "gmmdet_1_thread_s": t1, "gmmdet_2_threads_s": t2,
-                         "speedup_1_thread": t_sk / t1, "speedup_2_threads": t_sk / t2, "chosen_k": k,
-                         "worst_class_ll_minus_sklearn": dll})
-            print(f"{name} {label}: sklearn {t_sk:.2f} s, gmmdet {t1:.2f} s (1 thread) / {t2:.2f} s (2) "
-                  f"-> {t_sk / t1:.1f}x / {t_sk / t2:.1f}x; k = {k}, worst class mean log-likelihood "
-                  f"gmmdet - sklearn = {dll:+.2e}", flush=True)
+            rows.append(
+                {
+                    "data": name,
+                    "fit": label,
+                    "sklearn_s": t_sk,
+                    "gmmdet_1_thread_s": t1,
+                    "gmmdet_2_threads_s": t2,
+                    "speedup_1_thread": t_sk / t1,
+                    "speedup_2_threads": t_sk / t2,
+                    "chosen_k": k,
+                    "worst_class_ll_minus_sklearn": dll,
+                }
+            )
+            print(
+                f"{name} {label}: sklearn {t_sk:.2f} s, gmmdet {t1:.2f} s (1 thread) / {t2:.2f} s (2) "
+                f"-> {t_sk / t1:.1f}x / {t_sk / t2:.1f}x; k = {k}, worst class mean log-likelihood "
+                f"gmmdet - sklearn = {dll:+.2e}",
+                flush=True,
+            )
     return rows
 
 
@@ -210,16 +253,34 @@ def large_class(quick):
             env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
             out = os.path.join(tmp, "m.safetensors")
             t = time.perf_counter()
-            subprocess.run([binary, "fit", "--train", train, "--out", out, "--components", str(k)], check=True, env=env,
-                           capture_output=True)
+            subprocess.run(
+                [binary, "fit", "--train", train, "--out", out, "--components", str(k)],
+                check=True,
+                env=env,
+                capture_output=True,
+            )
             times.append(time.perf_counter() - t)
         m = model_file.load(out)
         dll = float(model_file.score_samples(m, x)[:, 0].mean()) - g.score(x)
-        rows.append({"data": f"one class, {n} points", "fit": f"k={k}", "sklearn_s": t_sk, "sklearn_n_iter": int(g.n_iter_),
-                     "gmmdet_1_thread_s": times[0], "gmmdet_2_threads_s": times[1], "speedup_1_thread": t_sk / times[0],
-                     "speedup_2_threads": t_sk / times[1], "chosen_k": k, "worst_class_ll_minus_sklearn": dll})
-        print(f"one class of {n} points, k={k}: sklearn {t_sk:.2f} s ({g.n_iter_} iterations), gmmdet {times[0]:.2f} s / "
-              f"{times[1]:.2f} s -> {t_sk / times[0]:.1f}x / {t_sk / times[1]:.1f}x; ll gmmdet - sklearn = {dll:+.2e}", flush=True)
+        rows.append(
+            {
+                "data": f"one class, {n} points",
+                "fit": f"k={k}",
+                "sklearn_s": t_sk,
+                "sklearn_n_iter": int(g.n_iter_),
+                "gmmdet_1_thread_s": times[0],
+                "gmmdet_2_threads_s": times[1],
+                "speedup_1_thread": t_sk / times[0],
+                "speedup_2_threads": t_sk / times[1],
+                "chosen_k": k,
+                "worst_class_ll_minus_sklearn": dll,
+            }
+        )
+        print(
+            f"one class of {n} points, k={k}: sklearn {t_sk:.2f} s ({g.n_iter_} iterations), gmmdet {times[0]:.2f} s / "
+            f"{times[1]:.2f} s -> {t_sk / times[0]:.1f}x / {t_sk / times[1]:.1f}x; ll gmmdet - sklearn = {dll:+.2e}",
+            flush=True,
+        )
     return rows
 
 
@@ -236,11 +297,28 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "python_side_by_side.json"), "w") as f:
         json.dump(result, f, indent=2)
-    md = ["| model (batch 100) | scikit-learn us | numpy f32 us | gmmdet us | x vs scikit-learn | x vs numpy |", "|---|---|---|---|---|---|"]
-    md += [f"| {r['model']} | {r['sklearn_us']:.0f} | {r['numpy_us']:.0f} | {r['gmmdet_us']:.1f} | {r['speedup_vs_sklearn']:.0f} | {r['speedup_vs_numpy']:.1f} |" for r in result["scoring"]]
+    md = [
+        "| model (batch 100) | scikit-learn us | numpy f32 us | gmmdet us | x vs scikit-learn | x vs numpy |",
+        "|---|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {r['model']} | {r['sklearn_us']:.0f} | {r['numpy_us']:.0f} | {r['gmmdet_us']:.1f} "
+        f"| {r['speedup_vs_sklearn']:.0f} | {r['speedup_vs_numpy']:.1f} |"
+        for r in result["scoring"]
+    ]
     if "fitting" in result:
-        md += ["", "| data | fit | scikit-learn s | gmmdet s (1 thread) | gmmdet s (2) | x (1 thread) | x (2) | k | worst class ll, gmmdet - sklearn |", "|---|---|---|---|---|---|---|---|---|"]
-        md += [f"| {r['data']} | {r['fit']} | {r['sklearn_s']:.2f} | {r['gmmdet_1_thread_s']:.2f} | {r['gmmdet_2_threads_s']:.2f} | {r['speedup_1_thread']:.1f} | {r['speedup_2_threads']:.1f} | {r['chosen_k']} | {r['worst_class_ll_minus_sklearn']:+.1e} |" for r in result["fitting"]]
+        md += [
+            "",
+            "| data | fit | scikit-learn s | gmmdet s (1 thread) | gmmdet s (2) | x (1 thread) | x (2) | k "
+            "| worst class ll, gmmdet - sklearn |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        md += [
+            f"| {r['data']} | {r['fit']} | {r['sklearn_s']:.2f} | {r['gmmdet_1_thread_s']:.2f} "
+            f"| {r['gmmdet_2_threads_s']:.2f} | {r['speedup_1_thread']:.1f} | {r['speedup_2_threads']:.1f} "
+            f"| {r['chosen_k']} | {r['worst_class_ll_minus_sklearn']:+.1e} |"
+            for r in result["fitting"]
+        ]
     with open(os.path.join(a.out, "python_side_by_side.md"), "w") as f:
         f.write("\n".join(md) + "\n")
     print("\n".join(md))

@@ -42,15 +42,28 @@ def npz(compressed: bool = False, **arrays) -> bytes:
 def npz_seeds(r: np.random.Generator) -> None:
     n, d = 6, 4
     logits = r.normal(0, 3, (n, d))
-    out("npz_loader", "train.npz", npz(logits=logits, labels=np.arange(n) % 3, scores=r.uniform(size=n),
-                                       ious=r.uniform(size=n)))
-    out("npz_loader", "val_compressed.npz", npz(True, logits=logits.astype(np.float32),
-                                                  type=(np.arange(n) % 4).astype(np.uint8)))
+    out(
+        "npz_loader",
+        "train.npz",
+        npz(logits=logits, labels=np.arange(n) % 3, scores=r.uniform(size=n), ious=r.uniform(size=n)),
+    )
+    out(
+        "npz_loader",
+        "val_compressed.npz",
+        npz(True, logits=logits.astype(np.float32), type=(np.arange(n) % 4).astype(np.uint8)),
+    )
     out("npz_loader", "fortran.npz", npz(logits=np.asfortranarray(logits), type=np.arange(n) % 4))
     out("npz_loader", "big_endian.npz", npz(logits=logits.astype(">f8"), labels=(np.arange(n) % 2).astype(">i4")))
-    out("npz_loader", "narrow_ints.npz", npz(logits=logits.astype(np.float32), labels=(np.arange(n) % 3).astype(np.int8),
-                                             type=(np.arange(n) % 4).astype(np.uint16),
-                                             scores=np.ones(n, dtype=bool)))
+    out(
+        "npz_loader",
+        "narrow_ints.npz",
+        npz(
+            logits=logits.astype(np.float32),
+            labels=(np.arange(n) % 3).astype(np.int8),
+            type=(np.arange(n) % 4).astype(np.uint16),
+            scores=np.ones(n, dtype=bool),
+        ),
+    )
     out("npz_loader", "nan.npz", npz(logits=np.where(np.eye(n, d) > 0, np.nan, logits)))
     out("npz_loader", "one_row.npz", npz(logits=np.zeros((1, 1)), type=np.zeros(1, dtype=np.int64)))
     out("npz_loader", "bad_shape.npz", npz(logits=np.zeros(3)))
@@ -60,13 +73,13 @@ def npz_seeds(r: np.random.Generator) -> None:
 def json_seeds() -> None:
     seeds = {
         "train.json": '{"logits": [[1.5, -2, 3e2], [NaN, Infinity, -Infinity]], "labels": [0, 1],'
-                      ' "scores": [0.9, 0.8], "ious": [0.7, null]}',
+        ' "scores": [0.9, 0.8], "ious": [0.7, null]}',
         "val.json": '{"type": [0, 3], "logits": [[1, 2], [3, 4]], "extra": {"a": ["NaN", [1]]}}',
         "ragged.json": '{"logits": [[1, 2], [1], []], "labels": [0, 0, 0]}',
         "empty.json": '{"logits": []}',
         "null.json": '{"logits": null, "labels": [1.5, -1, 1e300]}',
         "dup.json": '{"logits": [[1]], "logits": [[2]]}',
-        "array.json": '[[[1, 2]], [0], [1], [0.5], [0.5]]',
+        "array.json": "[[[1, 2]], [0], [1], [0.5], [0.5]]",
         "strings.json": '{"logits": [[1]], "type": ["0"], "s": "\\"NaN\\\\"}',
     }
     for name, text in seeds.items():
@@ -75,6 +88,7 @@ def json_seeds() -> None:
 
 def model_seeds(r: np.random.Generator) -> None:
     tmp = os.path.join(CORPUS, "model_loader", "tmp.safetensors")
+
     def x(centre):
         return r.normal(centre, 1, (40, 3))
 

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import torch
 
-from _common import add_model_args, build_detector, read_image
 from gmmdet.export import CocoResultsWriter, coco_category_ids
+
+from _common import add_model_args, build_detector, read_image
 
 
 def main() -> int:
@@ -32,8 +33,10 @@ def main() -> int:
 
     det = build_detector(a)
     if det.known_classes != a.known:
-        print(f"--known {a.known} but {a.arch} with --num-classes {a.num_classes} has {det.known_classes} known classes",
-              file=sys.stderr)
+        print(
+            f"--known {a.known} but {a.arch} with --num-classes {a.num_classes} has {det.known_classes} known classes",
+            file=sys.stderr,
+        )
         return 2
     cats = coco_category_ids(a.gt, a.known)
     with open(a.gt) as f:

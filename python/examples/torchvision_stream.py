@@ -18,12 +18,14 @@ import time
 import numpy as np
 import torch
 
-from _common import add_model_args, build_detector, image_files, read_image
 from gmmdet import schema
-from gmmdet.ipc import VerdictSubscriber
+from gmmdet.ipc import VerdictBatch, VerdictSubscriber, configure_logging
 
-REFUSED = (schema.BATCH_DIM_MISMATCH | schema.BATCH_HEAD_MISMATCH | schema.BATCH_MALFORMED
-           | schema.BATCH_VERSION_MISMATCH)
+from _common import add_model_args, build_detector, image_files, read_image
+
+REFUSED = (
+    schema.BATCH_DIM_MISMATCH | schema.BATCH_HEAD_MISMATCH | schema.BATCH_MALFORMED | schema.BATCH_VERSION_MISMATCH
+)
 
 
 def main() -> int:
@@ -35,9 +37,12 @@ def main() -> int:
     add_model_args(p)
     a = p.parse_args()
 
+    configure_logging()  # iceoryx2: errors only (or IOX2_LOG_LEVEL)
     det = build_detector(a)
-    print(f"{a.arch}: head {'softmax' if det.head == schema.HEAD_SOFTMAX else 'sigmoid'}, "
-          f"logit_dim {det.logit_dim}, {det.known_classes} known classes", flush=True)
+    print(
+        f"{a.arch}: head {det.head.label}, logit_dim {det.logit_dim}, {det.known_classes} known classes",
+        flush=True,
+    )
     pub = det.publisher(a.service, detector_id=a.detector_id)
     sub = VerdictSubscriber(a.service)
     end = time.monotonic() + a.timeout
@@ -59,22 +64,27 @@ def main() -> int:
         with batch:
             flags = batch.verdicts["flags"]
             if batch.header.batch_flags & REFUSED:
-                print(f"frame {frame_id}: the scorer refused the batch (batch_flags {batch.header.batch_flags}): "
-                      f"is the model fitted on this detector's {det.logit_dim} logits?", file=sys.stderr)
+                print(
+                    f"frame {frame_id}: the scorer refused the batch (batch_flags {batch.header.batch_flags}): "
+                    f"is the model fitted on this detector's {det.logit_dim} logits?",
+                    file=sys.stderr,
+                )
                 return 1
             acc = int(np.count_nonzero(flags & schema.ACCEPT))
             dis = int(np.count_nonzero(flags & schema.CLASS_DISAGREES))
             inv = int(np.count_nonzero(flags & schema.INVALID_INPUT))
-        print(f"frame {frame_id} {path.name}: {len(frame)} detections, {acc} accepted, {dis} class disagreements",
-              flush=True)
-        for k, v in zip(totals, (1, len(frame), acc, dis, inv)):
+        print(
+            f"frame {frame_id} {path.name}: {len(frame)} detections, {acc} accepted, {dis} class disagreements",
+            flush=True,
+        )
+        for k, v in zip(totals, (1, len(frame), acc, dis, inv), strict=True):
             totals[k] += v
     totals["lost"] = sub.lost
     print(json.dumps(totals))
     return 0
 
 
-def _verdicts_for(sub, detector_id, frame_id, timeout):
+def _verdicts_for(sub: VerdictSubscriber, detector_id: int, frame_id: int, timeout: float) -> VerdictBatch | None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         b = sub.wait(0.05)

@@ -24,8 +24,6 @@ term stays the foreground mean.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -35,8 +33,13 @@ LAMBDA = 0.1
 _REDUCTIONS = ("mean", "sum", "none")
 
 
-def anchor_points(num_logits: int, magnitude: float = MAGNITUDE, *, device=None,
-                  dtype=torch.float32) -> Tensor:
+def anchor_points(
+    num_logits: int,
+    magnitude: float = MAGNITUDE,
+    *,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Tensor:
     """Row y is c_y: +magnitude at y, -magnitude elsewhere; shape [num_logits, num_logits]."""
     eye = torch.eye(num_logits, device=device, dtype=dtype)
     return magnitude * (2.0 * eye - 1.0)
@@ -50,9 +53,15 @@ def anchor_distances(logits: Tensor, labels: Tensor, magnitude: float = MAGNITUD
     return torch.linalg.vector_norm(logits - target, dim=1)
 
 
-def anchor_loss(logits: Tensor, labels: Tensor, *, magnitude: float = MAGNITUDE,
-                foreground: Optional[Tensor] = None, weight: Optional[Tensor] = None,
-                reduction: str = "mean") -> Tensor:
+def anchor_loss(
+    logits: Tensor,
+    labels: Tensor,
+    *,
+    magnitude: float = MAGNITUDE,
+    foreground: Tensor | None = None,
+    weight: Tensor | None = None,
+    reduction: str = "mean",
+) -> Tensor:
     """The Anchor term alone. `foreground` (bool, per row) selects the samples that get one;
     the others' labels are never read."""
     _check_reduction(reduction)
@@ -63,10 +72,17 @@ def anchor_loss(logits: Tensor, labels: Tensor, *, magnitude: float = MAGNITUDE,
     return _reduce(w * d, w.sum(), reduction)
 
 
-def softmax_anchor_loss(logits: Tensor, labels: Tensor, *, lam: float = LAMBDA,
-                        magnitude: float = MAGNITUDE, background_index: Optional[int] = -1,
-                        weight: Optional[Tensor] = None, reduction: str = "mean",
-                        avg_factor: Optional[float] = None) -> Tensor:
+def softmax_anchor_loss(
+    logits: Tensor,
+    labels: Tensor,
+    *,
+    lam: float = LAMBDA,
+    magnitude: float = MAGNITUDE,
+    background_index: int | None = -1,
+    weight: Tensor | None = None,
+    reduction: str = "mean",
+    avg_factor: float | None = None,
+) -> Tensor:
     """Cross-entropy + lam x Anchor loss for a softmax head.
 
     logits: [n, C]; labels: [n] class indices. background_index: the background column (-1 = last,
@@ -92,10 +108,18 @@ def softmax_anchor_loss(logits: Tensor, labels: Tensor, *, lam: float = LAMBDA,
     return (w * ce).sum() / cls_norm + lam * _reduce(wf * d, wf.sum(), "mean")
 
 
-def sigmoid_focal_anchor_loss(logits: Tensor, labels: Tensor, *, lam: float = LAMBDA,
-                              magnitude: float = MAGNITUDE, alpha: float = 0.25, gamma: float = 2.0,
-                              weight: Optional[Tensor] = None, reduction: str = "mean",
-                              avg_factor: Optional[float] = None) -> Tensor:
+def sigmoid_focal_anchor_loss(
+    logits: Tensor,
+    labels: Tensor,
+    *,
+    lam: float = LAMBDA,
+    magnitude: float = MAGNITUDE,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+    weight: Tensor | None = None,
+    reduction: str = "mean",
+    avg_factor: float | None = None,
+) -> Tensor:
     """Focal loss + lam x Anchor loss for a sigmoid head (RetinaNet / FCOS).
 
     logits: [n, N]; labels: [n], a class in 0..N-1 for foreground samples and N for background
@@ -127,44 +151,71 @@ def sigmoid_focal_anchor_loss(logits: Tensor, labels: Tensor, *, lam: float = LA
 class AnchorLoss(nn.Module):
     """The Anchor term alone, as a module (see `anchor_loss`)."""
 
-    def __init__(self, magnitude: float = MAGNITUDE, reduction: str = "mean"):
+    def __init__(self, magnitude: float = MAGNITUDE, reduction: str = "mean") -> None:
         super().__init__()
         _check_reduction(reduction)
         self.magnitude, self.reduction = magnitude, reduction
 
-    def forward(self, logits, labels, foreground=None, weight=None):
-        return anchor_loss(logits, labels, magnitude=self.magnitude, foreground=foreground,
-                           weight=weight, reduction=self.reduction)
+    def forward(
+        self, logits: Tensor, labels: Tensor, foreground: Tensor | None = None, weight: Tensor | None = None
+    ) -> Tensor:
+        return anchor_loss(
+            logits, labels, magnitude=self.magnitude, foreground=foreground, weight=weight, reduction=self.reduction
+        )
 
 
 class SoftmaxAnchorLoss(nn.Module):
     """Cross-entropy + lam x Anchor loss (see `softmax_anchor_loss`)."""
 
-    def __init__(self, lam: float = LAMBDA, magnitude: float = MAGNITUDE,
-                 background_index: Optional[int] = -1, reduction: str = "mean"):
+    def __init__(
+        self,
+        lam: float = LAMBDA,
+        magnitude: float = MAGNITUDE,
+        background_index: int | None = -1,
+        reduction: str = "mean",
+    ) -> None:
         super().__init__()
         _check_reduction(reduction)
         self.lam, self.magnitude, self.background_index, self.reduction = lam, magnitude, background_index, reduction
 
-    def forward(self, logits, labels, weight=None):
-        return softmax_anchor_loss(logits, labels, lam=self.lam, magnitude=self.magnitude,
-                                   background_index=self.background_index, weight=weight,
-                                   reduction=self.reduction)
+    def forward(self, logits: Tensor, labels: Tensor, weight: Tensor | None = None) -> Tensor:
+        return softmax_anchor_loss(
+            logits,
+            labels,
+            lam=self.lam,
+            magnitude=self.magnitude,
+            background_index=self.background_index,
+            weight=weight,
+            reduction=self.reduction,
+        )
 
 
 class FocalAnchorLoss(nn.Module):
     """Focal loss + lam x Anchor loss (see `sigmoid_focal_anchor_loss`)."""
 
-    def __init__(self, lam: float = LAMBDA, magnitude: float = MAGNITUDE, alpha: float = 0.25,
-                 gamma: float = 2.0, reduction: str = "mean"):
+    def __init__(
+        self,
+        lam: float = LAMBDA,
+        magnitude: float = MAGNITUDE,
+        alpha: float = 0.25,
+        gamma: float = 2.0,
+        reduction: str = "mean",
+    ) -> None:
         super().__init__()
         _check_reduction(reduction)
         self.lam, self.magnitude, self.alpha, self.gamma, self.reduction = lam, magnitude, alpha, gamma, reduction
 
-    def forward(self, logits, labels, weight=None):
-        return sigmoid_focal_anchor_loss(logits, labels, lam=self.lam, magnitude=self.magnitude,
-                                         alpha=self.alpha, gamma=self.gamma, weight=weight,
-                                         reduction=self.reduction)
+    def forward(self, logits: Tensor, labels: Tensor, weight: Tensor | None = None) -> Tensor:
+        return sigmoid_focal_anchor_loss(
+            logits,
+            labels,
+            lam=self.lam,
+            magnitude=self.magnitude,
+            alpha=self.alpha,
+            gamma=self.gamma,
+            weight=weight,
+            reduction=self.reduction,
+        )
 
 
 def _focal(x: Tensor, t: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -187,7 +238,7 @@ def _reduce(values: Tensor, norm: Tensor, reduction: str) -> Tensor:
     return torch.where(norm > 0, total / torch.where(norm > 0, norm, torch.ones_like(norm)), total * 0)
 
 
-def _weights(logits: Tensor, weight: Optional[Tensor]) -> Tensor:
+def _weights(logits: Tensor, weight: Tensor | None) -> Tensor:
     if weight is None:
         return torch.ones(logits.shape[0], device=logits.device, dtype=logits.dtype)
     if weight.shape != (logits.shape[0],):

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Optional, Sequence
+from collections.abc import Sequence
+from types import TracebackType
 
 from .frame import Frame
 
 
-def coco_category_ids(gt_json: str, known: Optional[int] = None) -> list[int]:
+def coco_category_ids(gt_json: str | os.PathLike[str], known: int | None = None) -> list[int]:
     """Category ids in the ground truth's `categories` order (gmmdet's class order), the first
     `known` of them when given."""
     with open(gt_json) as f:
@@ -35,7 +36,7 @@ class CocoResultsWriter:
     """Writes to PATH.partial and renames it to PATH on `close()`; leaving a `with` block by an
     exception removes the partial file, so PATH is only ever a complete results file."""
 
-    def __init__(self, path: str, category_ids: Sequence[int]):
+    def __init__(self, path: str | os.PathLike[str], category_ids: Sequence[int]) -> None:
         self.path, self.category_ids = str(path), list(category_ids)
         self.count = 0
         self._partial = self.path + ".partial"
@@ -49,20 +50,24 @@ class CocoResultsWriter:
             self.count += 1
 
     def close(self) -> None:
+        """Completes the file and renames it into place (again is harmless)."""
         if not self._f.closed:
             self._f.write("\n]\n")
             self._f.close()
             os.replace(self._partial, self.path)
 
     def abandon(self) -> None:
+        """Removes the partial file; PATH is left as it was."""
         if not self._f.closed:
             self._f.close()
             os.remove(self._partial)
 
-    def __enter__(self):
+    def __enter__(self) -> CocoResultsWriter:
         return self
 
-    def __exit__(self, exc_type, *exc):
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if exc_type is None:
             self.close()
         else:

@@ -1,18 +1,22 @@
 """Python clients of `gmmdet serve`, on the official iceoryx2 package and numpy.
 
-    det = DetectorPublisher("gmmdet", detector_id=1, logit_dim=16)
-    det.publish(frame_id, boxes, scores, labels, logits)      # written straight into shared memory
-    det.publish_frame(frame_id, frame)                          # a gmmdet.frame.Frame
-
-    sub = VerdictSubscriber("gmmdet")
-    batch = sub.wait(0.1)                                       # None once the timeout passed
+    configure_logging()                                   # optional: iceoryx2 logs errors only
+    sub = VerdictSubscriber("gmmdet")                     # before publishing: no history is kept
+    det = DetectorPublisher("gmmdet", detector_id=1, logit_dim=16, head=Head.SOFTMAX)
+    det.publish(frame_id, boxes, scores, labels, logits)  # written straight into shared memory
+    det.publish_frame(frame_id + 1, frame)                # or a gmmdet.frame.Frame
+    batch = sub.wait(1.0)                                 # None once the timeout passed
     if batch is not None:
-        with batch:                                             # releases the sample on exit
-            batch.verdicts["max_log_likelihood"], batch.header.frame_id, batch.per_class
+        with batch:                                       # releases the sample on exit
+            first = batch.verdicts["max_log_likelihood"].copy(), batch.header.frame_id
 
-A received batch views shared memory: use it inside the `with` block (or call `release()`), and
-never touch its arrays afterwards. Element counts come from the gmmdet headers, never from
+(tests/test_ipc.py runs this example, with and without a scorer.) A received batch views shared
+memory: use it inside the `with` block (or call `release()`), and never touch its arrays
+afterwards; copy what must outlive it. Element counts come from the gmmdet headers, never from
 `Slice.len()` (it returns bytes in iceoryx2 0.10, issue #1533).
+
+Importing this module changes nothing in the process: iceoryx2's log level is the caller's to
+set, with `configure_logging()` or iceoryx2's own functions.
 """
 
 from __future__ import annotations
@@ -24,14 +28,24 @@ import stat
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any
 
 import iceoryx2 as iox2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import schema as s
+from .frame import Frame
+from .schema import Head, HeadLike
 
-iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+__all__ = ["DetectorPublisher", "Head", "Qos", "VerdictBatch", "VerdictSubscriber", "configure_logging"]
+
+
+def configure_logging(level: iox2.LogLevel = iox2.LogLevel.Error) -> None:
+    """Sets iceoryx2's process-wide log level: from the environment variable IOX2_LOG_LEVEL when
+    it is set, else `level` (by default errors only, what gmmdet's own commands use). Nothing in
+    gmmdet calls this for you."""
+    iox2.set_log_level_from_env_or(level)
 
 
 @dataclass(frozen=True)
@@ -48,7 +62,7 @@ LOGIT_SUBSCRIBERS = 4
 VERDICT_PUBLISHERS = 2
 
 DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
-_domain = None
+_domain: tuple[Any, str | None] | None = None
 
 
 def _private_dir(path: str) -> None:
@@ -73,7 +87,8 @@ def _private_dir(path: str) -> None:
 
 def _domain_token(path: str) -> str:
     """The token in `path`, or a new one linked there whole by whichever process comes first."""
-    def read():
+
+    def read() -> str | None:
         try:
             fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
         except FileNotFoundError:
@@ -97,10 +112,13 @@ def _domain_token(path: str) -> str:
         pass
     finally:
         os.unlink(tmp)
-    return read()
+    token = read()
+    if token is None:  # linked above, by us or by whichever process came first
+        raise FileNotFoundError(f"{path}: the domain token vanished as it was made")
+    return token
 
 
-def _config():
+def _config() -> tuple[Any, str | None]:
     """The iceoryx2 configuration of gmmdet's domain: a private one per user unless
     GMMDET_IPC_DOMAIN=iceoryx2 (src/ipc/domain.rs says why and where)."""
     global _domain
@@ -125,7 +143,7 @@ def _config():
     return _domain
 
 
-def _node():
+def _node() -> Any:
     """A node in gmmdet's domain; then the domain's global_mgmt files are made 0600 (iceoryx2
     creates them writable by every user)."""
     cfg, prefix = _config()
@@ -143,7 +161,7 @@ def _node():
     return node
 
 
-def _services(node, base: str, leg: str, qos: Qos):
+def _services(node: Any, base: str, leg: str, qos: Qos) -> tuple[Any, Any]:
     name = iox2.ServiceName.new(f"{base}/{leg}")
     if leg == "logits":
         header, pubs, subs = s.LogitBatchHeader, qos.max_detectors, LOGIT_SUBSCRIBERS
@@ -172,18 +190,27 @@ def _services(node, base: str, leg: str, qos: Qos):
     return ps, ev
 
 
-def _bytes_at(address: int, nbytes: int):
+def _bytes_at(address: int, nbytes: int) -> ctypes.Array[ctypes.c_char]:
     return (ctypes.c_char * nbytes).from_address(address)
 
 
 class DetectorPublisher:
-    """Publishes one detector's frames to NAME/logits."""
+    """Publishes one detector's frames to NAME/logits. `head` takes a `Head` or its older
+    spellings (the wire value 0/1, "softmax"/"sigmoid"); the attribute `head` is a `Head`."""
 
-    def __init__(self, service: str = "gmmdet", detector_id: int = 1, logit_dim: int = 0,
-                 head: int = s.HEAD_SOFTMAX, qos: Qos = Qos()):
+    def __init__(
+        self,
+        service: str = "gmmdet",
+        detector_id: int = 1,
+        logit_dim: int = 0,
+        head: HeadLike = Head.SOFTMAX,
+        qos: Qos | None = None,
+    ) -> None:
         if logit_dim <= 0:
             raise ValueError("logit_dim must be positive")
-        self.detector_id, self.logit_dim, self.head = detector_id, logit_dim, head
+        qos = Qos() if qos is None else qos
+        self.detector_id, self.logit_dim = detector_id, logit_dim
+        self.head: Head = Head.parse(head)
         self._node = _node()
         self._ps, self._ev = _services(self._node, service, "logits", qos)
         self._publisher = (
@@ -198,7 +225,15 @@ class DetectorPublisher:
         """Scorers subscribed to the logits."""
         return self._ps.dynamic_config.number_of_subscribers
 
-    def publish(self, frame_id: int, boxes, scores, labels, logits, capture_ns: Optional[int] = None) -> int:
+    def publish(
+        self,
+        frame_id: int,
+        boxes: ArrayLike,
+        scores: ArrayLike,
+        labels: ArrayLike,
+        logits: ArrayLike,
+        capture_ns: int | None = None,
+    ) -> int:
         """One frame: boxes [n, 4], scores [n], labels [n], logits [n, D]. Returns how many
         subscribers received it."""
         logits = np.asarray(logits)
@@ -206,6 +241,7 @@ class DetectorPublisher:
         if logits.shape != (n, self.logit_dim) and not (n == 0 and logits.size == 0):
             raise ValueError(f"logits must be [n, {self.logit_dim}], got {logits.shape}")
         boxes = np.asarray(boxes, dtype=np.float32).reshape(n, 4)
+        scores, labels = np.asarray(scores), np.asarray(labels)
         if len(scores) != n or len(labels) != n:
             raise ValueError(f"{n} logit rows but {len(scores)} scores and {len(labels)} labels")
         sample = self._publisher.loan_slice_uninit(n * (s.META_WORDS + self.logit_dim))
@@ -216,7 +252,8 @@ class DetectorPublisher:
             meta["score"] = scores
             meta["label"] = labels
             np.frombuffer(mem, dtype="<f4", count=n * self.logit_dim, offset=4 * s.META_WORDS * n).reshape(
-                n, self.logit_dim)[:] = logits
+                n, self.logit_dim
+            )[:] = logits
             del meta, mem  # no view may outlive the loan
         h = sample.user_header().contents
         h.schema_version = s.SCHEMA_VERSION
@@ -232,52 +269,60 @@ class DetectorPublisher:
         self._notifier.notify()
         return heard
 
-    def publish_frame(self, frame_id: int, frame, capture_ns: Optional[int] = None) -> int:
+    def publish_frame(self, frame_id: int, frame: Frame, capture_ns: int | None = None) -> int:
         """A `gmmdet.frame.Frame` (e.g. from `LogitDetector.frame`); its head must be this
         publisher's."""
         if frame.head != self.head:
-            raise ValueError(f"frame head {frame.head} but the publisher was made for head {self.head}")
+            raise ValueError(
+                f"frame head {frame.head} ({frame.head.label}) but the publisher was made for head "
+                f"{self.head} ({self.head.label})"
+            )
         return self.publish(frame_id, frame.boxes, frame.scores, frame.labels, frame.logits, capture_ns)
 
 
 class VerdictBatch:
     """A received verdict batch: numpy views of the shared memory, valid until `release()`."""
 
-    def __init__(self, sample, header: s.VerdictBatchHeader):
+    verdicts: np.ndarray  # [n] of VERDICT_DTYPE; None once released
+    per_class: np.ndarray | None  # [n, num_classes] float32 when the scorer sends them
+
+    def __init__(self, sample: Any, header: s.VerdictBatchHeader) -> None:
         self._sample = sample
         self.header = header  # a copy, safe after release
         n, c = header.num_detections, header.num_classes
         mem = _bytes_at(sample.payload_ptr, 4 * n * (s.VERDICT_WORDS + c)) if n else b""
         self.verdicts = np.frombuffer(mem, dtype=s.VERDICT_DTYPE, count=n)
-        self.per_class = (np.frombuffer(mem, dtype="<f4", count=n * c, offset=4 * s.VERDICT_WORDS * n).reshape(n, c)
-                          if c else None)
+        self.per_class = (
+            np.frombuffer(mem, dtype="<f4", count=n * c, offset=4 * s.VERDICT_WORDS * n).reshape(n, c) if c else None
+        )
 
     @property
     def accept(self) -> np.ndarray:
+        """[n] bool: the ACCEPT flag of each verdict."""
         return (self.verdicts["flags"] & s.ACCEPT) != 0
 
     def release(self) -> None:
         """Returns the sample to iceoryx2; the arrays must not be used afterwards."""
         if self._sample is not None:
-            self.verdicts = self.per_class = None
+            self.verdicts = self.per_class = None  # type: ignore[assignment]
             self._sample.delete()
             self._sample = None
 
-    def __enter__(self):
+    def __enter__(self) -> VerdictBatch:
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         self.release()
 
 
-class _Lru(OrderedDict):
+class _Lru(OrderedDict[int, int]):
     """A dict of at most `size` entries that forgets the least recently used one."""
 
-    def __init__(self, size: int):
+    def __init__(self, size: int) -> None:
         super().__init__()
         self.size = size
 
-    def touch(self, key, value):
+    def touch(self, key: int, value: int) -> None:
         self[key] = value
         self.move_to_end(key)
         if len(self) > self.size:
@@ -293,7 +338,8 @@ class VerdictSubscriber:
     DETECTORS = 1024
     SCORERS = 4
 
-    def __init__(self, service: str = "gmmdet", qos: Qos = Qos()):
+    def __init__(self, service: str = "gmmdet", qos: Qos | None = None) -> None:
+        qos = Qos() if qos is None else qos
         self._node = _node()
         self._ps, self._ev = _services(self._node, service, "verdicts", qos)
         self._subscriber = self._ps.subscriber_builder().buffer_size(qos.buffer).create()
@@ -307,9 +353,12 @@ class VerdictSubscriber:
         self.rejected_batches = 0
 
     def scorers(self) -> int:
+        """Scorers publishing verdicts on this service."""
         return self._ps.dynamic_config.number_of_publishers
 
-    def receive(self) -> Optional[VerdictBatch]:
+    def receive(self) -> VerdictBatch | None:
+        """The next batch if one is waiting, else None (never blocks); malformed batches are
+        dropped and counted in `rejected_batches`."""
         while True:
             sample = self._subscriber.receive()
             if sample is None:
@@ -343,7 +392,7 @@ class VerdictSubscriber:
                 self.lost += frame - last - 1
         self._frames.touch(detector, frame)
 
-    def wait(self, timeout_s: float) -> Optional[VerdictBatch]:
+    def wait(self, timeout_s: float) -> VerdictBatch | None:
         """The next batch, sleeping on the verdict event service; None only once `timeout_s`
         has passed (a notification whose sample was already taken does not end the wait)."""
         end = time.monotonic() + timeout_s

@@ -7,6 +7,9 @@ Tensors, per known class ``i`` that has a GMM (all float64):
 The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match. Under the key
 "gmmdet.sha256", the content hash (``content_hash``; README, "The model file"), written by
 ``save_sklearn`` and verified by ``load``.
+
+The metadata's ``"head"`` is "softmax" or "sigmoid" in the file; ``load`` returns it as a
+`gmmdet.schema.Head`, and ``save_sklearn`` takes a `Head` or either name.
 """
 
 from __future__ import annotations
@@ -14,18 +17,28 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
-from typing import Mapping, Optional, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol, TypedDict
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from numpy.typing import ArrayLike
 from safetensors import safe_open
+from safetensors.numpy import load_file, save_file
+
+from .schema import Head, HeadLike
 
 FORMAT_VERSION = 1
 META_KEY = "gmmdet"
 HASH_KEY = "gmmdet.sha256"
 # numpy dtype -> safetensors dtype name, as the hash spells it.
-_DTYPE_NAMES = {np.dtype(np.float64): "F64", np.dtype(np.float32): "F32", np.dtype(np.int64): "I64",
-                np.dtype(np.int32): "I32", np.dtype(np.uint8): "U8", np.dtype(np.bool_): "BOOL"}
+_DTYPE_NAMES = {
+    np.dtype(np.float64): "F64",
+    np.dtype(np.float32): "F32",
+    np.dtype(np.int64): "I64",
+    np.dtype(np.int32): "I32",
+    np.dtype(np.uint8): "U8",
+    np.dtype(np.bool_): "BOOL",
+}
 
 
 def content_hash(meta_json: str, tensors: Mapping[str, np.ndarray]) -> str:
@@ -49,37 +62,56 @@ def content_hash(meta_json: str, tensors: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _known_classes(head: str, dim: int) -> int:
-    if head == "softmax":
-        return dim - 1
-    if head == "sigmoid":
-        return dim
-    raise ValueError(f"head must be 'softmax' or 'sigmoid', got {head!r}")
+class FittedGaussianMixture(Protocol):
+    """What ``save_sklearn`` reads of a fitted scikit-learn ``GaussianMixture``."""
+
+    weights_: np.ndarray
+    means_: np.ndarray
+    precisions_cholesky_: np.ndarray
+    covariance_type: str
+
+
+class Gmm(TypedDict):
+    """One class's mixture as ``load`` returns it (float64 arrays, shapes as above)."""
+
+    weights: np.ndarray
+    means: np.ndarray
+    precisions_cholesky: np.ndarray
+
+
+class Model(TypedDict):
+    """What ``load`` returns: the metadata (ModelMeta, ``"head"`` as a `Head`) and one entry
+    per known class, None for a class without a GMM."""
+
+    meta: dict[str, Any]
+    gmms: list[Gmm | None]
 
 
 def save_sklearn(
     path: str,
-    gmms: Sequence[Optional[object]],
-    head: str = "softmax",
-    class_names: Optional[Sequence[str]] = None,
-    threshold: Optional[float] = None,
+    gmms: Sequence[FittedGaussianMixture | None],
+    head: HeadLike = Head.SOFTMAX,
+    class_names: Sequence[str] | None = None,
+    threshold: float | None = None,
 ) -> None:
     """Write one fitted ``GaussianMixture(covariance_type='full')`` per known class (None for a
-    class without a GMM, as the authors' code leaves them) to a gmmdet model file."""
+    class without a GMM, as the authors' code leaves them) to a gmmdet model file. `head` is a
+    `Head`, or its name "softmax" / "sigmoid" (the older spelling, still taken)."""
+    head = Head.parse(head)
     fitted = [g for g in gmms if g is not None]
     if not fitted:
         raise ValueError("no class has a GMM")
     dim = int(fitted[0].means_.shape[1])
-    n = _known_classes(head, dim)
+    n = head.known_classes(dim)
     if len(gmms) != n:
-        raise ValueError(f"a {head} head with logit dimension {dim} has {n} known classes, got {len(gmms)} GMMs")
+        raise ValueError(f"a {head.label} head with logit dimension {dim} has {n} known classes, got {len(gmms)} GMMs")
     if class_names is not None and len(class_names) != n:
         raise ValueError(f"{len(class_names)} class names for {n} classes")
-    tensors = {}
-    classes = []
-    ks = set()
+    tensors: dict[str, np.ndarray] = {}
+    classes: list[dict[str, Any]] = []
+    ks: set[int] = set()
     for i, g in enumerate(gmms):
-        info = {"has_gmm": g is not None}
+        info: dict[str, Any] = {"has_gmm": g is not None}
         if class_names is not None:
             info["name"] = str(class_names[i])
         classes.append(info)
@@ -102,7 +134,7 @@ def save_sklearn(
 
     meta = {
         "format_version": FORMAT_VERSION,
-        "head": head,
+        "head": head.label,
         "dim": dim,
         "num_classes": n,
         "classes": classes,
@@ -114,8 +146,9 @@ def save_sklearn(
     save_file(tensors, path, metadata={META_KEY: meta_json, HASH_KEY: content_hash(meta_json, tensors)})
 
 
-def load(path: str) -> dict:
-    """Read a model file: ``{"meta": dict, "gmms": [None | {"weights", "means", "precisions_cholesky"}]}``."""
+def load(path: str) -> Model:
+    """Read a model file: ``{"meta": dict, "gmms": [None | {"weights", "means", "precisions_cholesky"}]}``,
+    with ``meta["head"]`` a `Head`."""
     with safe_open(path, framework="numpy") as f:
         metadata = f.metadata() or {}
     raw = metadata.get(META_KEY)
@@ -129,24 +162,37 @@ def load(path: str) -> dict:
     stored = metadata.get(HASH_KEY)
     if stored is None:
         # Files written before the hash existed; `gmmdet rehash` adds one.
-        warnings.warn(f"{path}: model has no content hash, so corruption cannot be detected; "
-                      "`gmmdet rehash` adds one", stacklevel=2)
+        warnings.warn(
+            f"{path}: model has no content hash, so corruption cannot be detected; `gmmdet rehash` adds one",
+            stacklevel=2,
+        )
     elif stored != (computed := content_hash(raw, t)):
-        raise ValueError(f"{path}: corrupt model: its content hashes to sha256 {computed}, "
-                         f"but the file records {stored!r}")
+        raise ValueError(
+            f"{path}: corrupt model: its content hashes to sha256 {computed}, but the file records {stored!r}"
+        )
     meta = json.loads(raw)
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: format version {meta.get('format_version')} != {FORMAT_VERSION}")
-    gmms = []
+    try:
+        meta["head"] = Head.parse(meta.get("head"))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: invalid model: {e}") from None
+    gmms: list[Gmm | None] = []
     for i, c in enumerate(meta["classes"]):
         if not c["has_gmm"]:
             gmms.append(None)
             continue
-        gmms.append({key: t[f"class_{i}.{key}"] for key in ("weights", "means", "precisions_cholesky")})
+        gmms.append(
+            Gmm(
+                weights=t[f"class_{i}.weights"],
+                means=t[f"class_{i}.means"],
+                precisions_cholesky=t[f"class_{i}.precisions_cholesky"],
+            )
+        )
     return {"meta": meta, "gmms": gmms}
 
 
-def score_samples(model: dict, x: np.ndarray) -> np.ndarray:
+def score_samples(model: Model, x: ArrayLike) -> np.ndarray:
     """Per-class log-likelihoods ``[n, num_classes]`` in float64 (-inf where a class has no GMM),
     computed like scikit-learn's ``score_samples``."""
     x = np.asarray(x, dtype=np.float64)

@@ -3,14 +3,69 @@
 tests/ipc_schema.rs checks these against the Rust types and the C header.
 """
 
+from __future__ import annotations
+
 import ctypes
+import enum
+from typing import Any, Final
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Final = 1
 
-HEAD_SOFTMAX = 0
-HEAD_SIGMOID = 1
+
+class Head(enum.IntEnum):
+    """A detector's classification head: its value is `LogitBatchHeader.head` on the wire
+    (SCHEMA.md), its lower-case name the model file's ``"head"`` metadata.
+
+    N known classes: a softmax head's logit vector is the N known-class logits then the
+    background logit (D = N + 1, background last), a sigmoid head's the N logits (D = N).
+    """
+
+    SOFTMAX = 0
+    SIGMOID = 1
+
+    # The wire value, on every Python version (3.10's IntEnum would print "Head.SOFTMAX").
+    __str__ = int.__repr__
+    __format__ = int.__format__
+
+    @classmethod
+    def parse(cls, value: HeadLike) -> Head:
+        """A `Head` from a `Head`, its wire value (0, 1) or its name ("softmax", "sigmoid", any
+        case): the spellings gmmdet's public API has taken."""
+        if isinstance(value, str):
+            try:
+                return cls[value.upper()]
+            except KeyError:
+                raise ValueError(f"head must be 'softmax' or 'sigmoid', got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"head must be a Head, 0, 1, 'softmax' or 'sigmoid', got {value!r}")
+        try:
+            return cls(value)
+        except ValueError:
+            raise ValueError(f"head must be 0 (softmax) or 1 (sigmoid), got {value}") from None
+
+    @property
+    def label(self) -> str:
+        """The name a model file records: "softmax" or "sigmoid"."""
+        return self.name.lower()
+
+    def known_classes(self, logit_dim: int) -> int:
+        """N for a logit vector of `logit_dim` values."""
+        return logit_dim - 1 if self is Head.SOFTMAX else logit_dim
+
+    def logit_dim(self, known_classes: int) -> int:
+        """D for `known_classes` known classes."""
+        return known_classes + 1 if self is Head.SOFTMAX else known_classes
+
+
+HeadLike = Head | int | str
+"""What a public argument ``head`` takes: a `Head`, or its older spellings (the wire value, the
+model file's name)."""
+
+# The wire constants under their C and Rust names (the same values as `Head`).
+HEAD_SOFTMAX: Final = Head.SOFTMAX
+HEAD_SIGMOID: Final = Head.SIGMOID
 
 ACCEPT = 1
 INVALID_INPUT = 2
@@ -99,15 +154,17 @@ class VerdictBatchHeader(ctypes.Structure):
         return "gmmdet::VerdictBatchHeader"
 
 
-def _dtype(struct):
+def _dtype(struct: Any) -> np.dtype:
     """The numpy structured dtype with the same fields and offsets as a ctypes record."""
     kinds = {ctypes.c_float: "<f4", ctypes.c_uint32: "<u4", ctypes.c_uint64: "<u8"}
-    return np.dtype({
-        "names": [n for n, _ in struct._fields_],
-        "formats": [kinds[t] for _, t in struct._fields_],
-        "offsets": [getattr(struct, n).offset for n, _ in struct._fields_],
-        "itemsize": ctypes.sizeof(struct),
-    })
+    return np.dtype(
+        {
+            "names": [n for n, _ in struct._fields_],
+            "formats": [kinds[t] for _, t in struct._fields_],
+            "offsets": [getattr(struct, n).offset for n, _ in struct._fields_],
+            "itemsize": ctypes.sizeof(struct),
+        }
+    )
 
 
 DETECTION_META_DTYPE = _dtype(DetectionMeta)

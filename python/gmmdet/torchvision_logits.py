@@ -27,7 +27,8 @@ num_classes = N).
 
 from __future__ import annotations
 
-from typing import Optional
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -36,14 +37,19 @@ from torchvision.models.detection import FCOS, RetinaNet
 from torchvision.models.detection.generalized_rcnn import GeneralizedRCNN
 from torchvision.ops import boxes as box_ops
 
-from . import schema
 from .frame import Frame
+from .schema import Head
+
+if TYPE_CHECKING:
+    from .ipc import DetectorPublisher
 
 RCNN, RETINANET, FCOS_KIND = "rcnn", "retinanet", "fcos"
 
 
 class LogitDetector(nn.Module):
-    def __init__(self, model: nn.Module, background_index: Optional[int] = 0):
+    """A torchvision detection model whose outputs carry each detection's logits (see above)."""
+
+    def __init__(self, model: nn.Module, background_index: int | None = 0) -> None:
         super().__init__()
         if isinstance(model, GeneralizedRCNN):
             self.kind, self.num_logits = RCNN, model.roi_heads.box_predictor.cls_score.out_features
@@ -60,20 +66,23 @@ class LogitDetector(nn.Module):
         self.model, self.background_index = model, background_index
 
     @property
-    def head(self) -> int:
-        return schema.HEAD_SOFTMAX if self.kind == RCNN else schema.HEAD_SIGMOID
+    def head(self) -> Head:
+        """Softmax for the Faster R-CNN family, sigmoid for RetinaNet and FCOS."""
+        return Head.SOFTMAX if self.kind == RCNN else Head.SIGMOID
 
     @property
     def logit_dim(self) -> int:
         """D of the frames `frame()` makes: what the gmmdet model must be fitted on."""
-        drop = self.head == schema.HEAD_SIGMOID and self.background_index is not None
+        drop = self.head is Head.SIGMOID and self.background_index is not None
         return self.num_logits - (1 if drop else 0)
 
     @property
     def known_classes(self) -> int:
+        """N: the model's classes less its background column, when it has one."""
         return self.num_logits - (0 if self.background_index is None else 1)
 
-    def forward(self, images, targets=None):
+    def forward(self, images: list[Tensor], targets: object = None) -> list[dict[str, Tensor]]:
+        """The model's own output on `images`, with "logits" (and FCOS's "centerness") added."""
         if self.model.training:
             raise RuntimeError("LogitDetector is for inference: call .eval() (train the plain model)")
         if targets is not None:
@@ -89,7 +98,7 @@ class LogitDetector(nn.Module):
         with _instance_override(self.model, "postprocess_detections", _dense_postprocess(self.model, self.kind)):
             return self.model(images)
 
-    def expected_scores(self, output: dict) -> Tensor:
+    def expected_scores(self, output: dict[str, Tensor]) -> Tensor:
         """The scores the head computes from the returned logits (equal to output["scores"])."""
         logits, labels = output["logits"], output["labels"]
         if self.kind == RCNN:
@@ -99,7 +108,7 @@ class LogitDetector(nn.Module):
             p = torch.sqrt(p * torch.sigmoid(output["centerness"]))
         return p
 
-    def frame(self, output: dict) -> Frame:
+    def frame(self, output: dict[str, Tensor]) -> Frame:
         """One image's output in gmmdet's layout (numpy, float32)."""
         logits = output["logits"].detach().float().cpu()
         labels = output["labels"].detach().cpu()
@@ -110,54 +119,73 @@ class LogitDetector(nn.Module):
             # A sigmoid head's background column is never trained positive, but a low score
             # threshold can still let it through: such a detection is no known-class detection.
             known_rows = labels != bg
-            boxes, scores, labels, logits = boxes[known_rows], scores[known_rows], labels[known_rows], logits[known_rows]
+            boxes, scores, labels, logits = (
+                boxes[known_rows],
+                scores[known_rows],
+                labels[known_rows],
+                logits[known_rows],
+            )
             known = [i for i in range(self.num_logits) if i != bg]
-            cols = known + [bg] if self.head == schema.HEAD_SOFTMAX else known
+            cols = [*known, bg] if self.head is Head.SOFTMAX else known
             logits = logits[:, cols]
             labels = labels - (labels > bg).long()
-        return Frame(boxes=boxes.numpy(), scores=scores.numpy(), labels=labels.numpy(),
-                     logits=logits.numpy(), head=self.head)
+        return Frame(
+            boxes=boxes.numpy(), scores=scores.numpy(), labels=labels.numpy(), logits=logits.numpy(), head=self.head
+        )
 
-    def publisher(self, service: str = "gmmdet", detector_id: int = 1, **kwargs):
+    def publisher(self, service: str = "gmmdet", detector_id: int = 1, **kwargs: Any) -> DetectorPublisher:
         """A `gmmdet.ipc.DetectorPublisher` with this detector's logit_dim and head."""
         from .ipc import DetectorPublisher
 
-        return DetectorPublisher(service, detector_id=detector_id, logit_dim=self.logit_dim,
-                                 head=self.head, **kwargs)
+        return DetectorPublisher(service, detector_id=detector_id, logit_dim=self.logit_dim, head=self.head, **kwargs)
 
 
 class _instance_override:
     """Sets obj.name for a `with` block, restoring what was there (usually the class's method)."""
 
-    def __init__(self, obj, name, value):
+    def __init__(self, obj: object, name: str, value: object) -> None:
         self.obj, self.name, self.value = obj, name, value
 
-    def __enter__(self):
+    def __enter__(self) -> None:
         self.had = self.name in vars(self.obj)
         self.old = vars(self.obj).get(self.name)
         setattr(self.obj, self.name, self.value)
 
-    def __exit__(self, *exc):
+    def __exit__(self, *exc: object) -> None:
         if self.had:
             setattr(self.obj, self.name, self.old)
         else:
             delattr(self.obj, self.name)
 
 
-def _rcnn_postprocess(heads, stash: list):
+_RcnnPostprocess = Callable[
+    [Tensor, Tensor, list[Tensor], list[tuple[int, int]]], tuple[list[Tensor], list[Tensor], list[Tensor]]
+]
+_DensePostprocess = Callable[
+    [dict[str, list[Tensor]], list[list[Tensor]], list[tuple[int, int]]], list[dict[str, Tensor]]
+]
+
+
+def _rcnn_postprocess(heads: Any, stash: list[Tensor]) -> _RcnnPostprocess:
     """torchvision's RoIHeads.postprocess_detections, step for step, carrying each candidate's
     proposal row so the kept detections' logits can be picked out."""
 
-    def postprocess(class_logits, box_regression, proposals, image_shapes):
+    def postprocess(
+        class_logits: Tensor, box_regression: Tensor, proposals: list[Tensor], image_shapes: list[tuple[int, int]]
+    ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
         device = class_logits.device
         num_classes = class_logits.shape[-1]
         boxes_per_image = [p.shape[0] for p in proposals]
         pred_boxes = heads.box_coder.decode(box_regression, proposals)
         pred_scores = F.softmax(class_logits, -1)
         all_boxes, all_scores, all_labels = [], [], []
-        for boxes, scores, logits, image_shape in zip(pred_boxes.split(boxes_per_image, 0),
-                                                      pred_scores.split(boxes_per_image, 0),
-                                                      class_logits.split(boxes_per_image, 0), image_shapes):
+        for boxes, scores, logits, image_shape in zip(
+            pred_boxes.split(boxes_per_image, 0),
+            pred_scores.split(boxes_per_image, 0),
+            class_logits.split(boxes_per_image, 0),
+            image_shapes,
+            strict=True,
+        ):
             boxes = box_ops.clip_boxes_to_image(boxes, image_shape)
             labels = torch.arange(num_classes, device=device).view(1, -1).expand_as(scores)
             rows = torch.arange(scores.shape[0], device=device).view(-1, 1).expand_as(scores)
@@ -178,19 +206,23 @@ def _rcnn_postprocess(heads, stash: list):
     return postprocess
 
 
-def _dense_postprocess(model, kind: str):
+def _dense_postprocess(model: Any, kind: str) -> _DensePostprocess:
     """RetinaNet's / FCOS's postprocess_detections, step for step, carrying each candidate's
     anchor so the kept detections' logits (and FCOS's centre-ness) can be picked out."""
 
-    def postprocess(head_outputs, anchors, image_shapes):
+    def postprocess(
+        head_outputs: dict[str, list[Tensor]], anchors: list[list[Tensor]], image_shapes: list[tuple[int, int]]
+    ) -> list[dict[str, Tensor]]:
         detections = []
         for index in range(len(image_shapes)):
             per_level = zip(
                 [br[index] for br in head_outputs["bbox_regression"]],
                 [cl[index] for cl in head_outputs["cls_logits"]],
-                [bc[index] for bc in head_outputs["bbox_ctrness"]] if kind == FCOS_KIND
+                [bc[index] for bc in head_outputs["bbox_ctrness"]]
+                if kind == FCOS_KIND
                 else [None] * len(anchors[index]),
                 anchors[index],
+                strict=True,
             )
             image_boxes, image_scores, image_labels, image_logits, image_ctr = [], [], [], [], []
             for box_regression, logits, ctrness, level_anchors in per_level:

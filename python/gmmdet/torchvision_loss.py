@@ -14,30 +14,39 @@ block runs, and is undone when it ends (also on an exception).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
+from torch import Tensor
 from torchvision.models.detection import roi_heads
 
 from .anchor_loss import LAMBDA, MAGNITUDE, softmax_anchor_loss
 
+FastRcnnLoss = Callable[[Tensor, Tensor, list[Tensor], list[Tensor]], tuple[Tensor, Tensor]]
 
-def make_fastrcnn_loss(lam: float = LAMBDA, magnitude: float = MAGNITUDE, original=None):
+
+def make_fastrcnn_loss(
+    lam: float = LAMBDA, magnitude: float = MAGNITUDE, original: FastRcnnLoss | None = None
+) -> FastRcnnLoss:
     """A function with `fastrcnn_loss`'s signature and return value, Anchor term added."""
     original = original or roi_heads.fastrcnn_loss
 
-    def fastrcnn_loss(class_logits, box_regression, labels, regression_targets):
+    def fastrcnn_loss(
+        class_logits: Tensor, box_regression: Tensor, labels: list[Tensor], regression_targets: list[Tensor]
+    ) -> tuple[Tensor, Tensor]:
         _, box_loss = original(class_logits, box_regression, labels, regression_targets)
-        cls = softmax_anchor_loss(class_logits, torch.cat(labels, dim=0), lam=lam,
-                                  magnitude=magnitude, background_index=0)
+        cls = softmax_anchor_loss(
+            class_logits, torch.cat(labels, dim=0), lam=lam, magnitude=magnitude, background_index=0
+        )
         return cls, box_loss
 
-    fastrcnn_loss.original = original
+    fastrcnn_loss.original = original  # type: ignore[attr-defined]
     return fastrcnn_loss
 
 
 @contextmanager
-def fastrcnn_anchor_loss(lam: float = LAMBDA, magnitude: float = MAGNITUDE):
+def fastrcnn_anchor_loss(lam: float = LAMBDA, magnitude: float = MAGNITUDE) -> Iterator[None]:
     """Within the block, torchvision's Faster R-CNN family trains with CE + lam x Anchor loss."""
     original = roi_heads.fastrcnn_loss
     roi_heads.fastrcnn_loss = make_fastrcnn_loss(lam, magnitude, original)

@@ -15,11 +15,12 @@ A, LAM = 5.0, 0.1
 
 # ---- numpy reference: written from REFERENCE.md and torchvision's focal-loss formula ----
 
+
 def np_anchor_dist(x, y, a=A):
     c = np.full_like(x, -a)
     c[np.arange(len(y)), y] = a
     diff = x - c
-    return np.sqrt((diff ** 2).sum(1)), diff
+    return np.sqrt((diff**2).sum(1)), diff
 
 
 def np_softmax_anchor(x, y, w, fg, lam=LAM, a=A):
@@ -78,6 +79,7 @@ def batch(seed, n=40, c=6, bg=True):
 
 
 # ---- softmax heads ----
+
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_softmax_value_and_gradient_match_numpy(seed):
@@ -148,6 +150,7 @@ def test_mmdet_avg_factor_divides_the_classification_part_only():
 
 # ---- sigmoid heads ----
 
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_focal_value_and_gradient_match_numpy(seed):
     rng = np.random.default_rng(seed)
@@ -183,6 +186,7 @@ def test_focal_refuses_labels_out_of_range():
 
 # ---- both ----
 
+
 def test_gradcheck():
     x, y, w = batch(9, n=8, c=4)
     xt = torch.tensor(x, requires_grad=True)
@@ -197,13 +201,18 @@ def test_modules_equal_functional_forms():
     x, y, w = batch(10)
     xt, yt, wt = torch.tensor(x), torch.tensor(y), torch.tensor(w)
     for red in ("mean", "sum", "none"):
-        assert torch.equal(al.SoftmaxAnchorLoss(lam=0.05, reduction=red)(xt, yt, wt),
-                           al.softmax_anchor_loss(xt, yt, lam=0.05, weight=wt, reduction=red))
+        assert torch.equal(
+            al.SoftmaxAnchorLoss(lam=0.05, reduction=red)(xt, yt, wt),
+            al.softmax_anchor_loss(xt, yt, lam=0.05, weight=wt, reduction=red),
+        )
         yf = torch.where(yt == 5, 6, yt)
-        assert torch.equal(al.FocalAnchorLoss(magnitude=3.0, reduction=red)(xt, yf, wt),
-                           al.sigmoid_focal_anchor_loss(xt, yf, magnitude=3.0, weight=wt, reduction=red))
-        assert torch.equal(al.AnchorLoss(reduction=red)(xt, yt, None, wt),
-                           al.anchor_loss(xt, yt, weight=wt, reduction=red))
+        assert torch.equal(
+            al.FocalAnchorLoss(magnitude=3.0, reduction=red)(xt, yf, wt),
+            al.sigmoid_focal_anchor_loss(xt, yf, magnitude=3.0, weight=wt, reduction=red),
+        )
+        assert torch.equal(
+            al.AnchorLoss(reduction=red)(xt, yt, None, wt), al.anchor_loss(xt, yt, weight=wt, reduction=red)
+        )
 
 
 def test_anchor_points_and_distances():
@@ -221,8 +230,14 @@ def test_no_device_is_assumed():
     assert al.softmax_anchor_loss(x, y, weight=w).device.type == "meta"
     assert al.anchor_loss(x, y, weight=w).device.type == "meta"
     # ... and the dtype is the logits' own
-    assert al.softmax_anchor_loss(torch.zeros(3, 4, dtype=torch.float16).float(), torch.tensor([0, 1, 3])).dtype == torch.float32
-    assert al.sigmoid_focal_anchor_loss(torch.zeros(3, 4, dtype=torch.float64), torch.tensor([0, 4, 3])).dtype == torch.float64
+    assert (
+        al.softmax_anchor_loss(torch.zeros(3, 4, dtype=torch.float16).float(), torch.tensor([0, 1, 3])).dtype
+        == torch.float32
+    )
+    assert (
+        al.sigmoid_focal_anchor_loss(torch.zeros(3, 4, dtype=torch.float64), torch.tensor([0, 4, 3])).dtype
+        == torch.float64
+    )
 
 
 def test_bad_arguments_are_refused():
@@ -236,17 +251,21 @@ def test_bad_arguments_are_refused():
 
 # ---- torchvision's Faster R-CNN ----
 
+
 def test_torchvision_fastrcnn_drop_in():
     from torchvision.models.detection import fasterrcnn_mobilenet_v3_large_fpn, roi_heads
 
     from gmmdet.torchvision_loss import fastrcnn_anchor_loss
 
     torch.manual_seed(0)
-    model = fasterrcnn_mobilenet_v3_large_fpn(weights=None, weights_backbone=None, num_classes=4,
-                                              min_size=160, max_size=160).train()
+    model = fasterrcnn_mobilenet_v3_large_fpn(
+        weights=None, weights_backbone=None, num_classes=4, min_size=160, max_size=160
+    ).train()
     images = [torch.rand(3, 160, 160), torch.rand(3, 120, 160)]
-    targets = [{"boxes": torch.tensor([[10.0, 10, 80, 90], [50, 40, 150, 150]]), "labels": torch.tensor([1, 3])},
-               {"boxes": torch.tensor([[20.0, 30, 100, 110]]), "labels": torch.tensor([2])}]
+    targets = [
+        {"boxes": torch.tensor([[10.0, 10, 80, 90], [50, 40, 150, 150]]), "labels": torch.tensor([1, 3])},
+        {"boxes": torch.tensor([[20.0, 30, 100, 110]]), "labels": torch.tensor([2])},
+    ]
     seen = {}
     original = roi_heads.fastrcnn_loss
 
@@ -286,6 +305,7 @@ def test_torchvision_fastrcnn_drop_in_restores_on_error():
 
 
 # ---- mmdetection's registry ----
+
 
 class StandInRegistry:
     """The part of mmengine's / mmcv's Registry that registration uses."""
@@ -329,7 +349,8 @@ def test_mmdet_registration_and_loss_call(monkeypatch):
     focal = registry.build(dict(type="FocalAnchorLoss", lam=0.05, gamma=2.0, alpha=0.25))
     yf = torch.where(yt == 5, 6, yt)
     assert focal(xt, yf, wt, avg_factor=9.0).item() == pytest.approx(
-        al.sigmoid_focal_anchor_loss(xt, yf, lam=0.05, weight=wt, avg_factor=9.0).item())
+        al.sigmoid_focal_anchor_loss(xt, yf, lam=0.05, weight=wt, avg_factor=9.0).item()
+    )
     with pytest.raises(ValueError, match="class_weight"):
         registry.build(dict(type="CrossEntropyAnchorLoss", class_weight=[1.0, 2.0]))
 

@@ -30,8 +30,9 @@ def train(x, y, lam, epochs=60, seed=0):
 def test_anchor_loss_clusters_known_logits_at_comparable_accuracy():
     torch.use_deterministic_algorithms(True)
     digits = load_digits()
-    x_tr, x_te, y_tr, y_te = train_test_split(digits.data / 16.0, digits.target, test_size=0.3,
-                                              random_state=0, stratify=digits.target)
+    x_tr, x_te, y_tr, y_te = train_test_split(
+        digits.data / 16.0, digits.target, test_size=0.3, random_state=0, stratify=digits.target
+    )
     x_tr, x_te = torch.tensor(x_tr, dtype=torch.float32), torch.tensor(x_te, dtype=torch.float32)
     y_tr, y_te = torch.tensor(y_tr), torch.tensor(y_te)
     results = {}
@@ -42,8 +43,10 @@ def test_anchor_loss_clusters_known_logits_at_comparable_accuracy():
         correct = logits.argmax(1) == y_te
         dist = anchor_distances(logits[correct], y_te[correct]).numpy()
         results[name] = (correct.float().mean().item(), float(np.median(dist)), float(dist.mean()))
-        print(f"{name:28s} test accuracy {results[name][0]:.4f}  distance to anchor: "
-              f"median {results[name][1]:.2f}, mean {results[name][2]:.2f}")
+        print(
+            f"{name:28s} test accuracy {results[name][0]:.4f}  distance to anchor: "
+            f"median {results[name][1]:.2f}, mean {results[name][2]:.2f}"
+        )
     (acc_ce, med_ce, mean_ce), (acc_a, med_a, mean_a) = results.values()
     assert acc_a >= acc_ce - 0.02, "the Anchor term must not cost accuracy"
     assert acc_a > 0.9

@@ -10,15 +10,31 @@ from gmmdet.frame import Frame
 
 
 def frame():
-    return Frame(boxes=[[10, 20, 40, 80], [0, 0, 5, 5]], scores=[0.9, 0.4], labels=[2, 0],
-                 logits=[[1.5, -2.0, 3.25, 0.0], [4.0, 0.5, -1.0, 2.0]])
+    return Frame(
+        boxes=[[10, 20, 40, 80], [0, 0, 5, 5]],
+        scores=[0.9, 0.4],
+        labels=[2, 0],
+        logits=[[1.5, -2.0, 3.25, 0.0], [4.0, 0.5, -1.0, 2.0]],
+    )
 
 
 def test_frame_to_coco_results():
     out = frame().to_coco_results(7, [3, 5, 9])
     assert out == [
-        {"image_id": 7, "category_id": 9, "bbox": [10.0, 20.0, 30.0, 60.0], "score": pytest.approx(0.9), "logits": [1.5, -2.0, 3.25, 0.0]},
-        {"image_id": 7, "category_id": 3, "bbox": [0.0, 0.0, 5.0, 5.0], "score": pytest.approx(0.4), "logits": [4.0, 0.5, -1.0, 2.0]},
+        {
+            "image_id": 7,
+            "category_id": 9,
+            "bbox": [10.0, 20.0, 30.0, 60.0],
+            "score": pytest.approx(0.9),
+            "logits": [1.5, -2.0, 3.25, 0.0],
+        },
+        {
+            "image_id": 7,
+            "category_id": 3,
+            "bbox": [0.0, 0.0, 5.0, 5.0],
+            "score": pytest.approx(0.4),
+            "logits": [4.0, 0.5, -1.0, 2.0],
+        },
     ]
     with pytest.raises(ValueError, match="label 2 but only 2 category ids"):
         frame().to_coco_results(7, [3, 5])

@@ -1,59 +1,117 @@
-"""The Python clients against a running `gmmdet serve` (started here, as the Rust tests do)."""
+"""The Python clients against a running `gmmdet serve` (started here, as the Rust tests do), and
+the module's documented usage."""
 
 import json
 import os
-import signal
 import subprocess
+import sys
+import textwrap
 import time
 
 import numpy as np
 import pytest
 
+import gmmdet.ipc
 from gmmdet import model_file, schema
-from gmmdet.ipc import DetectorPublisher, VerdictSubscriber
+from gmmdet.frame import Frame
+from gmmdet.ipc import DetectorPublisher, Head, VerdictSubscriber
 
-BIN = os.environ.get("GMMDET_BIN")
-FIXTURES = os.environ.get("GMMDET_FIXTURES")
-pytestmark = pytest.mark.skipif(BIN is None or FIXTURES is None, reason="needs GMMDET_BIN and GMMDET_FIXTURES (scripts/test sets them)")
-
-
-@pytest.fixture
-def served(tmp_path):
-    model = os.path.join(FIXTURES, "sk_k5.safetensors")
-    service = f"gmmdet-pytest-{os.getpid()}-{time.monotonic_ns()}"
-    p = subprocess.Popen([BIN, "serve", "--model", model, "--service", service, "--per-class"],
-                         stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().startswith("ready")
-    yield service, model_file.load(model)
-    p.send_signal(signal.SIGTERM)
-    assert p.wait(10) == 0
-    assert p.stdout.readline().startswith("stopped:")
+from support import connected, next_batch, unique_service, wait_for
 
 
-def next_batch(sub, secs=10.0):
-    end = time.monotonic() + secs
-    while time.monotonic() < end:
-        b = sub.wait(0.01)
-        if b is not None:
-            return b
-    raise AssertionError("no verdict batch")
+def documented_example() -> str:
+    """The indented code block of gmmdet.ipc's docstring."""
+    lines = gmmdet.ipc.__doc__.splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("    "))
+    block = []
+    for line in lines[first:]:
+        if not line.startswith("    "):
+            break
+        block.append(line)
+    return textwrap.dedent("\n".join(block))
 
 
-def wait_for(pred, secs=10.0):
-    end = time.monotonic() + secs
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.002)
-    return pred()
+def run_documented_example(service: str, frame_id: int) -> dict:
+    """Runs the example on `service` with a frame of 3 detections of D = 16; its names."""
+    code = documented_example()
+    assert code.count('"gmmdet"') == 2  # the service, which this test replaces by its own
+    rng = np.random.default_rng(1)
+    frame = Frame(rng.uniform(0, 50, (3, 4)), [0.9, 0.8, 0.7], [0, 1, 2], rng.normal(0, 1, (3, 16)))
+    ns = {**vars(gmmdet.ipc), "frame_id": frame_id, "frame": frame}
+    ns.update(boxes=frame.boxes, scores=frame.scores, labels=frame.labels, logits=frame.logits)
+    exec(code.replace('"gmmdet"', repr(service)), ns)
+    return ns
 
 
-def test_python_detector_gets_scikit_learn_equal_verdicts(served, tmp_path):
-    service, model = served
+def test_documented_example_with_a_scorer(served):
+    ns = run_documented_example(served.service, frame_id=40)
+    batch = ns["batch"]
+    assert batch is not None, "a scorer is running: the wait must end with its verdicts"
+    mll, frame_id = ns["first"]
+    assert frame_id == 40 and mll.shape == (3,)  # D = 16 is not the model's: flagged, but answered
+    assert batch.verdicts is None  # released by the with block
+    assert ns["det"].head is Head.SOFTMAX
+
+
+def test_documented_example_on_a_timeout():
+    # No scorer on this service: wait returns None after its timeout, and the example must
+    # handle that (a `with sub.wait(...) as batch:` would raise on None).
+    ns = run_documented_example(unique_service("no-scorer"), frame_id=0)
+    assert ns["batch"] is None and "first" not in ns
+
+
+def test_importing_leaves_the_iceoryx2_log_level_alone():
+    # iceoryx2 0.10 has no getter: its level shows in what it logs. At Info, a node made without
+    # a config says that it uses the defaults; at Error it says nothing.
+    program = textwrap.dedent(
+        """
+        import iceoryx2 as iox2
+        iox2.set_log_level(iox2.LogLevel.Info)
+        import gmmdet.ipc
+        iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        gmmdet.ipc.configure_logging()
+        iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "IOX2_LOG_LEVEL"}
+    out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    said = out.stdout + out.stderr
+    assert said.count("No config file was loaded") == 1, said
+
+
+def test_head_takes_the_old_spellings_and_travels_on_the_wire(served):
+    assert Head.parse("Sigmoid") is Head.SIGMOID and Head.parse(0) is Head.SOFTMAX
+    assert Head.parse(Head.SIGMOID) is Head.SIGMOID and schema.HEAD_SIGMOID is Head.SIGMOID
+    assert f"{Head.SIGMOID}" == str(Head.SIGMOID) == "1" and Head.SOFTMAX.label == "softmax"
+    assert (Head.SOFTMAX.known_classes(7), Head.SIGMOID.known_classes(7)) == (6, 7)
+    assert (Head.SOFTMAX.logit_dim(6), Head.SIGMOID.logit_dim(6)) == (7, 6)
+    for bad, err in [("tanh", ValueError), (2, ValueError), (True, TypeError), (None, TypeError)]:
+        with pytest.raises(err):
+            Head.parse(bad)
+    assert Frame(np.zeros((0, 4)), [], [], np.zeros((0, 7)), head=1).head is Head.SIGMOID
+    sub = VerdictSubscriber(served.service)
+    softmax = DetectorPublisher(served.service, detector_id=3, logit_dim=7, head=0)
+    sigmoid = DetectorPublisher(served.service, detector_id=4, logit_dim=7, head="sigmoid")
+    assert softmax.head is Head.SOFTMAX and sigmoid.head is Head.SIGMOID
+    assert connected(sigmoid, sub)
+    one = (np.zeros((1, 4)), [0.9], [0], np.zeros((1, 7), np.float32))
+    no_threshold = schema.BATCH_NO_THRESHOLD  # this model has none
+    for det, flags in [(sigmoid, schema.BATCH_HEAD_MISMATCH | no_threshold), (softmax, no_threshold)]:
+        det.publish(0, *one)
+        with next_batch(sub) as b:
+            assert (b.header.detector_id, b.header.batch_flags) == (det.detector_id, flags)
+    frame = Frame(*one, head=Head.SIGMOID)
+    with pytest.raises(ValueError, match=r"frame head 1 \(sigmoid\) but the publisher was made for head 0"):
+        softmax.publish_frame(1, frame)
+
+
+def test_python_detector_gets_scikit_learn_equal_verdicts(served, gmmdet_bin_path, tmp_path):
+    service, model = served.service, served.model
     sent, received = [], []
     sub = VerdictSubscriber(service)
     det = DetectorPublisher(service, detector_id=77, logit_dim=7)
-    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    assert connected(det, sub)
     rng = np.random.default_rng(0)
     for frame in range(30):
         n = 1 + frame % 9
@@ -91,19 +149,22 @@ def test_python_detector_gets_scikit_learn_equal_verdicts(served, tmp_path):
     rows = np.concatenate(sent).astype(np.float64)
     inp, out = tmp_path / "in.json", tmp_path / "out.json"
     inp.write_text(json.dumps({"logits": rows.tolist()}))
-    subprocess.run([BIN, "score", "--model", os.path.join(FIXTURES, "sk_k5.safetensors"), "--input", str(inp),
-                    "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [gmmdet_bin_path, "score", "--model", str(served.model_path), "--input", str(inp), "--out", str(out)],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     cli = json.loads(out.read_text())["max_log_likelihood"]
     got = np.concatenate(received)
-    for g, c in zip(got, cli):
+    for g, c in zip(got, cli, strict=True):
         assert (c is None and np.isnan(g)) or abs(float(g) - c) <= 1e-6 * max(abs(c), 1.0)
 
 
 def test_python_wrong_dimension_is_flagged(served):
-    service, _ = served
+    service = served.service
     sub = VerdictSubscriber(service)
     det = DetectorPublisher(service, detector_id=5, logit_dim=4)
-    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    assert connected(det, sub)
     det.publish(0, np.zeros((2, 4)), [0.5, 0.5], [0, 1], np.zeros((2, 4), np.float32))
     with next_batch(sub) as b:
         assert b.header.batch_flags & schema.BATCH_DIM_MISMATCH
@@ -112,10 +173,10 @@ def test_python_wrong_dimension_is_flagged(served):
 
 
 def test_python_lost_frames_from_frame_id_gaps_and_restarts_are_not_gaps(served):
-    service, _ = served
+    service = served.service
     sub = VerdictSubscriber(service)
     det = DetectorPublisher(service, detector_id=9, logit_dim=7)
-    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    assert connected(det, sub)
     one = (np.zeros((1, 4)), [0.9], [0], np.zeros((1, 7), np.float32))
     for frame in [0, 1, 5, 6, 0, 1, 2**64 - 1, 3]:  # 3 missing, a restart, a jump, a restart
         det.publish(frame, *one)
@@ -124,10 +185,10 @@ def test_python_lost_frames_from_frame_id_gaps_and_restarts_are_not_gaps(served)
 
 
 def test_python_wait_returns_empty_only_after_its_timeout(served):
-    service, _ = served
+    service = served.service
     sub = VerdictSubscriber(service)
     det = DetectorPublisher(service, detector_id=10, logit_dim=7)
-    assert wait_for(lambda: det.scorers() >= 1 and sub.scorers() >= 1)
+    assert connected(det, sub)
     det.publish(0, np.zeros((1, 4)), [0.9], [0], np.zeros((1, 7), np.float32))
     assert wait_for(lambda: (b := sub.receive()) is not None and (b.release() or True))
     # The batch is taken but its notification is still pending: the wait must not end on it.

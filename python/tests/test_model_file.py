@@ -14,8 +14,7 @@ from safetensors.numpy import load_file, save_file
 from sklearn.mixture import GaussianMixture
 
 from gmmdet import model_file
-
-BIN = os.environ.get("GMMDET_BIN")
+from gmmdet.schema import Head
 
 
 def blobs(seed, n=300, d=4):
@@ -49,18 +48,47 @@ def test_export_refuses_what_gmmdet_cannot_serve(tmp_path):
         model_file.save_sklearn(path, [None, None, None], head="softmax")
 
 
-@pytest.mark.skipif(BIN is None, reason="needs GMMDET_BIN (scripts/test sets it)")
-def test_numpy_reads_a_gmmdet_fitted_model_identical_to_sklearn(tmp_path):
+def test_head_is_a_head_and_takes_its_names(tmp_path):
+    gmms = [GaussianMixture(2, random_state=0).fit(blobs(i, n=40, d=3)) for i in range(2)]
+    by_name, by_head = tmp_path / "name.safetensors", tmp_path / "head.safetensors"
+    model_file.save_sklearn(str(by_name), [*gmms, None], head="sigmoid")
+    model_file.save_sklearn(str(by_head), [*gmms, None], head=Head.SIGMOID)
+    metadata = []
+    for path in (by_name, by_head):
+        with safe_open(str(path), framework="numpy") as f:
+            metadata.append(f.metadata())
+    assert metadata[0] == metadata[1]  # the same model, the same hash
+    assert json.loads(metadata[1]["gmmdet"])["head"] == "sigmoid"  # the file keeps the name
+    assert model_file.load(str(by_head))["meta"]["head"] is Head.SIGMOID
+    softmax = str(tmp_path / "softmax.safetensors")
+    model_file.save_sklearn(softmax, gmms, head=Head.SOFTMAX)  # D = 3: two known classes
+    assert model_file.load(softmax)["meta"]["head"] is Head.SOFTMAX
+    with pytest.raises(ValueError, match="'softmax' or 'sigmoid'"):
+        model_file.save_sklearn(softmax, gmms, head="tanh")
+
+
+def test_numpy_reads_a_gmmdet_fitted_model_identical_to_sklearn(tmp_path, gmmdet_bin_path):
     # gmmdet fits the authors' way; the same fit in scikit-learn gives the same mixture.
     r = np.random.default_rng(3)
     x0, x1 = blobs(1, d=3), blobs(2, d=3) + 10
     logits = np.concatenate([x0, x1])
     labels = [0] * len(x0) + [1] * len(x1)
     train = tmp_path / "train.json"
-    train.write_text(json.dumps({"logits": logits.tolist(), "labels": labels,
-                                 "scores": [0.9] * len(labels), "ious": r.uniform(0.7, 1, len(labels)).tolist()}))
+    train.write_text(
+        json.dumps(
+            {
+                "logits": logits.tolist(),
+                "labels": labels,
+                "scores": [0.9] * len(labels),
+                "ious": r.uniform(0.7, 1, len(labels)).tolist(),
+            }
+        )
+    )
     out = tmp_path / "m.safetensors"
-    subprocess.run([BIN, "fit", "--train", str(train), "--out", str(out), "--components", "4", "--head", "sigmoid"], check=True)
+    subprocess.run(
+        [gmmdet_bin_path, "fit", "--train", str(train), "--out", str(out), "--components", "4", "--head", "sigmoid"],
+        check=True,
+    )
     m = model_file.load(str(out))
     assert m["meta"]["producer"].startswith("gmmdet")
     for i, x in enumerate([x0, x1]):
@@ -73,7 +101,7 @@ def readme_hash(path):
     with open(path, "rb") as f:
         raw = f.read()
     n = int.from_bytes(raw[:8], "little")
-    header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
+    header, data = json.loads(raw[8 : 8 + n]), raw[8 + n :]
     meta = header.pop("__metadata__")
     h = hashlib.sha256()
 
@@ -87,7 +115,7 @@ def readme_hash(path):
         item(name.encode())
         item(t["dtype"].encode())
         item(struct.pack(f"<{len(t['shape'])}Q", *t["shape"]))
-        item(data[t["data_offsets"][0]:t["data_offsets"][1]])
+        item(data[t["data_offsets"][0] : t["data_offsets"][1]])
     return meta.get("gmmdet.sha256"), h.hexdigest()
 
 
@@ -138,10 +166,9 @@ def test_export_writes_the_content_hash_and_load_verifies_it(tmp_path):
     assert m["meta"]["threshold"] == -3.0
 
 
-@pytest.mark.skipif(BIN is None, reason="needs GMMDET_BIN (scripts/test sets it)")
-def test_rust_and_python_agree_on_the_content_hash(tmp_path):
+def test_rust_and_python_agree_on_the_content_hash(tmp_path, gmmdet_bin_path):
     def inspect(path):
-        return subprocess.run([BIN, "inspect", path], capture_output=True, text=True, check=False)
+        return subprocess.run([gmmdet_bin_path, "inspect", path], capture_output=True, text=True, check=False)
 
     # Python writes, Rust verifies; a changed byte is refused by both.
     py = exported(tmp_path)
@@ -154,15 +181,19 @@ def test_rust_and_python_agree_on_the_content_hash(tmp_path):
     # Rust writes (fit, and rehash of a file without a hash), Python and hashlib verify.
     train = tmp_path / "train.json"
     x = np.concatenate([blobs(1, n=60, d=3), blobs(2, n=60, d=3) + 10])
-    train.write_text(json.dumps({"logits": x.tolist(), "labels": [0] * 90 + [1] * 90,
-                                 "scores": [0.9] * 180, "ious": [0.9] * 180}))
+    train.write_text(
+        json.dumps({"logits": x.tolist(), "labels": [0] * 90 + [1] * 90, "scores": [0.9] * 180, "ious": [0.9] * 180})
+    )
     rs = str(tmp_path / "rs.safetensors")
-    subprocess.run([BIN, "fit", "--train", str(train), "--out", rs, "--components", "2", "--head", "sigmoid"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [gmmdet_bin_path, "fit", "--train", str(train), "--out", rs, "--components", "2", "--head", "sigmoid"],
+        check=True,
+        capture_output=True,
+    )
     old = str(tmp_path / "old.safetensors")
     strip_hash(py, old)
     rehashed = str(tmp_path / "rehashed.safetensors")
-    subprocess.run([BIN, "rehash", old, "--out", rehashed], check=True, capture_output=True)
+    subprocess.run([gmmdet_bin_path, "rehash", old, "--out", rehashed], check=True, capture_output=True)
     for path in [rs, rehashed]:
         stored, recomputed = readme_hash(path)
         assert stored == recomputed

@@ -8,13 +8,15 @@ import pytest
 import torch
 from torchvision.models import detection as tvd
 
-from gmmdet import schema
+from gmmdet.schema import Head
 from gmmdet.torchvision_logits import LogitDetector
 
 SMALL = dict(weights=None, weights_backbone=None, min_size=224, max_size=224)
 # Random heads score low: thresholds at 0 so every head yields a full set of detections.
 MODELS = {
-    "fasterrcnn_mobilenet_v3_large_fpn": lambda c: tvd.fasterrcnn_mobilenet_v3_large_fpn(num_classes=c, box_score_thresh=0.0, **SMALL),
+    "fasterrcnn_mobilenet_v3_large_fpn": lambda c: tvd.fasterrcnn_mobilenet_v3_large_fpn(
+        num_classes=c, box_score_thresh=0.0, **SMALL
+    ),
     "maskrcnn_resnet50_fpn": lambda c: tvd.maskrcnn_resnet50_fpn(num_classes=c, box_score_thresh=0.0, **SMALL),
     "retinanet_resnet50_fpn": lambda c: tvd.retinanet_resnet50_fpn(num_classes=c, score_thresh=0.0, **SMALL),
     "fcos_resnet50_fpn": lambda c: tvd.fcos_resnet50_fpn(num_classes=c, score_thresh=0.0, **SMALL),
@@ -51,14 +53,16 @@ def test_same_detections_with_logits_that_give_the_scores(name):
         if softmax:
             assert torch.allclose(torch.softmax(g["logits"], 1)[torch.arange(n), g["labels"]], g["scores"], atol=1e-6)
     # the model is left as it was
-    assert "postprocess_detections" not in vars(model) and "postprocess_detections" not in vars(model.roi_heads if softmax else model)
+    assert "postprocess_detections" not in vars(model) and "postprocess_detections" not in vars(
+        model.roi_heads if softmax else model
+    )
     with torch.no_grad():
         again = model(imgs)
-    assert all(torch.equal(a["boxes"], w["boxes"]) and "logits" not in a for a, w in zip(again, want))
+    assert all(torch.equal(a["boxes"], w["boxes"]) and "logits" not in a for a, w in zip(again, want, strict=True))
 
     # gmmdet's layout
     f = det.frame(got[0])
-    assert f.head == (schema.HEAD_SOFTMAX if softmax else schema.HEAD_SIGMOID)
+    assert f.head is det.head is (Head.SOFTMAX if softmax else Head.SIGMOID)
     assert det.logit_dim == (c if softmax else c - 1) == f.logits.shape[1]
     assert det.known_classes == c - 1
     lg, lab = got[0]["logits"].numpy(), got[0]["labels"].numpy()
