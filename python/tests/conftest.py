@@ -1,6 +1,6 @@
-"""Fixtures shared by the test modules, and the missing-fixture policy (support.py says it):
-a test module whose import fails for want of one of the suite's packages fails, or with the
-opt-out skips, with a message saying what to install."""
+"""Fixtures shared by the test modules. What they cannot make themselves follows support.py's
+policy; a missing Python package is pytest's own collection error (it fails the run: scripts/setup
+installs every package the suite imports, so there is nothing to skip)."""
 
 from __future__ import annotations
 
@@ -9,35 +9,12 @@ import subprocess
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from gmmdet import model_file
 
-from support import PACKAGES, SETUP, gmmdet_bin, missing, sklearn_fixtures, unique_service
-
-
-class _Module(pytest.Module):
-    """A test module whose import failing on a missing suite package is that policy's case."""
-
-    # pytest.Module imports the file in _getobj and raises CollectError from the ImportError.
-    def _getobj(self) -> Any:
-        try:
-            return super()._getobj()
-        except self.CollectError as e:
-            error = e
-        cause = error.__cause__
-        name = cause.name.partition(".")[0] if isinstance(cause, ModuleNotFoundError) and cause.name else None
-        if name in PACKAGES:  # outside the except: the message alone, not the import's traceback
-            missing(f"the Python package {PACKAGES[name]} (imported by {self.path.name})", SETUP)
-        raise error
-
-
-def pytest_pycollect_makemodule(module_path: Path, parent: pytest.Collector) -> pytest.Module | None:
-    if module_path.name.startswith("test_"):
-        return _Module.from_parent(parent, path=module_path)
-    return None
+from support import gmmdet_bin, sklearn_fixtures, unique_service
 
 
 @pytest.fixture(scope="session")

@@ -1,9 +1,10 @@
 """Helpers the test modules share (conftest.py holds the fixtures), and the one policy on what
 the suite needs but cannot make itself.
 
-A missing gmmdet binary, generated fixture or Python package FAILS the test that needs it, with
+A missing gmmdet binary or generated fixture FAILS the test that needs it, with
 a message naming what is missing and how to make it, as the Rust tests fail on missing fixtures.
-Only an explicit opt-out, GMMDET_SKIP_MISSING=1, skips instead (scripts/test unsets it).
+Only an explicit opt-out, GMMDET_SKIP_MISSING=1, skips instead (scripts/test unsets it). A
+missing Python package is an import error at collection, which fails the run whatever the opt-out.
 """
 
 from __future__ import annotations
@@ -20,18 +21,6 @@ from gmmdet.ipc import DetectorPublisher, VerdictBatch, VerdictSubscriber
 
 REPO = Path(__file__).resolve().parents[2]
 SKIP_VAR = "GMMDET_SKIP_MISSING"
-SETUP = "scripts/setup makes .venv with python/requirements-test.txt"
-# Import name -> what to install: the packages the suite imports beyond the standard library.
-PACKAGES = {
-    "numpy": "numpy",
-    "safetensors": "safetensors",
-    "iceoryx2": "iceoryx2",
-    "sklearn": "scikit-learn",
-    "scipy": "scipy",
-    "torch": "torch",
-    "torchvision": "torchvision",
-    "PIL": "pillow (torchvision's dependency)",
-}
 
 
 def missing(what: str, how: str) -> NoReturn:

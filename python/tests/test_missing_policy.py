@@ -1,6 +1,7 @@
-"""The suite's one policy on what it needs but cannot make (support.py): a missing binary, fixture
-or package fails the test with a message that names it and how to make it; only
-GMMDET_SKIP_MISSING=1 turns that into a skip. Checked on small suites run with this conftest."""
+"""The suite's one policy on what it needs but cannot make (support.py): a missing binary or
+fixture fails the test with a message that names it and how to make it; only
+GMMDET_SKIP_MISSING=1 turns that into a skip. A missing package fails at collection, opt-out or
+not. Checked on small suites run with this conftest."""
 
 import os
 import shutil
@@ -15,7 +16,6 @@ HERE = Path(__file__).resolve().parent
 NEEDS_BIN = "def test_runs_gmmdet(gmmdet_bin_path):\n    pass\n"
 NEEDS_FIXTURES = "def test_reads_the_model(sklearn_model):\n    pass\n"
 NEEDS_TORCH = 'raise ModuleNotFoundError("No module named \'torch\'", name="torch")  # as `import torch` would\n'
-NEEDS_A_TYPO = 'raise ModuleNotFoundError("No module named \'nmupy\'", name="nmupy")\n'
 
 
 def run_suite(tmp_path: Path, test: str, **env: str) -> subprocess.CompletedProcess:
@@ -39,9 +39,8 @@ def run_suite(tmp_path: Path, test: str, **env: str) -> subprocess.CompletedProc
         (NEEDS_BIN, {}, "missing the gmmdet binary (GMMDET_BIN is not set): `cargo build --locked`"),
         (NEEDS_BIN, {"GMMDET_BIN": "/nonexistent/gmmdet"}, "GMMDET_BIN=/nonexistent/gmmdet is not an executable"),
         (NEEDS_FIXTURES, {"GMMDET_FIXTURES": "/nonexistent"}, "tests/fixtures/gen_sklearn.py /nonexistent"),
-        (NEEDS_TORCH, {}, "missing the Python package torch (imported by test_case.py): scripts/setup"),
     ],
-    ids=["no-bin", "bad-bin", "no-fixtures", "no-package"],
+    ids=["no-bin", "bad-bin", "no-fixtures"],
 )
 def test_missing_fails_naming_it_and_the_opt_out_skips(tmp_path, test, env, says):
     failed = run_suite(tmp_path, test, **env)
@@ -53,6 +52,6 @@ def test_missing_fails_naming_it_and_the_opt_out_skips(tmp_path, test, env, says
     assert "skipped" in skipped.stdout and "failed" not in skipped.stdout and "error" not in skipped.stdout
 
 
-def test_an_import_that_is_not_a_suite_package_stays_an_error(tmp_path):
-    out = run_suite(tmp_path, NEEDS_A_TYPO, GMMDET_SKIP_MISSING="1")
-    assert out.returncode == 2 and "No module named 'nmupy'" in out.stdout, out.stdout
+def test_a_missing_package_fails_even_with_the_opt_out(tmp_path):
+    out = run_suite(tmp_path, NEEDS_TORCH, GMMDET_SKIP_MISSING="1")
+    assert out.returncode == 2 and "No module named 'torch'" in out.stdout, out.stdout
