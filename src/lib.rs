@@ -10,6 +10,8 @@ pub mod output;
 pub mod scorer;
 pub mod signals;
 pub mod synthetic;
+pub mod verdict;
 
 pub use model::Model;
-pub use scorer::{Scorer, Verdict};
+pub use scorer::Scorer;
+pub use verdict::Verdict;

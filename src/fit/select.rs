@@ -9,6 +9,7 @@ use crate::data::{scores_of, DetectionType, Detections};
 use crate::eval::auroc;
 use crate::kernel::Kernel;
 use crate::model::{Model, SelectionRow};
+use crate::verdict::Verdict;
 
 /// The selection table and the model at the chosen k.
 #[derive(Debug, Clone)]
@@ -60,10 +61,10 @@ fn kernel_scores(kernel: Kernel, val: &Detections, rows: &[usize]) -> Vec<f64> {
             |(kernel, x, out), (scores, rows)| {
                 x.clear();
                 x.extend(rows.iter().flat_map(|&i| val.row(i)).map(|&v| v as f32));
-                out.resize(rows.len(), (0.0, 0, false));
-                kernel.score(x, out, None);
+                out.resize(rows.len(), Verdict::default());
+                kernel.score(x, f32::NEG_INFINITY, out, None);
                 for (s, o) in scores.iter_mut().zip(out.iter()) {
-                    *s = o.0 as f64;
+                    *s = o.max_log_likelihood as f64;
                 }
             },
         );

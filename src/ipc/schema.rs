@@ -12,7 +12,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-pub use crate::scorer::{Verdict, ACCEPT, CLASS_DISAGREES, DIM_MISMATCH, INVALID_INPUT};
+pub use crate::verdict::{Verdict, ACCEPT, CLASS_DISAGREES, DIM_MISMATCH, INVALID_INPUT};
 
 /// Bumped on any change of layout or meaning; a reader refuses other versions.
 pub const SCHEMA_VERSION: u32 = 1;

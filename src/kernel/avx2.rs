@@ -2,8 +2,8 @@
 
 use std::arch::x86_64::*;
 
-use super::body::{self, Simd};
-use super::Kernel;
+use super::driver::{self, Params, Scratch};
+use super::simd::Simd;
 
 /// Exists only where `Isa::Avx2.supported()` (checked in `Kernel::with_isa`).
 #[derive(Clone, Copy)]
@@ -117,14 +117,14 @@ impl Simd for Avx2 {
 }
 
 #[target_feature(enable = "avx2,fma")]
-fn score_chunk_avx2(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
-    body::score_chunk(Avx2, k, rows, m, want_pc)
+fn score_chunk_avx2(p: &Params, sc: &mut Scratch, rows: &[f32], m: usize, want_pc: bool) {
+    driver::score_chunk(Avx2, p, sc, rows, m, want_pc)
 }
 
-pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+pub(super) fn score_chunk(p: &Params, sc: &mut Scratch, rows: &[f32], m: usize, want_pc: bool) {
     // SAFETY: called for a kernel built by `Kernel::with_isa(.., Isa::Avx2)`, which checked the
     // CPU.
-    unsafe { score_chunk_avx2(k, rows, m, want_pc) }
+    unsafe { score_chunk_avx2(p, sc, rows, m, want_pc) }
 }
 
 #[target_feature(enable = "avx2,fma")]

@@ -2,8 +2,8 @@
 
 use std::arch::x86_64::*;
 
-use super::body::{self, Simd};
-use super::Kernel;
+use super::driver::{self, Params, Scratch};
+use super::simd::Simd;
 
 /// Exists only where `Isa::Avx512.supported()` (checked in `Kernel::with_isa`).
 #[derive(Clone, Copy)]
@@ -117,13 +117,13 @@ impl Simd for Avx512 {
 }
 
 #[target_feature(enable = "avx512f")]
-fn score_chunk_avx512(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
-    body::score_chunk(Avx512, k, rows, m, want_pc)
+fn score_chunk_avx512(p: &Params, sc: &mut Scratch, rows: &[f32], m: usize, want_pc: bool) {
+    driver::score_chunk(Avx512, p, sc, rows, m, want_pc)
 }
 
-pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
+pub(super) fn score_chunk(p: &Params, sc: &mut Scratch, rows: &[f32], m: usize, want_pc: bool) {
     // SAFETY: this kernel was built by `Kernel::with_isa(.., Isa::Avx512)`, which checked the CPU.
-    unsafe { score_chunk_avx512(k, rows, m, want_pc) }
+    unsafe { score_chunk_avx512(p, sc, rows, m, want_pc) }
 }
 
 #[target_feature(enable = "avx512f")]

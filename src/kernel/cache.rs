@@ -1,5 +1,6 @@
-//! The size of one core's L2 cache, read once from the OS. It decides whether the
-//! component-lane path's packing is still cached after a frame's whole tiles (`leftover.rs`);
+//! The size of one core's L2 cache, read once from the OS. The plan (`plan.rs`, its only
+//! caller) weighs it: whether the component-lane packing is still cached after a frame's whole
+//! tiles;
 //! server cores differ here (1 MiB on Zen 4 and 5 and on Skylake-SP to Cascade Lake, 1.25 MiB
 //! on Ice Lake-SP, 2 MiB from Sapphire Rapids on), so it is not a constant.
 
@@ -7,8 +8,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 /// Assumed where the OS does not say: the smallest of the above, so that a model which may not
-/// fit takes the path that does not need it to (a quad costs 2-4 times its FMAs' share; the
-/// component-lane path streaming from L3 cost 10-20% of a COCO-sized frame).
+/// fit takes the path that does not need it to (the quad; a component-lane packing streamed
+/// from L3 costs more than the quad's wasted lanes: bench/README.md).
 const FALLBACK: usize = 1 << 20;
 
 /// One core's L2 in bytes: Linux's description of CPU 0's caches, else [`FALLBACK`].

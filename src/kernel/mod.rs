@@ -1,43 +1,87 @@
 //! The scoring kernel: every class GMM evaluated for a batch of detections, in f32, from
-//! parameters packed once per model.
+//! parameters packed once per model. [`Kernel::score`] writes verdicts; the scorer adds only
+//! the shape checks and the second core.
 //!
-//! Detections are the SIMD lanes. A batch is cut into chunks of up to [`CHUNK`] detections,
-//! transposed once into tiles of `L` lanes (dimension-major, one gather per dimension), and every
-//! component streams all tiles of the chunk while its parameters stay in L1. Per component and
-//! group of up to six tiles: centre (`d_i = x_i - mu_i`, row by row inside the column block
-//! that first needs it, so the centring overlaps the FMAs), the upper-triangular product
-//! `y = d P` in column blocks of 4 (P stored
-//! block-packed and zero-padded, the FMAs only where P can be non-zero: none on the diagonal
-//! blocks' lower halves or past D, so the work depends only on D, k and the batch size),
-//! `maha = |y|^2`; then a branch-free log-sum-exp over components (in base 2) and an argmax over
-//! classes by compare-and-blend. Non-finite logits are replaced by 0 in the transpose and their
-//! lanes marked invalid, so NaN never reaches the arithmetic and nothing branches on values.
+//! # Glossary
 //!
-//! A chunk's last, partial tile (a whole 1-detection frame, or the 4 left over from 100) would
-//! pay for `L` lanes; when it is cheaper (a choice that depends on the frame size and the model
-//! only) its detections are scored with components as the lanes instead (`leftover.rs`), else,
-//! up to `L / 4` of them after whole tiles, as a quad riding with the first tile group: one
-//! vector of four columns per detection (see `Partial`). These sum in different orders, so a
-//! row's result can differ in its last bits between a frame where it falls in a partial tile
-//! and one where it does not (well inside the bound below); the same frame always scores
-//! bit-identically.
+//! Every term the kernel's code and comments use, defined once:
+//!
+//! - **lane**: one f32 of a SIMD vector; `L` lanes per vector (16 on AVX-512, 8 on AVX2 and
+//!   portable).
+//! - **chunk**: up to [`CHUNK`] consecutive detections of a frame, scored together out of the
+//!   kernel's scratch; a frame is cut into chunks.
+//! - **tile**: `L` detections of a chunk transposed dimension-major (`[dp][L]`): one lane per
+//!   detection. A chunk is `m / L` **whole tiles** and, when `m % L > 0`, one **partial tile**.
+//! - **dp**: the dimension D padded to whole column blocks (a multiple of 4; zero past D).
+//! - **column block**: four consecutive columns `4b..4b + 4` of the precision factor `P`; `P`
+//!   is stored block-packed (per block, rows `0..4b + 4`, four floats each) so the triangular
+//!   product never multiplies below the diagonal block.
+//! - **tile group** (group): up to `Tuning::tiles_per_group` tiles that share one pass over a
+//!   component's factor (their accumulators together fill the register file).
+//! - **component value**: `log2` of a component's weighted density at a detection,
+//!   `const - |(x - mu) P|^2 log2(e) / 2`; a class's log-likelihood is their log-sum-exp.
+//! - **detection lanes**: detections as the lanes (`detection_lanes.rs`), the path for whole
+//!   tiles.
+//! - **component lanes** (**across**): components as the lanes (`component_lanes.rs`), for a
+//!   partial tile: each detection streams the model once.
+//! - **component group**: `G = L / 4` components interleaved in one lane vector on the
+//!   component-lane path (lane `c G + q`: column `c` of the block, component `q`).
+//! - **slot**: a component's index in the model numbered class by class, or (**class slot**) a
+//!   class's index among the classes that have a GMM.
+//! - **home**: a slot's row `class slot * k_max + c` in the partial tile's component values.
+//! - **quad**: a partial tile of at most `L / 4` detections spread four lanes each (lane
+//!   `4a + c`: detection `a`, column `c`), riding with the first tile group of whole tiles.
+//! - **held** / **streamed**: the component-lane product's two loop orders: all column blocks'
+//!   accumulators held in registers (small D), or block by block from centred rows in scratch.
+//! - **pass**: the detections of a partial tile that share one stream of the model on the
+//!   component-lane path (`Tuning::held_pass`, `Tuning::streamed_pass`).
+//! - **SPLIT**: on the streamed order, the number of packed rows of a step that accumulate in
+//!   separate chains, so a short pass is not bound by FMA latency.
+//! - **path**: how a chunk's partial tile is scored ([`plan`]'s table): whole tiles only,
+//!   component lanes, quad, or a tile of its own.
+//! - **plan**: the one place that chooses the path and the loop widths.
+//!
+//! # Layout
+//!
+//! Imports point one way, top to bottom:
+//!
+//! - `mod.rs` (this file): the public [`Kernel`], [`Isa`], limits; the chunk loop and the
+//!   dispatch to one ISA;
+//! - `avx512.rs`, `avx2.rs`, `portable.rs`: one [`simd::Simd`] implementation each and its
+//!   `#[target_feature]` entry point into the driver;
+//! - `driver.rs`: one chunk: transpose, partial tile, classes, log-sum-exp and argmax, verdicts;
+//! - `detection_lanes.rs`, `component_lanes.rs`: the two products;
+//! - `plan.rs`: the path and the tuning table (with `cache.rs`, the core's L2);
+//! - `pack.rs`, `simd.rs`: leaves (the f32 packing and aligned memory; the SIMD vocabulary).
+//!
+//! Non-finite logits are replaced by 0 in the transpose and their lanes marked invalid, so NaN
+//! never reaches the arithmetic and nothing branches on values: the work depends only on D, k
+//! and the batch size, and the same frame always scores bit-identically.
 //!
 //! Error bound against the f64 reference (`Gmm::log_likelihood`): at most
-//! 1e-3 + 1e-5 |log-likelihood| (tested on every path).
+//! 1e-3 + 1e-5 |log-likelihood|, on every path (`tests.rs`).
 //!
-//! One generic body (`body.rs`) is compiled per instruction set (`avx512.rs`, `avx2.rs`,
-//! `portable.rs`); the best the CPU has is chosen once, in [`Kernel::new`].
+//! The environment variable `GMMDET_ISA` (`avx512`, `avx2` or `portable`) makes [`Kernel::new`]
+//! use that instruction set instead of the best the CPU has (comparisons, bench/README.md).
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
-mod body;
-pub(crate) mod cache;
-mod leftover;
+mod cache;
+mod component_lanes;
+mod detection_lanes;
+mod driver;
+mod pack;
+mod plan;
 mod portable;
+mod simd;
+#[cfg(test)]
+mod tests;
 
 use crate::model::Model;
+use crate::verdict::Verdict;
+use driver::{Params, Scratch};
 
 /// Largest component count per class the kernel takes (the authors use at most 15).
 pub const MAX_COMPONENTS: usize = 64;
@@ -56,6 +100,14 @@ pub enum Isa {
 }
 
 impl Isa {
+    /// The instruction set [`Kernel::new`] uses: `GMMDET_ISA` when set, else [`Isa::detect`].
+    pub fn chosen() -> Result<Self, KernelError> {
+        match std::env::var("GMMDET_ISA") {
+            Ok(name) => Isa::from_name(&name).ok_or(KernelError::UnknownIsa(name)),
+            Err(_) => Ok(Isa::detect()),
+        }
+    }
+
     /// The best this CPU supports.
     pub fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
@@ -118,6 +170,8 @@ pub enum KernelError {
     TooLarge(usize),
     #[error("this CPU does not support the {0} kernel")]
     Unsupported(&'static str),
+    #[error("GMMDET_ISA={0:?} names no kernel (avx512, avx2, portable)")]
+    UnknownIsa(String),
 }
 
 /// Refuses a logit dimension the kernel cannot take (`fit` checks its training set with it, so
@@ -129,263 +183,79 @@ pub fn check_dim(d: usize) -> Result<(), KernelError> {
     }
 }
 
-/// One class's components.
-#[derive(Debug, Clone)]
-pub(crate) struct ClassParams {
-    pub class: u32,
-    pub k: usize,
-    /// `[k, dp]`, zero-padded.
-    pub means: Vec<f32>,
-    /// Per component, [`packed_len`] floats: for column block b (columns 4b..4b+4), rows
-    /// 0..4b+4, four values `P[i][4b..4b+4]` each (zero below the diagonal and past D).
-    pub chol: Vec<f32>,
-    /// `(ln pi_c + sum ln diag P_c - D/2 ln 2pi) log2 e`, rounded to f32 once from f64: the
-    /// component values are kept in base 2 (`log2 N`), so the log-sum-exp's range reduction is
-    /// exact.
-    pub consts: Vec<f32>,
-}
-
-/// Dimension padded to whole column blocks.
-pub(crate) fn padded(d: usize) -> usize {
-    d.div_ceil(4) * 4
-}
-
-/// Floats of one component's block-packed factor.
-pub(crate) fn packed_len(dp: usize) -> usize {
-    let nb = dp / 4;
-    16 * nb * (nb + 1) / 2
-}
-
-/// One cache line of floats.
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C, align(64))]
-struct Line([f32; 16]);
-
-/// Zeroed f32 memory starting on a cache line. Every lane vector of the scratch starts at a
-/// multiple of its width, so no vector load splits a line: with `Vec<f32>`'s 16-byte alignment
-/// they did, and the triangular product's loop ran about 15% slower (the kernel bench's
-/// `loop_shape` rows).
-#[derive(Debug, Clone)]
-pub(crate) struct Lines(Vec<Line>);
-
-impl Lines {
-    fn zeroed(len: usize) -> Self {
-        Self(vec![Line([0.0; 16]); len.div_ceil(16)])
-    }
-}
-
-impl std::ops::Deref for Lines {
-    type Target = [f32];
-    fn deref(&self) -> &[f32] {
-        bytemuck::cast_slice(&self.0)
-    }
-}
-
-impl std::ops::DerefMut for Lines {
-    fn deref_mut(&mut self) -> &mut [f32] {
-        bytemuck::cast_slice_mut(&mut self.0)
-    }
-}
-
-/// How a chunk's partial tile (its last `m % L` detections) is scored: a choice that depends
-/// on the frame size and the model only.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Partial {
-    /// The chunk is whole tiles.
-    None,
-    /// With components as the lanes (`leftover.rs`), where that is cheaper.
-    ComponentLanes,
-    /// Else, of at most `L / 4` detections after whole tiles, with the first group of them as
-    /// a quad (a lane vector of four columns for each detection): one FMA per packed row
-    /// while the component's factor is in L1 for the whole tiles anyway, a quarter of a
-    /// tile's. (Against the component-lane path with its packing in L2, as for the VOC-sized
-    /// models at 97-104 detections, 2-6% slower: their short column blocks weigh the quad's
-    /// centring and per-component sum more; so that path keeps those frames.)
-    Quad,
-    /// As a tile of its own.
-    Tile,
-}
-
-/// Scratch memory for one chunk, allocated once with the kernel.
-#[derive(Debug, Clone)]
-pub(crate) struct Scratch {
-    /// Transposed chunk: `[tile][dp][L]`.
-    pub xt: Lines,
-    /// One tile group (and its quad) centred on a component's mean: `[dp][tile in group][L]`;
-    /// on the component-lane path up to eight detections centred on a group's means,
-    /// `[dp][det][L]`.
-    pub d: Lines,
-    /// The partial tile as a quad: `[dp][L]`.
-    pub quad: Lines,
-    /// Component values: `[tile][k_max][L]`.
-    pub comp: Lines,
-    /// Component values of a partial tile scored apart from the whole tiles (with components
-    /// as lanes, or as a quad): `[class slot][k_max][L]`, lane = detection.
-    pub leftover: Lines,
-    /// Best log-likelihood and class (as f32) per lane: `[tile][L]`.
-    pub best: Lines,
-    pub best_class: Lines,
-    /// 1.0 where every logit of the lane is finite.
-    pub valid: Lines,
-    /// Per-class log-likelihoods of the chunk, `[tile][class slot][L]`, when asked for.
-    pub class_ll: Lines,
-}
-
 /// Precomputed f32 parameters of a whole model and the scratch to score with them.
 #[derive(Debug, Clone)]
 pub struct Kernel {
-    pub(crate) dim: usize,
-    pub(crate) dp: usize,
-    pub(crate) num_classes: usize,
-    pub(crate) k_max: usize,
-    pub(crate) classes: Vec<ClassParams>,
-    pub(crate) isa: Isa,
-    /// The same components packed for the component-lane path.
-    pub(crate) leftover: leftover::Params,
-    pub(crate) scratch: Scratch,
+    isa: Isa,
+    params: Params,
+    scratch: Scratch,
 }
 
 impl Kernel {
-    /// The best kernel for this CPU.
+    /// The kernel on [`Isa::chosen`]: the best this CPU has, unless `GMMDET_ISA` says otherwise.
     pub fn new(model: &Model) -> Result<Self, KernelError> {
-        Self::with_isa(model, Isa::detect())
+        Self::with_isa(model, Isa::chosen()?)
     }
 
     pub fn with_isa(model: &Model, isa: Isa) -> Result<Self, KernelError> {
         if !isa.supported() {
             return Err(KernelError::Unsupported(isa.name()));
         }
-        let d = model.dim();
-        check_dim(d)?;
-        let dp = padded(d);
-        let half_log_2pi = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
-        let mut classes = Vec::new();
-        for (class, g) in model.gmms().iter().enumerate() {
-            let Some(g) = g else { continue };
-            let k = g.n_components();
-            if k > MAX_COMPONENTS {
-                return Err(KernelError::TooManyComponents { class, k });
-            }
-            let mut means = vec![0f32; k * dp];
-            let mut chol = Vec::with_capacity(k * packed_len(dp));
-            let mut consts = Vec::with_capacity(k);
-            for c in 0..k {
-                for (m, &v) in means[c * dp..c * dp + d].iter_mut().zip(g.mean(c)) {
-                    *m = v as f32;
-                }
-                let p = g.precision_cholesky(c);
-                let at = |i: usize, j: usize| {
-                    if i < d && j < d && i <= j {
-                        p[i * d + j] as f32
-                    } else {
-                        0.0
-                    }
-                };
-                for b in 0..dp / 4 {
-                    for i in 0..4 * b + 4 {
-                        chol.extend((0..4).map(|jj| at(i, 4 * b + jj)));
-                    }
-                }
-                let log_det: f64 = (0..d).map(|j| p[j * d + j].ln()).sum();
-                consts.push(
-                    ((g.weights()[c].ln() + log_det - half_log_2pi) * std::f64::consts::LOG2_E)
-                        as f32,
-                );
-            }
-            classes.push(ClassParams {
-                class: class as u32,
-                k,
-                means,
-                chol,
-                consts,
-            });
-        }
-        let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
-        let l = isa.lanes();
-        let leftover = leftover::Params::new(&classes, d, dp, l, k_max, cache::core_l2());
-        let tiles = CHUNK / l;
-        let scratch = Scratch {
-            xt: Lines::zeroed(tiles * dp * l),
-            d: Lines::zeroed(8 * dp * l),
-            quad: Lines::zeroed(dp * l),
-            comp: Lines::zeroed(tiles * k_max * l),
-            leftover: Lines::zeroed(classes.len() * k_max * l),
-            best: Lines::zeroed(tiles * l),
-            best_class: Lines::zeroed(tiles * l),
-            valid: Lines::zeroed(tiles * l),
-            class_ll: Lines::zeroed(tiles * classes.len() * l),
-        };
+        let params = pack_model(model, isa.lanes())?;
+        let scratch = Scratch::new(&params, CHUNK / isa.lanes());
         Ok(Self {
-            dim: d,
-            dp,
-            num_classes: model.num_classes(),
-            k_max,
-            classes,
             isa,
-            leftover,
+            params,
             scratch,
         })
     }
 
     pub fn dim(&self) -> usize {
-        self.dim
+        self.params.dim
     }
     pub fn num_classes(&self) -> usize {
-        self.num_classes
+        self.params.num_classes
     }
     pub fn isa(&self) -> Isa {
         self.isa
     }
 
-    /// How a chunk of `m` detections scores its partial tile.
-    pub(crate) fn partial(&self, m: usize) -> Partial {
-        let l = self.isa.lanes();
-        let rest = m % l;
-        if rest == 0 {
-            Partial::None
-        } else if self.leftover.takes(m) {
-            Partial::ComponentLanes
-        } else if m > l && rest <= l / 4 {
-            Partial::Quad
-        } else {
-            Partial::Tile
-        }
-    }
-
     /// Floating-point operations per detection, as the FMA limit counts them:
     /// `D^2 + 4D + 2` per component (triangular product, squared norm, centring, constants).
     pub fn flops_per_detection(&self) -> f64 {
-        let d = self.dim as f64;
-        self.classes.iter().map(|c| c.k as f64).sum::<f64>() * (d * d + 4.0 * d + 2.0)
+        let d = self.params.dim as f64;
+        let k: f64 = self.params.classes.iter().map(|c| c.k as f64).sum();
+        k * (d * d + 4.0 * d + 2.0)
     }
 
-    /// Scores `n = logits.len() / dim` detections: for each, `(max_i log p(x; G_i), argmax,
-    /// all finite)` into `out`, and when asked every class's log-likelihood into `per_class`
+    /// Scores `n = out.len()` detections (`logits`: `[n, dim]`): each verdict's likelihood, best
+    /// class and flags ([`Verdict`]; accepted when valid and not below `threshold`, the
+    /// predicted class unknown), and when asked every class's log-likelihood into `per_class`
     /// (`[n, num_classes]`, `-inf` where a class has no GMM). Allocates nothing.
     pub fn score(
         &mut self,
         logits: &[f32],
-        out: &mut [(f32, u32, bool)],
+        threshold: f32,
+        out: &mut [Verdict],
         mut per_class: Option<&mut [f32]>,
     ) {
-        let n = out.len();
-        debug_assert_eq!(logits.len(), n * self.dim);
+        let (n, dim) = (out.len(), self.params.dim);
+        debug_assert_eq!(logits.len(), n * dim);
         if let Some(pc) = per_class.as_deref_mut() {
             pc.fill(f32::NEG_INFINITY);
         }
-        let mut start = 0;
-        while start < n {
+        let want_pc = per_class.is_some();
+        for start in (0..n).step_by(CHUNK) {
             let m = CHUNK.min(n - start);
-            let rows = &logits[start * self.dim..(start + m) * self.dim];
-            let want_pc = per_class.is_some();
-            self.score_chunk(rows, m, want_pc);
-            self.emit(
+            self.score_chunk(&logits[start * dim..(start + m) * dim], m, want_pc);
+            let chunk_out = &mut out[start..start + m];
+            self.params.write_verdicts(
+                &self.scratch,
                 start,
-                m,
-                &mut out[start..start + m],
+                threshold,
+                chunk_out,
                 per_class.as_deref_mut(),
             );
-            start += m;
         }
     }
 
@@ -402,44 +272,42 @@ impl Kernel {
         }
     }
 
+    /// The one dispatch to an instruction set's entry point.
     fn score_chunk(&mut self, rows: &[f32], m: usize, want_pc: bool) {
+        let (p, sc) = (&self.params, &mut self.scratch);
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => avx512::score_chunk(self, rows, m, want_pc),
+            Isa::Avx512 => avx512::score_chunk(p, sc, rows, m, want_pc),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => avx2::score_chunk(self, rows, m, want_pc),
-            _ => portable::score_chunk(self, rows, m, want_pc),
+            Isa::Avx2 => avx2::score_chunk(p, sc, rows, m, want_pc),
+            _ => portable::score_chunk(p, sc, rows, m, want_pc),
         }
     }
+}
 
-    /// Copies the chunk's lane results out, row order restored.
-    fn emit(
-        &self,
-        start: usize,
-        m: usize,
-        out: &mut [(f32, u32, bool)],
-        per_class: Option<&mut [f32]>,
-    ) {
-        let s = &self.scratch;
-        let l = self.isa.lanes();
-        for (r, o) in out.iter_mut().enumerate() {
-            let (t, lane) = (r / l, r % l);
-            *o = (
-                s.best[t * l + lane],
-                s.best_class[t * l + lane] as u32,
-                s.valid[t * l + lane] != 0.0,
-            );
+/// The model's classes packed for `lanes` lanes, and their plan on this core.
+fn pack_model(model: &Model, lanes: usize) -> Result<Params, KernelError> {
+    let d = model.dim();
+    check_dim(d)?;
+    let dp = pack::padded(d);
+    let mut classes = Vec::new();
+    for (class, g) in model.gmms().iter().enumerate() {
+        let Some(g) = g else { continue };
+        let k = g.n_components();
+        if k > MAX_COMPONENTS {
+            return Err(KernelError::TooManyComponents { class, k });
         }
-        if let Some(pc) = per_class {
-            let nc = self.classes.len();
-            for r in 0..m {
-                let (t, lane) = (r / l, r % l);
-                let row =
-                    &mut pc[(start + r) * self.num_classes..(start + r + 1) * self.num_classes];
-                for (slot, cls) in self.classes.iter().enumerate() {
-                    row[cls.class as usize] = s.class_ll[(t * nc + slot) * l + lane];
-                }
-            }
-        }
+        classes.push(pack::ClassParams::new(class, g, d, dp));
     }
+    let k_max = classes.iter().map(|c| c.k).max().unwrap_or(1);
+    Ok(Params {
+        dim: d,
+        dp,
+        num_classes: model.num_classes(),
+        k_max,
+        lanes,
+        across: component_lanes::Packing::new(&classes, dp, lanes, k_max),
+        plan: plan::Plan::new(&classes, d, dp, lanes),
+        classes,
+    })
 }

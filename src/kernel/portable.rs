@@ -1,8 +1,8 @@
-//! Portable kernel: the body on plain arrays of 8 lanes (the compiler vectorises what it can).
+//! Portable kernel: the driver on plain arrays of 8 lanes (the compiler vectorises what it can).
 //! The same polynomials as the SIMD paths; multiply and add are not fused here.
 
-use super::body::{self, Simd};
-use super::Kernel;
+use super::driver::{self, Params, Scratch};
+use super::simd::Simd;
 
 #[derive(Clone, Copy)]
 pub(crate) struct Portable;
@@ -93,6 +93,6 @@ impl Simd for Portable {
     }
 }
 
-pub(super) fn score_chunk(k: &mut Kernel, rows: &[f32], m: usize, want_pc: bool) {
-    body::score_chunk(Portable, k, rows, m, want_pc)
+pub(super) fn score_chunk(p: &Params, sc: &mut Scratch, rows: &[f32], m: usize, want_pc: bool) {
+    driver::score_chunk(Portable, p, sc, rows, m, want_pc)
 }
