@@ -17,72 +17,7 @@ use gmmdet::{Scorer, Verdict};
 use hdrhistogram::Histogram;
 use serde_json::json;
 
-mod peak {
-    //! The FMA throughput of one core: independent FMA chains, enough to cover latency x ports.
-    use std::time::Instant;
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn avx512(iters: u64) -> f32 {
-        use std::arch::x86_64::*;
-        let mut acc = [_mm512_set1_ps(1.0); 16];
-        let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm512_fmadd_ps(*x, a, b);
-            }
-        }
-        acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum()
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn avx2(iters: u64) -> f32 {
-        use std::arch::x86_64::*;
-        let mut acc = [_mm256_set1_ps(1.0); 16];
-        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm256_fmadd_ps(*x, a, b);
-            }
-        }
-        let mut out = [0f32; 8];
-        // SAFETY: out holds 8 floats.
-        unsafe {
-            _mm256_storeu_ps(
-                out.as_mut_ptr(),
-                acc.iter()
-                    .fold(_mm256_setzero_ps(), |s, v| _mm256_add_ps(s, *v)),
-            )
-        };
-        out.iter().sum()
-    }
-
-    /// Best of several runs, GFLOP/s (2 FLOPs per lane per FMA).
-    pub fn gflops(isa: gmmdet::kernel::Isa, seconds: f64) -> Option<f64> {
-        let lanes = isa.lanes() as f64;
-        let run = |iters: u64| -> f64 {
-            let t = Instant::now();
-            let sink = match isa {
-                // SAFETY: only called for instruction sets the CPU supports (`Isa::supported`).
-                #[cfg(target_arch = "x86_64")]
-                gmmdet::kernel::Isa::Avx512 => unsafe { avx512(iters) },
-                // SAFETY: as above.
-                #[cfg(target_arch = "x86_64")]
-                gmmdet::kernel::Isa::Avx2 => unsafe { avx2(iters) },
-                _ => return 0.0,
-            };
-            std::hint::black_box(sink);
-            (iters as f64 * 16.0 * lanes * 2.0) / t.elapsed().as_secs_f64() / 1e9
-        };
-        if !isa.supported() || isa == gmmdet::kernel::Isa::Portable {
-            return None;
-        }
-        let iters = 2_000_000u64;
-        let reps = ((seconds / 0.02).ceil() as usize).max(3);
-        Some((0..reps).map(|_| run(iters)).fold(0.0, f64::max))
-    }
-}
+mod peak;
 
 mod loop_shape {
     //! The kernel's inner loop alone: the triangular product of one tile group (rows of column
@@ -295,194 +230,308 @@ fn time_frames(budget: Duration, min_frames: u64, mut f: impl FnMut()) -> Stats 
     }
 }
 
-fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let quick = args.iter().any(|a| a == "--quick");
-    let out_dir = args
-        .iter()
-        .position(|a| a == "--out")
-        .and_then(|i| args.get(i + 1))
-        .map_or("bench/results", |s| s.as_str())
-        .to_string();
-    let budget = Duration::from_secs_f64(if quick { 0.03 } else { 0.6 });
-    // `--filter TEXT`: only models whose name contains TEXT (for quick experiments).
-    let filter = args
-        .iter()
-        .position(|a| a == "--filter")
-        .and_then(|i| args.get(i + 1))
-        .cloned()
-        .unwrap_or_default();
+/// Command line: `[--quick] [--out DIR] [--filter TEXT]`.
+struct Options {
+    quick: bool,
+    out_dir: String,
+    /// Only models whose name contains this (for quick experiments).
+    filter: String,
+}
 
-    let best = Isa::detect();
-    // The peak is measured before each model and at the end, and the best is kept: a
-    // neighbour on this shared VM can halve one measurement.
-    let peak_seconds = if quick { 0.05 } else { 0.5 };
-    let remeasure = |p: Option<f64>| match (p, peak::gflops(best, peak_seconds)) {
-        (Some(a), Some(b)) => Some(a.max(b)),
-        (a, b) => a.or(b),
-    };
-    let mut peak = remeasure(None);
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+impl Options {
+    fn parse() -> Self {
+        let args: Vec<String> = std::env::args().collect();
+        let value = |flag: &str| {
+            args.iter()
+                .position(|a| a == flag)
+                .and_then(|i| args.get(i + 1))
+                .cloned()
+        };
+        Self {
+            quick: args.iter().any(|a| a == "--quick"),
+            out_dir: value("--out").unwrap_or_else(|| "bench/results".into()),
+            filter: value("--filter").unwrap_or_default(),
+        }
+    }
+}
+
+/// The best FMA peak of one core measured so far, per instruction set with a probe (AVX-512,
+/// AVX2). Measured before each model and at the end, and the best kept: a neighbour on a shared
+/// VM can halve one measurement.
+struct Peaks {
+    seconds: f64,
+    best: Vec<(Isa, f64)>,
+}
+
+impl Peaks {
+    fn new(quick: bool) -> Self {
+        let seconds = if quick { 0.05 } else { 0.5 };
+        let mut p = Self {
+            seconds,
+            best: Vec::new(),
+        };
+        p.remeasure();
+        p
+    }
+
+    fn remeasure(&mut self) {
+        for isa in supported_isas() {
+            let Some(g) = peak::gflops(isa, self.seconds) else {
+                continue;
+            };
+            match self.best.iter_mut().find(|(i, _)| *i == isa) {
+                Some((_, kept)) => *kept = kept.max(g),
+                None => self.best.push((isa, g)),
+            }
+        }
+    }
+
+    /// One core's peak on `isa` (`None` for the portable kernel, which has no probe).
+    fn of(&self, isa: Isa) -> Option<f64> {
+        self.best.iter().find(|(i, _)| *i == isa).map(|&(_, g)| g)
+    }
+}
+
+fn supported_isas() -> Vec<Isa> {
+    [Isa::Avx512, Isa::Avx2, Isa::Portable]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|s| {
             s.lines()
                 .find(|l| l.starts_with("model name"))
                 .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
         })
-        .unwrap_or_default();
-    println!("cpu: {cpu}; best kernel: {}", best.name());
+        .unwrap_or_default()
+}
 
-    let models = [
-        ("VOC-sized (15 classes, D=16, k=5)", 15, 5),
-        ("VOC-sized, k=15", 15, 15),
-        ("COCO-sized (50 classes, D=51, k=5)", 50, 5),
-        ("COCO-sized, k=15", 50, 15),
-    ];
-    let batches = [1usize, 10, 100, 1000];
-    let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2, Isa::Portable]
-        .into_iter()
-        .filter(|i| i.supported())
-        .collect();
-    // The whole sweep runs `rounds` times and each configuration keeps its round with the
-    // lowest median: a noisy neighbour on this shared VM comes and goes over seconds, so
-    // rounds minutes apart see different neighbours where back-to-back repeats would not.
-    let rounds = if quick { 1 } else { 3 };
+const MODELS: [(&str, usize, usize); 4] = [
+    ("VOC-sized (15 classes, D=16, k=5)", 15, 5),
+    ("VOC-sized, k=15", 15, 15),
+    ("COCO-sized (50 classes, D=51, k=5)", 50, 5),
+    ("COCO-sized, k=15", 50, 15),
+];
+const BATCHES: [usize; 4] = [1, 10, 100, 1000];
+
+/// The whole sweep, `rounds` times; each configuration keeps its round with the lowest median:
+/// a noisy neighbour on a shared VM comes and goes over seconds, so rounds minutes apart see
+/// different neighbours where back-to-back repeats would not.
+fn sweep(o: &Options, peaks: &mut Peaks) -> Vec<Measured> {
+    let budget = Duration::from_secs_f64(if o.quick { 0.03 } else { 0.6 });
+    let rounds = if o.quick { 1 } else { 3 };
     let mut measured: Vec<Measured> = Vec::new();
     for round in 0..rounds {
         let mut slot = 0;
-        for &(name, classes, k) in models.iter().filter(|m| m.0.contains(&filter)) {
-            peak = remeasure(peak);
-            let model = random_model(classes, k, 1);
-            let d = model.dim();
-            let mut world = World::new(classes, 3);
-            let pool: Vec<f32> = world
-                .frame(1000)
-                .iter()
-                .flat_map(|x| x.logits.clone())
-                .collect();
-            let flops_per_detection = Scorer::new(&model)
-                .expect("model fits the kernel")
-                .flops_per_detection();
-            for &n in &batches {
-                let logits = &pool[..n * d];
-                let mut out = vec![Verdict::default(); n];
-                let flops = flops_per_detection * n as f64;
-                // The plain scalar reference (f64, one detection at a time).
-                let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
-                let reference = time_frames(budget / 2, 3, || {
-                    let s: f64 = rows64
-                        .chunks_exact(d)
-                        .map(|x| model.max_log_likelihood(x).0)
-                        .sum();
-                    std::hint::black_box(s);
-                });
-                // The best instruction set on one core each, then on two for the largest frames
-                // (`Scorer::with_second_core`; its % of peak is of ONE core's peak).
-                let runs: Vec<(Isa, bool)> = isas
-                    .iter()
-                    .map(|&i| (i, false))
-                    .chain((n >= 1000).then_some((best, true)))
-                    .collect();
-                for &(isa, two_cores) in &runs {
-                    let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
-                    if two_cores {
-                        scorer = scorer.with_second_core(256);
-                    }
-                    let st = time_frames(budget, 10, || {
-                        scorer.score(logits, &mut out, None).expect("shapes match")
-                    });
-                    let m = Measured {
-                        name,
-                        classes,
-                        d,
-                        k,
-                        n,
-                        isa,
-                        two_cores,
-                        flops,
-                        st,
-                        reference_us: reference.median_us,
-                    };
-                    match measured.get_mut(slot) {
-                        None => measured.push(m),
-                        Some(kept) => {
-                            kept.reference_us = kept.reference_us.min(m.reference_us);
-                            if m.st.median_us < kept.st.median_us {
-                                kept.st = m.st;
-                            }
+        for &(name, classes, k) in MODELS.iter().filter(|m| m.0.contains(&o.filter)) {
+            peaks.remeasure();
+            for m in measure_model(name, classes, k, budget) {
+                match measured.get_mut(slot) {
+                    None => measured.push(m),
+                    Some(kept) => {
+                        kept.reference_us = kept.reference_us.min(m.reference_us);
+                        if m.st.median_us < kept.st.median_us {
+                            kept.st = m.st;
                         }
                     }
-                    slot += 1;
                 }
-                println!("round {}/{rounds}: {name}, batch {n}: done", round + 1);
+                slot += 1;
             }
+            println!("round {}/{rounds}: {name}: done", round + 1);
         }
     }
-    let shapes = loop_shape::measure(if quick { 0.02 } else { 0.3 });
-    peak = remeasure(peak);
+    measured
+}
 
+/// One model at every batch size: the f64 scalar reference, every instruction set on one core,
+/// and the best on two cores for the largest frames (`Scorer::with_second_core`).
+fn measure_model(name: &'static str, classes: usize, k: usize, budget: Duration) -> Vec<Measured> {
+    let model = random_model(classes, k, 1);
+    let d = model.dim();
+    let mut world = World::new(classes, 3);
+    let pool: Vec<f32> = world
+        .frame(1000)
+        .iter()
+        .flat_map(|x| x.logits.clone())
+        .collect();
+    let flops_per_detection = Scorer::new(&model)
+        .expect("model fits the kernel")
+        .flops_per_detection();
+    let mut out_rows = Vec::new();
+    for &n in &BATCHES {
+        let logits = &pool[..n * d];
+        let mut out = vec![Verdict::default(); n];
+        let rows64: Vec<f64> = logits.iter().map(|&v| v as f64).collect();
+        let reference = time_frames(budget / 2, 3, || {
+            let s: f64 = rows64
+                .chunks_exact(d)
+                .map(|x| model.max_log_likelihood(x).0)
+                .sum();
+            std::hint::black_box(s);
+        });
+        let runs = supported_isas()
+            .into_iter()
+            .map(|i| (i, false))
+            .chain((n >= 1000).then_some((Isa::detect(), true)));
+        for (isa, two_cores) in runs {
+            let mut scorer = Scorer::with_isa(&model, isa).expect("supported");
+            if two_cores {
+                scorer = scorer.with_second_core(256);
+            }
+            let st = time_frames(budget, 10, || {
+                scorer.score(logits, &mut out, None).expect("shapes match")
+            });
+            out_rows.push(Measured {
+                name,
+                classes,
+                d,
+                k,
+                n,
+                isa,
+                two_cores,
+                flops: flops_per_detection * n as f64,
+                st,
+                reference_us: reference.median_us,
+            });
+        }
+    }
+    out_rows
+}
+
+/// A share of a peak, refused above 100%: the probe would then be wrong, not the kernel fast.
+fn share(gflops: f64, peak: Option<f64>, what: &str, over: &mut Vec<String>) -> Option<f64> {
+    let pct = peak.map(|p| 100.0 * gflops / p)?;
+    if pct > 100.0 {
+        over.push(format!(
+            "{what}: {gflops:.1} GFLOP/s is {pct:.0}% of the probe's peak"
+        ));
+    }
+    Some(pct)
+}
+
+/// The kernel table (markdown) and its JSON rows; shares of peak above 100% go to `over`.
+fn kernel_table(
+    measured: &[Measured],
+    peaks: &Peaks,
+    over: &mut Vec<String>,
+) -> (String, Vec<serde_json::Value>) {
+    let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | peak GFLOP/s (probe) | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     let mut rows = Vec::new();
-    let mut md = String::from("| model | batch | kernel | median us | p99 us | p99.9 us | p99.9/p50 | GFLOP/s | % of peak | x vs f64 scalar |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for m in measured {
-        let Measured {
-            name,
-            classes,
-            d,
-            k,
-            n,
-            isa,
-            two_cores,
-            flops,
-            st,
-            reference_us,
-        } = m;
-        let label = if two_cores {
-            format!("{} x 2 cores", isa.name())
-        } else {
-            isa.name().to_string()
+        let cores = if m.two_cores { 2 } else { 1 };
+        let label = match m.two_cores {
+            true => format!("{} x 2 cores", m.isa.name()),
+            false => m.isa.name().to_string(),
         };
-        let gflops = flops / (st.median_us * 1e3);
-        let pct = peak.map(|p| 100.0 * gflops / p);
-        let speedup = reference_us / st.median_us;
+        // The peak of the row's own instruction set, times the cores it ran on.
+        let peak = peaks.of(m.isa).map(|p| p * cores as f64);
+        let gflops = m.flops / (m.st.median_us * 1e3);
+        let what = format!("{} batch {} {label}", m.name, m.n);
+        let pct = share(gflops, peak, &what, over);
+        let speedup = m.reference_us / m.st.median_us;
+        let st = &m.st;
         md += &format!(
-            "| {name} | {n} | {label} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {speedup:.0} |\n",
+            "| {} | {} | {label} | {:.2} | {:.2} | {:.2} | {:.2} | {gflops:.1} | {} | {} | {speedup:.0} |\n",
+            m.name,
+            m.n,
             st.median_us,
             st.p99_us,
             st.p999_us,
             st.p999_us / st.median_us,
+            peak.map_or("- (no probe)".into(), |p| format!("{p:.1} ({}, {cores} core{})", m.isa.name(), if cores > 1 { "s" } else { "" })),
             pct.map_or("-".into(), |p| format!("{p:.0}%"))
         );
         rows.push(json!({
-            "model": name, "classes": classes, "dim": d, "k": k, "batch": n, "kernel": isa.name(), "cores": if two_cores { 2 } else { 1 },
+            "model": m.name, "classes": m.classes, "dim": m.d, "k": m.k, "batch": m.n, "kernel": m.isa.name(), "cores": cores,
             "median_us": st.median_us, "p99_us": st.p99_us, "p999_us": st.p999_us, "frames": st.frames,
-            "gflops": gflops, "percent_of_peak": pct, "fma_limit_us": peak.map(|p| flops / p / 1e3),
-            "reference_f64_median_us": reference_us, "speedup_vs_f64_scalar": speedup,
+            "gflops": gflops, "peak_gflops": peak, "peak_isa": peak.map(|_| m.isa.name()), "percent_of_peak": pct,
+            "fma_limit_us": peak.map(|p| m.flops / p / 1e3),
+            "reference_f64_median_us": m.reference_us, "speedup_vs_f64_scalar": speedup,
         }));
     }
-    let mut shape_rows = Vec::new();
-    if !shapes.is_empty() {
-        md += "\nThe inner loop alone (`loop_shape`: one tile group's triangular product at D = 51, data in L1 unless said, all FMAs counted):\n\n| loop shape | GFLOP/s | % of peak |\n|---|---|---|\n";
-        for (shape, gflops) in &shapes {
-            let pct = peak.map(|p| 100.0 * gflops / p);
-            md += &format!(
-                "| {shape} | {gflops:.1} | {} |\n",
-                pct.map_or("-".into(), |p| format!("{p:.0}%"))
-            );
-            shape_rows.push(json!({"shape": shape, "gflops": gflops, "percent_of_peak": pct}));
-        }
+    (md, rows)
+}
+
+/// The `loop_shape` table (AVX-512 only), against the AVX-512 peak.
+fn shape_table(
+    shapes: &[(String, f64)],
+    peaks: &Peaks,
+    over: &mut Vec<String>,
+) -> (String, Vec<serde_json::Value>) {
+    if shapes.is_empty() {
+        return (String::new(), Vec::new());
     }
-    std::fs::create_dir_all(&out_dir).expect("creating the results directory");
-    let result = json!({ "cpu": cpu, "best_kernel": best.name(), "fma_peak_gflops": peak, "quick": quick, "results": rows, "loop_shape": shape_rows });
+    let peak = peaks.of(Isa::Avx512);
+    let mut md = String::from("\nThe inner loop alone (`loop_shape`: one tile group's triangular product at D = 51, data in L1 unless said, all FMAs counted; against the avx512 peak):\n\n| loop shape | GFLOP/s | % of peak |\n|---|---|---|\n");
+    let mut rows = Vec::new();
+    for (shape, gflops) in shapes {
+        let pct = share(*gflops, peak, shape, over);
+        md += &format!(
+            "| {shape} | {gflops:.1} | {} |\n",
+            pct.map_or("-".into(), |p| format!("{p:.0}%"))
+        );
+        rows.push(json!({"shape": shape, "gflops": gflops, "percent_of_peak": pct}));
+    }
+    (md, rows)
+}
+
+fn main() {
+    let o = Options::parse();
+    let cpu = cpu_name();
+    println!("cpu: {cpu}; best kernel: {}", Isa::detect().name());
+    let mut peaks = Peaks::new(o.quick);
+    let measured = sweep(&o, &mut peaks);
+    let shapes = loop_shape::measure(if o.quick { 0.02 } else { 0.3 });
+    peaks.remeasure();
+
+    let mut over = Vec::new();
+    let (md, rows) = kernel_table(&measured, &peaks, &mut over);
+    let (shape_md, shape_rows) = shape_table(&shapes, &peaks, &mut over);
+    if !over.is_empty() {
+        eprintln!(
+            "kernel bench: a share of the FMA peak above 100%, so the peak probe is wrong on this machine (nothing written):"
+        );
+        for line in &over {
+            eprintln!("  {line}");
+        }
+        std::process::exit(1);
+    }
+    let probe: Vec<String> = peaks
+        .best
+        .iter()
+        .map(|(isa, g)| {
+            format!(
+                "{} {g:.1} GFLOP/s ({} chains)",
+                isa.name(),
+                peak::fmas(*isa)
+            )
+        })
+        .collect();
+    let probe = if probe.is_empty() {
+        "none".to_string()
+    } else {
+        probe.join(", ")
+    };
+    std::fs::create_dir_all(&o.out_dir).expect("creating the results directory");
+    let peaks_json: serde_json::Map<String, serde_json::Value> = peaks
+        .best
+        .iter()
+        .map(|(isa, g)| (isa.name().to_string(), json!(g)))
+        .collect();
+    let result = json!({ "cpu": cpu, "best_kernel": Isa::detect().name(), "fma_peak_gflops": peaks_json, "quick": o.quick, "results": rows, "loop_shape": shape_rows });
     std::fs::write(
-        format!("{out_dir}/kernel.json"),
+        format!("{}/kernel.json", o.out_dir),
         serde_json::to_string_pretty(&result).expect("json"),
     )
     .expect("writing kernel.json");
     let header = format!(
-        "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two); FMA peak ({}) of one core measured in the same run (best of the measurements before each model and at the end): {}.\n\n",
-        best.name(),
-        peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
+        "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two, against twice one core's peak); FMA peak of one core per instruction set, measured in the same run (best of the measurements before each model and at the end): {probe}.\n\n"
     );
-    std::fs::write(format!("{out_dir}/kernel.md"), header + &md).expect("writing kernel.md");
+    let md = md + &shape_md;
+    std::fs::write(format!("{}/kernel.md", o.out_dir), header + &md).expect("writing kernel.md");
     println!("{md}");
 }
