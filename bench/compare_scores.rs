@@ -1,0 +1,155 @@
+//! Bit identity across builds: scores the same synthetic models and frames with two `gmmdet`
+//! binaries (`gmmdet score --per-class`) on every instruction set this CPU has (forced with
+//! `GMMDET_ISA`) and checks that their outputs are the same bytes. The frame sizes hit every
+//! kernel path (whole tiles, component lanes held and streamed, quad, a tile of its own, several
+//! chunks); the models range from D = 4 to COCO-like D = 81, k = 1 to 15.
+//!
+//! `cargo bench --bench compare_scores -- --old OLD_BIN --new NEW_BIN [--out DIR]`
+//! (bench/compare_scores.sh builds both) writes DIR/compare_scores.md and exits 1 on any
+//! difference. An old binary that does not read `GMMDET_ISA` scores on the best ISA whatever
+//! it is told, so pass `--isas` to compare only the ones it runs (e.g. `--isas avx2`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use gmmdet::kernel::Isa;
+use gmmdet::synthetic::random_model;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// `(classes, k)`: D = classes + 1 (softmax head).
+const MODELS: [(usize, usize); 7] = [(3, 1), (6, 3), (11, 2), (15, 5), (15, 15), (20, 4), (80, 5)];
+/// Detections per frame: 1 and 4 and 7 (partial tiles alone), 100 (whole tiles and a partial
+/// one), 128 (one whole chunk), 129 (a chunk and one), 1000 (several chunks and a partial).
+const FRAMES: [usize; 7] = [1, 4, 7, 100, 128, 129, 1000];
+
+struct Args {
+    old: PathBuf,
+    new: PathBuf,
+    out: PathBuf,
+    isas: Vec<Isa>,
+}
+
+fn args() -> Args {
+    let argv: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| {
+        argv.iter()
+            .position(|a| a == flag)
+            .and_then(|i| argv.get(i + 1))
+            .cloned()
+    };
+    let isas = match value("--isas") {
+        Some(list) => list
+            .split(',')
+            .map(|n| Isa::from_name(n).unwrap_or_else(|| panic!("--isas: unknown {n}")))
+            .collect(),
+        None => [Isa::Avx512, Isa::Avx2, Isa::Portable].to_vec(),
+    };
+    Args {
+        old: value("--old").expect("--old OLD_BIN").into(),
+        new: value("--new").expect("--new NEW_BIN").into(),
+        out: value("--out")
+            .unwrap_or_else(|| "bench/results".into())
+            .into(),
+        isas: isas.into_iter().filter(|i| i.supported()).collect(),
+    }
+}
+
+/// A frame of `n` rows of dimension `d` as `gmmdet score` reads it, near and far from the
+/// anchors, with a NaN row where the frame has a fourth row.
+fn frame_json(n: usize, d: usize, seed: u64) -> String {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let rows: Vec<String> = (0..n)
+        .map(|r| {
+            let spread = if r % 2 == 0 { 1.0 } else { 30.0 };
+            let row: Vec<String> = (0..d)
+                .map(|j| {
+                    if r == 3 && j == 0 {
+                        return "NaN".to_string();
+                    }
+                    let anchor = if j == r % (d - 1) { 5.0 } else { -5.0 };
+                    let v = (anchor + spread * rng.random_range(-1.0..1.0)) as f32;
+                    format!("{}", v as f64)
+                })
+                .collect();
+            format!("[{}]", row.join(","))
+        })
+        .collect();
+    format!("{{\"logits\": [{}]}}", rows.join(",\n"))
+}
+
+/// The output file of `bin score` on `isa`.
+fn score(bin: &Path, isa: Isa, model: &Path, input: &Path, out: &Path) -> Vec<u8> {
+    let status = Command::new(bin)
+        .env("GMMDET_ISA", isa.name())
+        .args(["score", "--per-class", "--model"])
+        .arg(model)
+        .arg("--input")
+        .arg(input)
+        .arg("--out")
+        .arg(out)
+        .status()
+        .expect("running gmmdet");
+    assert!(
+        status.success(),
+        "{} score failed on {}",
+        bin.display(),
+        input.display()
+    );
+    std::fs::read(out).expect("reading the scores")
+}
+
+fn main() {
+    let a = args();
+    let work = tempfile::tempdir().expect("a temporary directory");
+    let mut md = String::from(
+        "| ISA | classes | D | k | detections | result |\n|---|---|---|---|---|---|\n",
+    );
+    let (mut same, mut differ) = (0, 0);
+    for &(classes, k) in &MODELS {
+        let d = classes + 1;
+        let model_path = work.path().join(format!("m{classes}_{k}.safetensors"));
+        random_model(classes, k, 1)
+            .save(&model_path)
+            .expect("writing a model");
+        for &n in &FRAMES {
+            let input = work.path().join(format!("f{classes}_{k}_{n}.json"));
+            std::fs::write(&input, frame_json(n, d, n as u64)).expect("writing a frame");
+            for &isa in &a.isas {
+                let [old, new] =
+                    ["old", "new"].map(|which| work.path().join(format!("{which}.json")));
+                let old = score(&a.old, isa, &model_path, &input, &old);
+                let new = score(&a.new, isa, &model_path, &input, &new);
+                let result = if old == new {
+                    same += 1;
+                    "identical"
+                } else {
+                    differ += 1;
+                    "DIFFERENT"
+                };
+                md += &format!(
+                    "| {} | {classes} | {d} | {k} | {n} | {result} |\n",
+                    isa.name()
+                );
+            }
+        }
+    }
+    let names: Vec<&str> = a.isas.iter().map(|i| i.name()).collect();
+    let summary = format!(
+        "`gmmdet score --per-class` of {} against {}, ISAs {}: {same} outputs byte-identical, {differ} different.\n\n",
+        a.new.display(),
+        a.old.display(),
+        names.join(", ")
+    );
+    std::fs::create_dir_all(&a.out).expect("creating the results directory");
+    std::fs::write(a.out.join("compare_scores.md"), summary.clone() + &md)
+        .expect("writing compare_scores.md");
+    print!("{summary}");
+    if differ > 0 || same == 0 {
+        eprintln!(
+            "compare_scores: outputs differ (see {}/compare_scores.md)",
+            a.out.display()
+        );
+        std::process::exit(1);
+    }
+}
