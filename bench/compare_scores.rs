@@ -17,11 +17,24 @@ use gmmdet::synthetic::random_model;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// `(classes, k)`: D = classes + 1 (softmax head).
-const MODELS: [(usize, usize); 7] = [(3, 1), (6, 3), (11, 2), (15, 5), (15, 15), (20, 4), (80, 5)];
-/// Detections per frame: 1 and 4 and 7 (partial tiles alone), 100 (whole tiles and a partial
-/// one), 128 (one whole chunk), 129 (a chunk and one), 1000 (several chunks and a partial).
-const FRAMES: [usize; 7] = [1, 4, 7, 100, 128, 129, 1000];
+/// `(classes, k)`: D = classes + 1 (softmax head). The kernel bench's four models (15 and 50
+/// classes, k = 5 and 15) among them.
+const MODELS: [(usize, usize); 9] = [
+    (3, 1),
+    (6, 3),
+    (11, 2),
+    (15, 5),
+    (15, 15),
+    (20, 4),
+    (50, 5),
+    (50, 15),
+    (80, 5),
+];
+/// Detections per frame: 1, 4 and 7 (a partial tile alone: component lanes, or a tile of its
+/// own), 100 and 105 (whole tiles and a partial one: component lanes where both packings fit
+/// the L2, else a quad (4 of 16, 1 of 8 lanes) or a tile of its own), 128 (one whole chunk),
+/// 129 (a chunk and one), 1000 and 1001 (several chunks, the last whole or not).
+const FRAMES: [usize; 9] = [1, 4, 7, 100, 105, 128, 129, 1000, 1001];
 
 struct Args {
     old: PathBuf,
