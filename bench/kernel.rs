@@ -1,9 +1,11 @@
 //! Kernel benchmark: time per frame (median, p99, p99.9) of every instruction set and of the
 //! plain f64 scalar reference, on VOC- and COCO-sized models at batch sizes 1, 10, 100, 1000;
-//! achieved GFLOP/s and the share of the FMA peak measured by `peak` in the same run; and the
-//! kernel's inner loop alone in several shapes (`loop_shape`), to show what bounds the kernel.
-//! The sweep runs three times (once with `--quick`); each configuration reports its round with
-//! the lowest median, and the peak is the best of its measurements across the run.
+//! achieved GFLOP/s and the share of the FMA peak of the row's own instruction set, measured by
+//! `peak.rs` in the same run; and the kernel's inner loop alone in several shapes
+//! (`loop_shape`, AVX-512 only), to show what bounds the kernel. The sweep runs three times
+//! (once with `--quick`); each configuration reports its round with the lowest median, and each
+//! peak is the best of its measurements across the run. A share of peak above 100% means the
+//! probe is wrong on this machine: the bench then exits 1 and writes nothing.
 //!
 //! `cargo bench --bench kernel [-- --quick] [--out DIR]` writes DIR/kernel.json and
 //! DIR/kernel.md (default bench/results). Its own harness: the targets are per-frame
