@@ -16,8 +16,8 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
 use gmmdet::synthetic::{random_model, World};
 use gmmdet::{Model, Scorer, Verdict};
 use hdrhistogram::Histogram;
@@ -111,7 +111,7 @@ fn over_iceoryx(
 ) -> Histogram<u64> {
     let service = format!("gmmdet-bench-{}-{}", std::process::id(), monotonic_ns());
     let child = start_serve(model, &service, serve_args);
-    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, f.d as u32, Qos::default())
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, f.d as u32, Qos::default())
         .expect("publisher");
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).expect("subscriber");
     let t = Instant::now();

@@ -122,7 +122,7 @@ fn serve_scorers() -> &'static Mutex<[BatchScorer; 2]> {
         let mut meta = base.meta().clone();
         meta.threshold = Some(-20.0);
         let model = Model::new(meta, base.gmms().to_vec()).expect("a valid model");
-        let make = |per_class| BatchScorer::new(&model, per_class, false).expect("D = 4 scores");
+        let make = |per_class| BatchScorer::new(&model, per_class).expect("D = 4 scores");
         Mutex::new([make(false), make(true)])
     })
 }

@@ -376,111 +376,166 @@ impl Model {
         Ok(model)
     }
 
-    /// As [`Model::from_bytes`], saying whether the content hash was verified.
+    /// As [`Model::from_bytes`], saying whether the content hash was verified. In order: the
+    /// container, our metadata keys, the content hash, the format version, the metadata, each
+    /// class's tensors, no tensor beyond them.
     pub fn from_bytes_checked(bytes: &[u8], file: &Path) -> Result<(Self, Integrity), ModelError> {
-        let invalid = |message: String| ModelError::Invalid {
-            file: file.to_owned(),
-            message,
-        };
         let container = |e: safetensors::SafeTensorError| ModelError::Container {
             file: file.to_owned(),
             message: e.to_string(),
         };
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(container)?;
         let tensors = SafeTensors::deserialize(bytes).map_err(container)?;
-        let meta_json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(META_KEY))
-            .ok_or_else(|| {
-                invalid(format!(
-                    "no \"{META_KEY}\" metadata: a safetensors file, but not a gmmdet model"
-                ))
-            })?;
-        // Only our two keys: a changed byte in the hash's key must not pass for a file without one.
-        if let Some(other) = header
-            .metadata()
-            .iter()
-            .flat_map(|m| m.keys())
-            .find(|k| *k != META_KEY && *k != HASH_KEY)
-        {
-            return Err(invalid(format!("unexpected metadata key {other:?}")));
-        }
-        let stored_hash = header.metadata().as_ref().and_then(|m| m.get(HASH_KEY));
+        let (meta_json, stored_hash) = metadata_entries(header.metadata(), file)?;
         let integrity = verify_content_hash(meta_json, stored_hash, &tensors, file)?;
-        // Read the version alone first, so a newer file gets a version error, not a field error.
-        #[derive(Deserialize)]
-        struct Version {
-            format_version: u32,
-        }
-        let v: Version =
-            serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
-        if v.format_version != FORMAT_VERSION {
-            return Err(ModelError::Version {
-                file: file.to_owned(),
-                found: v.format_version,
-            });
-        }
-        let meta: ModelMeta =
-            serde_json::from_str(meta_json).map_err(|e| invalid(format!("metadata: {e}")))?;
-        if meta.classes.len() != meta.num_classes {
-            return Err(invalid(format!(
+        let meta = parse_meta(meta_json, file)?;
+        let gmms = (0..meta.num_classes)
+            .map(|i| read_class_gmm(&tensors, &meta, i, file))
+            .collect::<Result<Vec<_>, _>>()?;
+        reject_unexpected_tensors(&tensors, &meta, file)?;
+        let model = Model::new(meta, gmms).map_err(|m| invalid(file, m))?;
+        Ok((model, integrity))
+    }
+}
+
+fn invalid(file: &Path, message: String) -> ModelError {
+    ModelError::Invalid {
+        file: file.to_owned(),
+        message,
+    }
+}
+
+/// The metadata JSON and the stored content hash, if any. Only our two keys: a changed byte in
+/// the hash's key must not pass for a file without one.
+fn metadata_entries<'h>(
+    metadata: &'h Option<HashMap<String, String>>,
+    file: &Path,
+) -> Result<(&'h str, Option<&'h String>), ModelError> {
+    let meta_json = metadata
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or_else(|| {
+            invalid(
+                file,
+                format!("no \"{META_KEY}\" metadata: a safetensors file, but not a gmmdet model"),
+            )
+        })?;
+    if let Some(other) = metadata
+        .iter()
+        .flat_map(|m| m.keys())
+        .find(|k| *k != META_KEY && *k != HASH_KEY)
+    {
+        return Err(invalid(file, format!("unexpected metadata key {other:?}")));
+    }
+    Ok((meta_json, metadata.as_ref().and_then(|m| m.get(HASH_KEY))))
+}
+
+/// The metadata, after its version alone (so a newer file gets a version error, not a field
+/// error); its class entries must number its classes.
+fn parse_meta(meta_json: &str, file: &Path) -> Result<ModelMeta, ModelError> {
+    #[derive(Deserialize)]
+    struct Version {
+        format_version: u32,
+    }
+    let v: Version =
+        serde_json::from_str(meta_json).map_err(|e| invalid(file, format!("metadata: {e}")))?;
+    if v.format_version != FORMAT_VERSION {
+        return Err(ModelError::Version {
+            file: file.to_owned(),
+            found: v.format_version,
+        });
+    }
+    let meta: ModelMeta =
+        serde_json::from_str(meta_json).map_err(|e| invalid(file, format!("metadata: {e}")))?;
+    if meta.classes.len() != meta.num_classes {
+        return Err(invalid(
+            file,
+            format!(
                 "{} class entries for {} classes",
                 meta.classes.len(),
                 meta.num_classes
-            )));
-        }
-        let d = meta.dim;
-        let mut expected_names = Vec::new();
-        let mut gmms = Vec::with_capacity(meta.num_classes);
-        for (i, info) in meta.classes.iter().enumerate() {
-            if !info.has_gmm {
-                gmms.push(None);
-                continue;
-            }
-            let read = |suffix: &str, rank: usize| -> Result<(Vec<usize>, Vec<f64>), ModelError> {
-                let name = format!("class_{i}.{suffix}");
-                let t = tensors.tensor(&name).map_err(|_| {
-                    invalid(format!("class {i} has a GMM but no tensor \"{name}\""))
-                })?;
-                if t.dtype() != Dtype::F64 || t.shape().len() != rank {
-                    return Err(invalid(format!(
-                        "tensor \"{name}\": expected f64 of rank {rank}, got {:?} {:?}",
-                        t.dtype(),
-                        t.shape()
-                    )));
-                }
-                let values = t
-                    .data()
-                    .chunks_exact(8)
-                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-                    .collect();
-                Ok((t.shape().to_vec(), values))
-            };
-            let (ws, w) = read("weights", 1)?;
-            let (ms, m) = read("means", 2)?;
-            let (ps, p) = read("precisions_cholesky", 3)?;
-            let k = ws[0];
-            if ms != [k, d] || ps != [k, d, d] {
-                return Err(invalid(format!(
-                    "class {i}: shapes {ws:?} {ms:?} {ps:?} do not fit k = {k}, D = {d}"
-                )));
-            }
-            let g = Gmm::new(d, w, m, p).map_err(|e| invalid(format!("class {i}: {e}")))?;
-            gmms.push(Some(g));
-            expected_names.extend(
-                ["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")),
-            );
-        }
-        if let Some(extra) = tensors
-            .names()
-            .into_iter()
-            .find(|n| !expected_names.iter().any(|e| e == n))
-        {
-            return Err(invalid(format!("unexpected tensor \"{extra}\"")));
-        }
-        let model = Model::new(meta, gmms).map_err(invalid)?;
-        Ok((model, integrity))
+            ),
+        ));
+    }
+    Ok(meta)
+}
+
+/// Class `i`'s GMM from its three tensors (weights k, means k x D, precisions_cholesky
+/// k x D x D), or `None` when the metadata says it has none.
+fn read_class_gmm(
+    tensors: &SafeTensors,
+    meta: &ModelMeta,
+    i: usize,
+    file: &Path,
+) -> Result<Option<Gmm>, ModelError> {
+    if !meta.classes[i].has_gmm {
+        return Ok(None);
+    }
+    let d = meta.dim;
+    let (ws, w) = read_f64_tensor(tensors, i, "weights", 1, file)?;
+    let (ms, m) = read_f64_tensor(tensors, i, "means", 2, file)?;
+    let (ps, p) = read_f64_tensor(tensors, i, "precisions_cholesky", 3, file)?;
+    let k = ws[0];
+    if ms != [k, d] || ps != [k, d, d] {
+        return Err(invalid(
+            file,
+            format!("class {i}: shapes {ws:?} {ms:?} {ps:?} do not fit k = {k}, D = {d}"),
+        ));
+    }
+    let g = Gmm::new(d, w, m, p).map_err(|e| invalid(file, format!("class {i}: {e}")))?;
+    Ok(Some(g))
+}
+
+/// Tensor `class_{i}.{suffix}`: its shape and values, which must be f64 of `rank`.
+fn read_f64_tensor(
+    tensors: &SafeTensors,
+    i: usize,
+    suffix: &str,
+    rank: usize,
+    file: &Path,
+) -> Result<(Vec<usize>, Vec<f64>), ModelError> {
+    let name = format!("class_{i}.{suffix}");
+    let t = tensors.tensor(&name).map_err(|_| {
+        invalid(
+            file,
+            format!("class {i} has a GMM but no tensor \"{name}\""),
+        )
+    })?;
+    if t.dtype() != Dtype::F64 || t.shape().len() != rank {
+        return Err(invalid(
+            file,
+            format!(
+                "tensor \"{name}\": expected f64 of rank {rank}, got {:?} {:?}",
+                t.dtype(),
+                t.shape()
+            ),
+        ));
+    }
+    let values = t
+        .data()
+        .chunks_exact(8)
+        .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+        .collect();
+    Ok((t.shape().to_vec(), values))
+}
+
+/// Refuses any tensor other than the three of each class with a GMM.
+fn reject_unexpected_tensors(
+    tensors: &SafeTensors,
+    meta: &ModelMeta,
+    file: &Path,
+) -> Result<(), ModelError> {
+    let expected: Vec<String> = (0..meta.num_classes)
+        .filter(|&i| meta.classes[i].has_gmm)
+        .flat_map(|i| ["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")))
+        .collect();
+    match tensors
+        .names()
+        .into_iter()
+        .find(|n| !expected.iter().any(|e| e == n))
+    {
+        Some(extra) => Err(invalid(file, format!("unexpected tensor \"{extra}\""))),
+        None => Ok(()),
     }
 }
 

@@ -44,6 +44,18 @@ impl FrameArrays {
             logits: dets.iter().flat_map(|d| d.logits.iter().copied()).collect(),
         }
     }
+
+    /// The frame a publisher sends, borrowing these arrays.
+    pub fn frame(&self, frame_id: u64, capture_ns: u64) -> crate::ipc::Frame<'_> {
+        crate::ipc::Frame {
+            frame_id,
+            capture_ns,
+            boxes: &self.boxes,
+            scores: &self.scores,
+            labels: &self.labels,
+            logits: &self.logits,
+        }
+    }
 }
 
 pub struct World {

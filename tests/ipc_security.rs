@@ -8,8 +8,8 @@ use std::os::unix::fs::MetadataExt;
 use std::process::{Command, Output};
 
 use common::{round_trip, sklearn_fixtures, unique_service, wait_until, ServeProcess};
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{DetectorPublisher, Domain, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
 
 /// A user made for this test and removed (with what it left behind) afterwards.
 struct OtherUser {
@@ -132,7 +132,7 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
     assert!(!text(&r).contains("overwrote"), "{}", text(&r));
 
     // Our side still works: a new detector node starts, and only its frames were scored.
-    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() > 0));
     for frame_id in 0..10 {

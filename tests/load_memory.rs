@@ -2,55 +2,16 @@
 //! global allocator over generated npz (written by npyz and the zip crate, stored, deflated and
 //! Fortran-ordered) and JSON (bare NaN tokens and nulls included) inputs.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+mod common;
+
 use std::io::Write;
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use gmmdet::data::Detections;
 use npyz::WriterBuilder;
 
-struct Counting;
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-fn grew(by: usize) {
-    let now = LIVE.fetch_add(by, Ordering::SeqCst) + by;
-    PEAK.fetch_max(now, Ordering::SeqCst);
-}
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        grew(layout.size());
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        grew(layout.size());
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        LIVE.fetch_sub(layout.size(), Ordering::SeqCst);
-        // SAFETY: ptr came from System.alloc with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    /// Counted as growing in place: glibc moves blocks above its mmap threshold (at most
-    /// 32 MiB) with mremap, without a copy; below it a copy briefly holds both.
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if new_size >= layout.size() {
-            grew(new_size - layout.size());
-        } else {
-            LIVE.fetch_sub(layout.size() - new_size, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 const ROWS: usize = 60_000;
 const DIM: usize = 21;
@@ -62,10 +23,9 @@ fn logit(i: usize) -> f64 {
 /// Peak bytes held during `load` above what was held before it (the result included), and
 /// the decoded values' bytes (every key's values as f64).
 fn peak_of(load: impl FnOnce() -> Detections) -> (usize, usize) {
-    let before = LIVE.load(Ordering::SeqCst);
-    PEAK.store(before, Ordering::SeqCst);
+    let before = common::alloc::reset_peak();
     let d = load();
-    let peak = PEAK.load(Ordering::SeqCst) - before;
+    let peak = common::alloc::peak_bytes() - before;
     let columns = [
         d.labels.is_some(),
         d.types.is_some(),

@@ -1,34 +1,12 @@
 //! The per-frame scoring path allocates nothing: counted with a wrapping global allocator.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+mod common;
 
 use gmmdet::synthetic::random_model;
 use gmmdet::{Model, Scorer, Verdict};
 
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: ptr came from System.alloc with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 #[test]
 fn scoring_a_frame_allocates_nothing() {
@@ -44,7 +22,7 @@ fn scoring_a_frame_allocates_nothing() {
     scorer
         .score(&logits, &mut out, Some(&mut per_class))
         .unwrap(); // warm-up
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = common::alloc::allocations();
     for _ in 0..100 {
         scorer
             .score(&logits, &mut out, Some(&mut per_class))
@@ -54,7 +32,7 @@ fn scoring_a_frame_allocates_nothing() {
         // accumulators of every column block held in registers).
         scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = common::alloc::allocations();
     assert_eq!(after - before, 0, "the scoring path allocated");
     assert!(out.iter().all(|v| v.valid()));
 
@@ -68,12 +46,12 @@ fn scoring_a_frame_allocates_nothing() {
     let logits: Vec<f32> = (0..n * d).map(|i| (i % 13) as f32 - 6.0).collect();
     let mut out = vec![Verdict::default(); n];
     scorer.score(&logits, &mut out, None).unwrap(); // warm-up
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = common::alloc::allocations();
     for _ in 0..5 {
         scorer.score(&logits, &mut out, None).unwrap();
         scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = common::alloc::allocations();
     assert_eq!(
         after - before,
         0,

@@ -8,7 +8,9 @@ use std::time::Duration;
 use common::{sklearn_fixtures, unique_service, wait_until, ServeProcess};
 use gmmdet::data::Detections;
 use gmmdet::ipc::schema::*;
-use gmmdet::ipc::{DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::ipc::{DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
+use gmmdet::synthetic::FrameArrays;
 use gmmdet::{Model, Scorer};
 
 /// The scikit-learn k=5 model with a threshold, so accept/reject is exercised.
@@ -28,19 +30,13 @@ fn frames(per: usize) -> (Vec<f32>, usize) {
     (x[..n * per * t.dim].to_vec(), n)
 }
 
-struct Owned {
-    boxes: Vec<[f32; 4]>,
-    scores: Vec<f32>,
-    labels: Vec<u32>,
-    logits: Vec<f32>,
-}
-
-fn frame_data(logits: &[f32], d: usize, seed: u32) -> Owned {
+/// A frame of `logits` (rows of `d`), with the detector's predictions: the argmax over the known
+/// classes, except every seventh (shifted by `seed`) that disagrees.
+fn frame_data(logits: &[f32], d: usize, seed: u32) -> FrameArrays {
     let n = logits.len() / d;
     let labels = (0..n)
         .map(|i| {
             let row = &logits[i * d..(i + 1) * d - 1];
-            // The detector's prediction: argmax over known classes, except some that disagree.
             let am = row
                 .iter()
                 .enumerate()
@@ -52,7 +48,7 @@ fn frame_data(logits: &[f32], d: usize, seed: u32) -> Owned {
             }
         })
         .collect();
-    Owned {
+    FrameArrays {
         boxes: (0..n)
             .map(|i| [i as f32, 1.0, i as f32 + 10.0, 20.0])
             .collect(),
@@ -62,16 +58,9 @@ fn frame_data(logits: &[f32], d: usize, seed: u32) -> Owned {
     }
 }
 
-fn publish(p: &DetectorPublisher, frame_id: u64, o: &Owned) -> usize {
-    p.publish(&Frame {
-        frame_id,
-        capture_ns: gmmdet::ipc::monotonic_ns(),
-        boxes: &o.boxes,
-        scores: &o.scores,
-        labels: &o.labels,
-        logits: &o.logits,
-    })
-    .unwrap()
+fn publish(p: &DetectorPublisher, frame_id: u64, o: &FrameArrays) -> usize {
+    p.publish(&o.frame(frame_id, gmmdet::ipc::monotonic_ns()))
+        .unwrap()
 }
 
 fn next(sub: &mut VerdictSubscriber) -> gmmdet::ipc::VerdictBatch {
@@ -90,7 +79,7 @@ fn every_batch_gets_its_verdicts_in_order_equal_to_gmmdet_score() {
     let service = unique_service("basic");
     let serve = ServeProcess::start(&model_path, &service, &["--per-class"]);
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
-    let det = DetectorPublisher::new(&service, 42, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 42, Head::Softmax, 7, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() >= 1 && sub.scorers() >= 1));
 
     let (x, nframes) = frames(20);
@@ -182,7 +171,7 @@ fn two_detectors_three_subscribers_each_verdict_names_its_frame() {
         .map(|_| VerdictSubscriber::new(&service, Qos::default()).unwrap())
         .collect();
     let dets = [1u64, 2]
-        .map(|id| DetectorPublisher::new(&service, id, HEAD_SOFTMAX, 7, Qos::default()).unwrap());
+        .map(|id| DetectorPublisher::new(&service, id, Head::Softmax, 7, Qos::default()).unwrap());
     assert!(wait_until(10.0, || dets.iter().all(|d| d.scorers() >= 1)
         && subs.iter().all(|s| s.scorers() >= 1)));
     let (x, _) = frames(5);
@@ -222,7 +211,7 @@ fn a_subscriber_that_stops_reading_loses_counted_batches_and_blocks_nobody() {
     let serve = ServeProcess::start(&model_path, &service, &[]);
     let mut fast = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     let mut slow = VerdictSubscriber::new(&service, Qos::default()).unwrap();
-    let det = DetectorPublisher::new(&service, 9, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 9, Head::Softmax, 7, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() >= 1 && fast.scorers() >= 1));
     let (x, _) = frames(4);
     let o = frame_data(&x[..4 * 7], 7, 0);
@@ -261,9 +250,9 @@ fn bad_input_is_flagged_and_the_stream_goes_on() {
     let service = unique_service("bad");
     let serve = ServeProcess::start(&model_path, &service, &[]);
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
-    let good = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
-    let wrong_dim = DetectorPublisher::new(&service, 2, HEAD_SOFTMAX, 5, Qos::default()).unwrap();
-    let wrong_head = DetectorPublisher::new(&service, 3, HEAD_SIGMOID, 7, Qos::default()).unwrap();
+    let good = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
+    let wrong_dim = DetectorPublisher::new(&service, 2, Head::Softmax, 5, Qos::default()).unwrap();
+    let wrong_head = DetectorPublisher::new(&service, 3, Head::Sigmoid, 7, Qos::default()).unwrap();
     assert!(wait_until(10.0, || good.scorers() >= 1 && sub.scorers() >= 1));
     let (x, _) = frames(3);
     let ok = frame_data(&x[..3 * 7], 7, 0);
@@ -371,7 +360,7 @@ fn large_frames_on_two_cores_get_the_one_core_verdicts() {
     let service = unique_service("two-cores");
     let serve = ServeProcess::start(&model_path, &service, &["--second-core-from", "256"]);
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
-    let det = DetectorPublisher::new(&service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 5, Head::Softmax, 7, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() >= 1 && sub.scorers() >= 1));
     let (x, _) = frames(1);
     let d = 7;

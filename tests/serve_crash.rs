@@ -7,8 +7,8 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use common::{sklearn_fixtures, unique_service, wait_until, ServeProcess};
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
 use iceoryx2::prelude::*;
 
 fn dead_nodes() -> usize {
@@ -59,7 +59,7 @@ fn dead_detectors_and_a_restarted_scorer_wedge_nothing() {
     a.wait().unwrap();
 
     // Detector B carries on; every one of its frames is scored.
-    let b = DetectorPublisher::new(&service, 2, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let b = DetectorPublisher::new(&service, 2, Head::Softmax, 7, Qos::default()).unwrap();
     let logits = vec![5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
     let publish = |frame_id| {
         b.publish(&Frame {

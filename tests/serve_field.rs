@@ -12,8 +12,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use common::{gmmdet, round_trip, sklearn_fixtures, unique_service, wait_until, ServeProcess};
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::{DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
 use rustix::process::{kill_process, Pid, Signal};
 
 fn model() -> std::path::PathBuf {
@@ -72,7 +72,7 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_either_wait_mode() {
     for wait in ["event", "spin"] {
         let service = unique_service(&format!("signals-{wait}"));
         let serve = ServeProcess::start(&model(), &service, &["--wait", wait]);
-        let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+        let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
         let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
         assert!(wait_until(10.0, || det.scorers() > 0));
         let mut frame = 0;
@@ -140,7 +140,7 @@ fn a_second_scorer_is_refused_naming_the_live_one() {
         second.stderr
     );
     // The first goes on serving, alone: one verdict batch per frame.
-    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     for f in 0..20 {
         assert!(round_trip(&det, &mut sub, f));
@@ -161,7 +161,7 @@ fn a_standby_takes_over_when_the_live_scorer_is_killed() {
         line.starts_with("standby:") && line.contains(&first.child.id().to_string()),
         "{line}"
     );
-    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(round_trip(&det, &mut sub, 0));
     assert!(round_trip(&det, &mut sub, 1));
@@ -416,7 +416,7 @@ fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
 fn frame_ids_at_the_extremes_neither_wrap_nor_stop_the_scorer() {
     let service = unique_service("extremes");
     let serve = ServeProcess::start(&model(), &service, &[]);
-    let det = DetectorPublisher::new(&service, 1, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(wait_until(10.0, || det.scorers() > 0));
     for f in [0, u64::MAX, 0, u64::MAX, 5, 4] {

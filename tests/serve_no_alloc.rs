@@ -9,47 +9,21 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use common::{sklearn_fixtures, unique_service};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::schema::{LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
 use gmmdet::ipc::{
-    monotonic_ns, DetectorPublisher, Frame, Qos, ScorerLock, ServeOptions, Server,
-    VerdictSubscriber, WaitMode,
+    monotonic_ns, DetectorPublisher, Qos, ScorerLock, ServeOptions, Server, VerdictSubscriber,
+    WaitMode,
 };
+use gmmdet::model::Head;
+use gmmdet::synthetic::FrameArrays;
 use gmmdet::Model;
 
-struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: ptr came from System.alloc with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 /// The allocator counts every thread: the tests take turns.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -69,48 +43,37 @@ fn processing_a_batch_allocates_nothing() {
             per_class,
             qos: Qos::default(),
             report_every: Duration::from_secs(3600),
-            transport_only: false,
             second_core_from: None,
         };
         let lock = ScorerLock::acquire(&opts.service).unwrap();
         let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
         let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
         let det =
-            DetectorPublisher::new(&opts.service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+            DetectorPublisher::new(&opts.service, 5, Head::Softmax, 7, Qos::default()).unwrap();
         let n = 100;
-        let logits: Vec<f32> = (0..n * 7)
-            .map(|i| if i % 7 == (i / 7) % 6 { 5.0 } else { -5.0 } + (i % 3) as f32 * 0.1)
-            .collect();
-        let boxes = vec![[0.0, 0.0, 1.0, 1.0]; n];
-        let (scores, labels) = (vec![0.9; n], vec![1u32; n]);
+        let frame = FrameArrays {
+            boxes: vec![[0.0, 0.0, 1.0, 1.0]; n],
+            scores: vec![0.9; n],
+            labels: vec![1; n],
+            logits: (0..n * 7)
+                .map(|i| if i % 7 == (i / 7) % 6 { 5.0 } else { -5.0 } + (i % 3) as f32 * 0.1)
+                .collect(),
+        };
         let mut counted = 0;
         for frame_id in 0..40u64 {
-            det.publish(&Frame {
-                frame_id,
-                capture_ns: monotonic_ns(),
-                boxes: &boxes,
-                scores: &scores,
-                labels: &labels,
-                logits: &logits,
-            })
-            .unwrap();
+            det.publish(&frame.frame(frame_id, monotonic_ns())).unwrap();
             // Warm up on the first frames (first loans size the publisher's pool).
             let measure = frame_id >= 4;
-            COUNTING.store(measure, Ordering::SeqCst);
-            let before = ALLOCATIONS.load(Ordering::SeqCst);
+            let before = common::alloc::allocations();
             let done = server.process_pending();
-            let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
-            COUNTING.store(false, Ordering::SeqCst);
+            let allocated = common::alloc::allocations() - before;
             assert_eq!(done, 1);
-            let expected = if measure {
-                TRANSPORT_ALLOCATIONS_PER_BATCH
-            } else {
-                0
-            };
-            assert_eq!(
-                allocated, expected,
-                "frame {frame_id} (per_class {per_class}) allocated {allocated} times"
-            );
+            if measure {
+                assert_eq!(
+                    allocated, TRANSPORT_ALLOCATIONS_PER_BATCH,
+                    "frame {frame_id} (per_class {per_class}) allocated {allocated} times"
+                );
+            }
             counted += measure as usize;
             let b = sub.receive().unwrap().expect("verdict published");
             assert_eq!(b.verdicts().len(), n);
@@ -133,13 +96,12 @@ fn any_pattern_of_detector_ids_allocates_nothing() {
         per_class: false,
         qos: Qos::default(),
         report_every: Duration::from_secs(3600),
-        transport_only: false,
         second_core_from: None,
     };
     let lock = ScorerLock::acquire(&opts.service).unwrap();
     let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
     let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
-    let det = DetectorPublisher::new(&opts.service, 5, HEAD_SOFTMAX, 7, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(&opts.service, 5, Head::Softmax, 7, Qos::default()).unwrap();
     let mut payload = vec![Word::default(); META_WORDS + 9]; // room for either dimension
     payload[META_WORDS].bits = 5.0f32.to_bits();
     let ids = 100_000u64;
@@ -157,11 +119,9 @@ fn any_pattern_of_detector_ids_allocates_nothing() {
         };
         det.publish_raw(header, &payload).unwrap();
         let measure = i >= 8;
-        COUNTING.store(measure, Ordering::SeqCst);
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        let before = common::alloc::allocations();
         assert_eq!(server.process_pending(), 1);
-        let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
-        COUNTING.store(false, Ordering::SeqCst);
+        let allocated = common::alloc::allocations() - before;
         if measure {
             assert_eq!(
                 allocated, TRANSPORT_ALLOCATIONS_PER_BATCH,

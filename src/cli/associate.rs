@@ -92,7 +92,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         source.display(),
         gt.classes.len()
     );
-    let (dets, elsewhere) = super::detections::load(&a.detections, &gt, a.known)?;
+    let (dets, elsewhere) = gmmdet::data::detections::load(&a.detections, &gt, a.known)?;
     if elsewhere > 0 {
         out!(
             "{elsewhere} detections on images not in {} skipped",

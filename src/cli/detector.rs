@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use gmmdet::ipc::schema::HEAD_SOFTMAX;
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame};
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher};
+use gmmdet::model::Head;
 use gmmdet::synthetic::{FrameArrays, World};
 
 use super::say;
@@ -60,7 +60,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let det = DetectorPublisher::new(
         &a.service,
         a.detector_id,
-        HEAD_SOFTMAX,
+        Head::Softmax,
         d as u32,
         a.qos.qos(),
     )?;
@@ -77,14 +77,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if let Some(p) = &progress {
             p.record(frame_id)?;
         }
-        det.publish(&Frame {
-            frame_id,
-            capture_ns: monotonic_ns(),
-            boxes: &f.boxes,
-            scores: &f.scores,
-            labels: &f.labels,
-            logits: &f.logits,
-        })?;
+        det.publish(&f.frame(frame_id, monotonic_ns()))?;
         frame_id = frame_id.wrapping_add(1);
         published += 1;
         next += period;

@@ -5,11 +5,13 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use gmmdet::data::{scores_of, DetectionType, Detections};
-use gmmdet::eval::measures::{self, Measure, Spherical};
+use gmmdet::eval::baselines;
+use gmmdet::eval::mean_ap::{known_class_map, ApMetric, MeanAp};
+use gmmdet::eval::measures::Measure;
 use gmmdet::eval::plots::Figures;
 use gmmdet::eval::report::{report, MeasureReport, OSR_TARGETS};
 use gmmdet::output::OutputFile;
-use gmmdet::{Model, Scorer, Verdict};
+use gmmdet::Model;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -80,77 +82,49 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .map(|d| Figures::prepare(d, &inputs).context("--plots"))
         .transpose()?;
     let model = Model::load(&a.model)?;
-    let head = model.meta().head;
     let test = Detections::load(&a.test).context("reading the test set")?;
-    anyhow::ensure!(
-        test.dim == model.dim(),
-        "{}: logit dimension {} does not match the model's {}",
-        test.file.display(),
-        test.dim,
-        model.dim()
-    );
-    test.require_finite_logits()?;
-    let types = test.require_types()?;
-    let n = test.len();
-
-    let mut scores: Vec<(Measure, Vec<f64>)> = Vec::new();
-    let mut scorer = Scorer::new(&model)?;
-    let x: Vec<f32> = test.logits.iter().map(|&v| v as f32).collect();
-    let mut v = vec![Verdict::default(); n];
-    scorer.score(&x, &mut v, None)?;
-    scores.push((
-        Measure::Gmm,
-        v.iter().map(|v| v.max_log_likelihood as f64).collect(),
-    ));
-    let conf = match test.scores.as_deref() {
-        Some(s) => {
-            test.require_column("scores")?;
-            s.to_vec()
-        }
-        None => (0..n)
-            .map(|i| measures::confidence(head, test.row(i)))
-            .collect(),
-    };
-    scores.push((Measure::Score, conf));
-    scores.push((
-        Measure::Entropy,
-        (0..n)
-            .map(|i| measures::neg_entropy(head, test.row(i)))
-            .collect(),
-    ));
-    if let Some(train) = &a.train {
-        let train = Detections::load(train).context("reading the training set")?;
-        anyhow::ensure!(
-            train.dim == test.dim,
-            "{}: logit dimension {} does not match {}",
-            train.file.display(),
-            train.dim,
-            test.dim
+    let types = baselines::check_test_set(&model, &test)?;
+    let train = a
+        .train
+        .as_ref()
+        .map(|t| Detections::load(t).context("reading the training set"))
+        .transpose()?;
+    let scores = baselines::all_measures(&model, &test, train.as_ref())?;
+    let (reports, order) = measure_reports(&test, types, &scores)?;
+    print_reports(&reports, &order);
+    if let Some(figures) = &figures {
+        let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
+        gmmdet::eval::plots::write_figures(figures, &series)?;
+        out!(
+            "figures: {}, {}",
+            figures.roc().display(),
+            figures.accepted().display()
         );
-        train.require_finite_logits()?;
-        let labels = train.require_labels(model.num_classes())?;
-        let s = Spherical::fit(&train, labels, model.num_classes());
-        scores.push((
-            Measure::Simple,
-            (0..n).map(|i| s.score(test.row(i))).collect(),
-        ));
     }
-    scores.push((
-        Measure::Energy,
-        (0..n)
-            .map(|i| measures::energy(head, test.row(i)))
-            .collect(),
-    ));
-    scores.push((
-        Measure::MaxLogit,
-        (0..n)
-            .map(|i| measures::max_logit(head, test.row(i)))
-            .collect(),
-    ));
+    let map = match &a.detections {
+        Some(dets) => Some(report_mean_ap(&model, &a, dets, &reports["gmm"])?),
+        None => None,
+    };
+    if let Some(json) = &json {
+        let mut v = serde_json::to_value(&reports)?;
+        if let Some(m) = map {
+            v["map50"] = serde_json::to_value(m)?;
+        }
+        json.write_with(|w| Ok(serde_json::to_writer_pretty(w, &v)?))?;
+    }
+    Ok(())
+}
 
+/// Each measure's report (correct detections against open-set errors), by key, and the keys in
+/// the measures' order.
+fn measure_reports<'m>(
+    test: &Detections,
+    types: &[DetectionType],
+    scores: &'m [(Measure, Vec<f64>)],
+) -> anyhow::Result<(BTreeMap<&'m str, MeasureReport>, Vec<&'m str>)> {
     let mut reports: BTreeMap<&str, MeasureReport> = BTreeMap::new();
     let mut order = Vec::new();
-    for (m, s) in &scores {
+    for (m, s) in scores {
         let pick = |t| scores_of(s, types, t);
         let (pos, neg) = (pick(DetectionType::Correct), pick(DetectionType::OpenSet));
         if neg.is_empty() {
@@ -165,6 +139,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         order.push(m.key());
     }
+    Ok((reports, order))
+}
+
+/// The table: a measure a line, AUROC, TPR at 5, 10 and 20% OSR, minimum uncertainty error.
+fn print_reports(reports: &BTreeMap<&str, MeasureReport>, order: &[&str]) {
     let r0 = &reports[order[0]];
     out!(
         "{} correct detections (type 0) against {} open-set errors (type 2)",
@@ -180,7 +159,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "TPR@20%OSR",
         "MUE"
     );
-    for key in &order {
+    for key in order {
         let r = &reports[key];
         let t = |k: &str| {
             format!(
@@ -198,128 +177,38 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     out!("TPR at the ROC point nearest each OSR (the authors' rule); interpolated in parentheses.");
-    if let Some(figures) = &figures {
-        let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
-        gmmdet::eval::plots::write_figures(figures, &series)?;
-        out!(
-            "figures: {}, {}",
-            figures.roc().display(),
-            figures.accepted().display()
-        );
-    }
-    let map = match &a.detections {
-        Some(dets) => {
-            // The rejection threshold: the model's, else the GMM's ROC point nearest 20% OSR.
-            let g = &reports["gmm"];
-            let theta = model.threshold().unwrap_or_else(|| {
-                g.roc.thresholds[gmmdet::eval::report::nearest_point(&g.roc, 0.2)]
-            });
-            let m = mean_ap(&model, &a, dets, theta)?;
-            out!(
-                "mAP@0.5 over the {} known classes: closed-set images {:.4}; all images {:.4} with every detection, {:.4} after rejecting below {theta:.3}",
-                model.num_classes(),
-                m.closed_set,
-                m.open_set,
-                m.open_set_after_rejection
-            );
-            Some(m)
-        }
-        None => None,
-    };
-    if let Some(json) = &json {
-        let mut v = serde_json::to_value(&reports)?;
-        if let Some(m) = map {
-            v["map50"] = serde_json::to_value(m)?;
-        }
-        json.write_with(|w| Ok(serde_json::to_writer_pretty(w, &v)?))?;
-    }
-    Ok(())
 }
 
-#[derive(serde::Serialize)]
-struct MeanAp {
-    /// The test images without unknown-class objects, every detection (the closed-set test set).
-    closed_set: f64,
-    /// All test images, every detection.
-    open_set: f64,
-    /// All test images, the detections GMM-Det accepts.
-    open_set_after_rejection: f64,
-    threshold: f64,
-    /// "coco" (COCOeval's 101-point AP) or "voc07" (11-point).
-    metric: &'static str,
-}
-
-/// Table III's mAPs over the known classes.
-fn mean_ap(model: &Model, a: &Args, dets: &std::path::Path, theta: f64) -> anyhow::Result<MeanAp> {
-    use gmmdet::eval::ap::{ap50, voc07_ap50, ApDetection};
-    let known = model.num_classes();
+/// Table III's mAPs over the known classes, printed; the rejection threshold is the model's,
+/// else the GMM's ROC point nearest 20% OSR.
+fn report_mean_ap(
+    model: &Model,
+    a: &Args,
+    dets: &std::path::Path,
+    gmm: &MeasureReport,
+) -> anyhow::Result<MeanAp> {
+    let theta = model
+        .threshold()
+        .unwrap_or_else(|| gmm.roc.thresholds[gmmdet::eval::report::nearest_point(&gmm.roc, 0.2)]);
     let (gt, metric) = match (&a.gt, &a.voc_root) {
-        (Some(g), _) => (gmmdet::dataset::coco::load(g)?, "coco"),
-        (None, Some(r)) => (gmmdet::dataset::voc::load(r, &a.image_set)?, "voc07"),
+        (Some(g), _) => (gmmdet::dataset::coco::load(g)?, ApMetric::Coco),
+        (None, Some(r)) => (
+            gmmdet::dataset::voc::load(r, &a.image_set)?,
+            ApMetric::Voc07,
+        ),
         (None, None) => {
             anyhow::bail!("--detections needs the test ground truth: --gt or --voc-root")
         }
     };
-    let (detections, _) = super::detections::load(dets, &gt, known)?;
-    let mut scorer = Scorer::new(model)?;
-    let mut one = [Verdict::default()];
-    let mut all = Vec::with_capacity(detections.len());
-    let mut accepted = Vec::new();
-    for d in &detections {
-        anyhow::ensure!(
-            d.logits.len() == model.dim(),
-            "{}: detections have {} logits, the model {}",
-            dets.display(),
-            d.logits.len(),
-            model.dim()
-        );
-        let ap = ApDetection {
-            image_id: d.image_id,
-            class: d.label,
-            bbox: d.bbox,
-            score: d.score,
-        };
-        let x: Vec<f32> = d.logits.iter().map(|&v| v as f32).collect();
-        scorer.score(&x, &mut one, None)?;
-        if one[0].valid() && one[0].max_log_likelihood as f64 >= theta {
-            accepted.push(ap.clone());
-        }
-        all.push(ap);
-    }
-    let mean_known = |gt: &gmmdet::dataset::GroundTruth, d: &[ApDetection]| {
-        let (_, per) = if metric == "coco" {
-            ap50(gt, d, 100)
-        } else {
-            voc07_ap50(gt, d)
-        };
-        let v: Vec<f64> = per.iter().take(known).flatten().copied().collect();
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
-    let (clean, _) = gmmdet::dataset::split::known_only(&gt, known);
-    let clean: std::collections::HashSet<u64> = clean.into_iter().collect();
-    let closed = gmmdet::dataset::GroundTruth {
-        images: gt
-            .images
-            .iter()
-            .filter(|im| clean.contains(&im.id))
-            .cloned()
-            .collect(),
-        ..gt.clone()
-    };
-    let closed_dets: Vec<ApDetection> = all
-        .iter()
-        .filter(|d| clean.contains(&d.image_id))
-        .cloned()
-        .collect();
-    Ok(MeanAp {
-        closed_set: mean_known(&closed, &closed_dets),
-        open_set: mean_known(&gt, &all),
-        open_set_after_rejection: mean_known(&gt, &accepted),
-        threshold: theta,
-        metric,
-    })
+    let (detections, _) = gmmdet::data::detections::load(dets, &gt, model.num_classes())?;
+    let m = known_class_map(model, &gt, &detections, metric, theta)
+        .with_context(|| dets.display().to_string())?;
+    out!(
+        "mAP@0.5 over the {} known classes: closed-set images {:.4}; all images {:.4} with every detection, {:.4} after rejecting below {theta:.3}",
+        model.num_classes(),
+        m.closed_set,
+        m.open_set,
+        m.open_set_after_rejection
+    );
+    Ok(m)
 }

@@ -11,7 +11,6 @@ mod associate;
 mod calibrate;
 mod dataset;
 mod demo;
-mod detections;
 mod detector;
 mod eval;
 mod fit;

@@ -67,6 +67,8 @@ pub struct Args {
     #[arg(long, default_value_t = 5.0, value_parser = finite_in(0.01, 86400.0))]
     pub report_every: f64,
     /// Do not score: answer every batch with zeroed verdict records (measures the transport floor).
+    /// A bench hook: only in a build with the `hooks` feature.
+    #[cfg(feature = "hooks")]
     #[arg(long)]
     pub transport_only: bool,
     /// Score frames of at least N detections on two cores (a scoped thread per such frame:
@@ -102,11 +104,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         per_class: a.per_class,
         qos: a.qos.qos(),
         report_every: Duration::from_secs_f64(a.report_every),
-        transport_only: a.transport_only,
         second_core_from: a.second_core_from,
     };
-    let mut server =
+    let server =
         Server::new(&model, fnv1a(&bytes), opts, lock).context("starting the scorer service")?;
+    #[cfg(feature = "hooks")]
+    let server = if a.transport_only {
+        server.transport_only()
+    } else {
+        server
+    };
+    let mut server = server;
     // Tests and scripts wait for this line.
     say(&format!(
         "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?})",

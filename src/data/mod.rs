@@ -5,6 +5,7 @@
 //! labels, known types); what a consumer needs beyond that (finite values, labels below the class
 //! count) it asks for with the `require_*` methods, so `score` can still take rows with NaN.
 
+pub mod detections;
 mod json;
 mod npz;
 

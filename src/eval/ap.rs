@@ -4,7 +4,7 @@
 //! taken again, and detections on them are ignored); precision made monotone and read at 101
 //! recall points; mean over the classes that have objects.
 
-use crate::dataset::GroundTruth;
+use crate::dataset::{GroundTruth, Image, Object};
 
 /// A detection for AP: `[x1, y1, x2, y2]` box, class index in the ground truth's order.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,7 +39,7 @@ fn coco_iou(d: &[f64; 4], g: &[f64; 4], crowd: bool) -> f64 {
 /// AP at IoU 0.5 per class (`None` for a class without objects) and their mean.
 pub fn ap50(gt: &GroundTruth, dets: &[ApDetection], max_dets: usize) -> (f64, Vec<Option<f64>>) {
     let per_image = super::by_image(dets, |d| d.image_id);
-    let mut images: Vec<&crate::dataset::Image> = gt.images.iter().collect();
+    let mut images: Vec<&Image> = gt.images.iter().collect();
     images.sort_by_key(|im| im.id); // COCOeval walks image ids in sorted order
     let per_class: Vec<Option<f64>> = (0..gt.classes.len())
         .map(|class| {
@@ -60,75 +60,90 @@ pub fn ap50(gt: &GroundTruth, dets: &[ApDetection], max_dets: usize) -> (f64, Ve
                     .collect();
                 ds.sort_by(|a, b| b.score.total_cmp(&a.score));
                 ds.truncate(max_dets);
-                let mut taken = vec![false; objs.len()];
-                for d in ds {
-                    let mut best: Option<usize> = None;
-                    let mut best_iou = 0.5f64.min(1.0 - 1e-10);
-                    for (j, o) in objs.iter().enumerate() {
-                        if taken[j] && !o.ignore {
-                            continue;
-                        }
-                        if best.is_some_and(|m| !objs[m].ignore && o.ignore) {
-                            break;
-                        }
-                        let v = coco_iou(&d.bbox, &o.bbox, o.ignore);
-                        if v < best_iou {
-                            continue;
-                        }
-                        best_iou = v;
-                        best = Some(j);
-                    }
-                    match best {
-                        Some(j) => {
-                            taken[j] = true;
-                            scored.push((d.score, !objs[j].ignore, objs[j].ignore));
-                        }
-                        None => scored.push((d.score, false, false)),
-                    }
-                }
+                match_image(&objs, &ds, &mut scored);
             }
-            if n_objects == 0 {
-                return None;
-            }
-            // Stable descending sort across images, as np.argsort(-scores, kind='mergesort').
-            scored.sort_by(|a, b| b.0.total_cmp(&a.0));
-            let (mut tp, mut fp) = (0.0f64, 0.0f64);
-            let mut rc = Vec::new();
-            let mut pr = Vec::new();
-            for &(_, is_tp, ignored) in &scored {
-                if ignored {
-                    continue;
-                }
-                if is_tp {
-                    tp += 1.0;
-                } else {
-                    fp += 1.0;
-                }
-                rc.push(tp / n_objects as f64);
-                pr.push(tp / (fp + tp + f64::EPSILON));
-            }
-            for i in (1..pr.len()).rev() {
-                if pr[i] > pr[i - 1] {
-                    pr[i - 1] = pr[i];
-                }
-            }
-            let q: f64 = (0..=100)
-                .map(|r| {
-                    let thr = if r == 100 { 1.0 } else { r as f64 * 0.01 };
-                    let i = rc.partition_point(|&x| x < thr);
-                    pr.get(i).copied().unwrap_or(0.0)
-                })
-                .sum();
-            Some(q / 101.0)
+            (n_objects > 0).then(|| coco_ap_101(scored, n_objects))
         })
         .collect();
+    (mean_of_present(&per_class), per_class)
+}
+
+/// COCOeval's greedy matching in one image and class: each detection of `ds` (descending
+/// score) takes the unmatched object of best IoU >= 0.5 (`objs` non-crowd first; a crowd may be
+/// taken again and stops the search once a non-crowd matched). Pushes (score, true positive,
+/// ignored) per detection onto `scored`.
+fn match_image(objs: &[&Object], ds: &[&ApDetection], scored: &mut Vec<(f64, bool, bool)>) {
+    let mut taken = vec![false; objs.len()];
+    for d in ds {
+        let mut best: Option<usize> = None;
+        let mut best_iou = 0.5f64.min(1.0 - 1e-10);
+        for (j, o) in objs.iter().enumerate() {
+            if taken[j] && !o.ignore {
+                continue;
+            }
+            if best.is_some_and(|m| !objs[m].ignore && o.ignore) {
+                break;
+            }
+            let v = coco_iou(&d.bbox, &o.bbox, o.ignore);
+            if v < best_iou {
+                continue;
+            }
+            best_iou = v;
+            best = Some(j);
+        }
+        match best {
+            Some(j) => {
+                taken[j] = true;
+                scored.push((d.score, !objs[j].ignore, objs[j].ignore));
+            }
+            None => scored.push((d.score, false, false)),
+        }
+    }
+}
+
+/// One class's AP from its matched detections (`n_objects` > 0 non-ignored objects): the
+/// precision made monotone and read at 101 recall points.
+fn coco_ap_101(mut scored: Vec<(f64, bool, bool)>, n_objects: usize) -> f64 {
+    // Stable descending sort across images, as np.argsort(-scores, kind='mergesort').
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let (mut tp, mut fp) = (0.0f64, 0.0f64);
+    let mut rc = Vec::new();
+    let mut pr = Vec::new();
+    for &(_, is_tp, ignored) in &scored {
+        if ignored {
+            continue;
+        }
+        if is_tp {
+            tp += 1.0;
+        } else {
+            fp += 1.0;
+        }
+        rc.push(tp / n_objects as f64);
+        pr.push(tp / (fp + tp + f64::EPSILON));
+    }
+    for i in (1..pr.len()).rev() {
+        if pr[i] > pr[i - 1] {
+            pr[i - 1] = pr[i];
+        }
+    }
+    let q: f64 = (0..=100)
+        .map(|r| {
+            let thr = if r == 100 { 1.0 } else { r as f64 * 0.01 };
+            let i = rc.partition_point(|&x| x < thr);
+            pr.get(i).copied().unwrap_or(0.0)
+        })
+        .sum();
+    q / 101.0
+}
+
+/// The mean over the classes that have an AP; 0 when none has.
+fn mean_of_present(per_class: &[Option<f64>]) -> f64 {
     let valid: Vec<f64> = per_class.iter().flatten().copied().collect();
-    let mean = if valid.is_empty() {
+    if valid.is_empty() {
         0.0
     } else {
         valid.iter().sum::<f64>() / valid.len() as f64
-    };
-    (mean, per_class)
+    }
 }
 
 #[cfg(test)]
@@ -225,15 +240,7 @@ pub fn voc07_ap50(gt: &GroundTruth, dets: &[ApDetection]) -> (f64, Vec<Option<f6
             Some(ap)
         })
         .collect();
-    let valid: Vec<f64> = per_class.iter().flatten().copied().collect();
-    (
-        if valid.is_empty() {
-            0.0
-        } else {
-            valid.iter().sum::<f64>() / valid.len() as f64
-        },
-        per_class,
-    )
+    (mean_of_present(&per_class), per_class)
 }
 
 #[cfg(test)]

@@ -19,16 +19,7 @@
 use crate::data::DetectionType;
 use crate::dataset::{GroundTruth, Object};
 
-/// One detection of the detector, `[x1, y1, x2, y2]` box.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Detection {
-    pub image_id: u64,
-    pub bbox: [f64; 4],
-    pub score: f64,
-    /// Predicted class (index in the dataset's class order).
-    pub label: usize,
-    pub logits: Vec<f64>,
-}
+pub use crate::data::detections::Detection;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AssociateSettings {

@@ -2,6 +2,8 @@
 
 pub mod ap;
 pub mod associate;
+pub mod baselines;
+pub mod mean_ap;
 pub mod measures;
 pub mod plots;
 pub mod report;

@@ -231,99 +231,149 @@ fn m_step(pts: &Points, resp: &DMatrix<f64>, reg_covar: f64) -> Result<Params, F
     m_step_in(&mut Workspace::default(), pts, resp, reg_covar)
 }
 
-/// M-step: weights, means and regularised covariances from responsibilities, then the
-/// precision-Cholesky factors.
+/// M-step, as scikit-learn's `_m_step`: component sizes, weights, means and regularised full
+/// covariances from the responsibilities (`_estimate_gaussian_parameters`), then their
+/// precision-Cholesky factors (`_compute_precision_cholesky`).
 fn m_step_in(
     ws: &mut Workspace,
     pts: &Points,
     resp: &DMatrix<f64>,
     reg_covar: f64,
 ) -> Result<Params, FitError> {
-    let x = &pts.x;
-    let (n, d) = x.shape();
-    let k = resp.ncols();
-    // scikit-learn adds 10 eps so an empty component divides by something.
-    let nk: Vec<f64> = resp
-        .column_iter()
+    let nk = component_sizes(resp);
+    let means_t = means_transposed(pts, resp, &nk);
+    let weights = weights(&nk);
+    let covs = covariances_full(ws, pts, resp, &nk, &means_t, reg_covar);
+    Ok(Params {
+        weights,
+        means: means_t.transpose(),
+        precisions_chol: precisions_cholesky(&covs)?,
+    })
+}
+
+/// `nk`, k: each component's summed responsibility (`resp`: n x k), plus 10 eps as in
+/// scikit-learn, so an empty component divides by something.
+fn component_sizes(resp: &DMatrix<f64>) -> Vec<f64> {
+    resp.column_iter()
         .map(|c| c.sum() + 10.0 * f64::EPSILON)
-        .collect();
-    // The means transposed, x^T resp, from the points stored transposed: a GEMM (nalgebra's
-    // tr_mul is dot products, several times slower than matrixmultiply's packed kernels), and
-    // for k <= 5, where nalgebra multiplies column by column, axpys over whole points. (As
-    // resp^T x, k <= 5 made that fallback run axpys of length k.)
+        .collect()
+}
+
+/// Weights, k: `nk / sum(nk)`.
+fn weights(nk: &[f64]) -> Vec<f64> {
+    let total: f64 = nk.iter().sum();
+    nk.iter().map(|v| v / total).collect()
+}
+
+/// The means transposed, d x k: `x^T resp / nk`, from the points stored transposed (`xt`, d x n)
+/// so that it is one GEMM (nalgebra's `tr_mul` is dot products; and as `resp^T x`, for k <= 5,
+/// nalgebra would multiply column by column in axpys of length k).
+fn means_transposed(pts: &Points, resp: &DMatrix<f64>, nk: &[f64]) -> DMatrix<f64> {
+    let (d, k) = (pts.x.ncols(), resp.ncols());
     let mut means_t = DMatrix::zeros(d, k);
     pts.xt.mul_to(resp, &mut means_t);
     for (c, mut col) in means_t.column_iter_mut().enumerate() {
         col /= nk[c];
     }
-    let means = means_t.transpose();
-    let total: f64 = nk.iter().sum();
-    let weights = nk.iter().map(|v| v / total).collect();
-    // Only the points a component owns a share of: a point whose responsibility is at most
-    // NEGLIGIBLE times the component's largest weighs at most that much in the weighted
-    // covariance (tested against the dense sum), and with separated components most points are
-    // far below it. Relative, so a dying component (all responsibilities tiny) keeps the points
-    // that still shape it, as scikit-learn's sum does.
-    let cuts: Vec<f64> = resp
-        .column_iter()
-        .map(|r| NEGLIGIBLE * r.iter().copied().fold(0.0, f64::max))
-        .collect();
-    // Each component's weighted scatter, accumulated over blocks of points: a block stays in
-    // cache while every component takes its share. (Component by component over all points
-    // streamed a 20000-point fit set, 8 MB in each layout, from memory k times per M-step: a
-    // quarter of such a fit.)
+    means_t
+}
+
+/// Full covariances, k of d x d: each component's weighted scatter `sum_i r_ic (x_i - mu_c)
+/// (x_i - mu_c)^T / nk_c`, plus `reg_covar` on the diagonal (scikit-learn's
+/// `_estimate_gaussian_covariances_full`). `means_t`: d x k.
+///
+/// Accumulated over blocks of [`COV_BLOCK`] points, every component taking its share of a block
+/// while it is in cache, rather than component by component over all points (which streams the
+/// whole fit set from memory k times per M-step).
+fn covariances_full(
+    ws: &mut Workspace,
+    pts: &Points,
+    resp: &DMatrix<f64>,
+    nk: &[f64],
+    means_t: &DMatrix<f64>,
+    reg_covar: f64,
+) -> Vec<DMatrix<f64>> {
+    let (n, d) = pts.x.shape();
+    let k = resp.ncols();
+    let cuts = negligible_cuts(resp);
     let mut covs = vec![DMatrix::zeros(d, d); k];
     let mut rows = Vec::with_capacity(COV_BLOCK.min(n));
     for r0 in (0..n).step_by(COV_BLOCK) {
         let block = r0..(r0 + COV_BLOCK).min(n);
         for (c, cov) in covs.iter_mut().enumerate() {
             let r = &resp.as_slice()[c * n..(c + 1) * n];
-            let mu = &means_t.as_slice()[c * d..(c + 1) * d];
             rows.clear();
             rows.extend(block.clone().filter(|&i| r[i] > cuts[c]));
-            let m = rows.len();
-            if m == 0 {
-                continue;
+            if !rows.is_empty() {
+                let mu = &means_t.as_slice()[c * d..(c + 1) * d];
+                add_scatter(ws, pts, r, mu, &rows, cov);
             }
-            // diff = x - mu, column by column; weighted_t = r (x - mu)^T, point by point:
-            // both written contiguously, into reused buffers sized first (pushing element by
-            // element through `extend` was most of the M-step's own time). Every value is
-            // overwritten.
-            let diff = batch::sized(&mut ws.diff, m, d);
-            for ((dst, xcol), &mu_j) in diff
-                .as_mut_slice()
-                .chunks_exact_mut(m)
-                .zip(x.as_slice().chunks_exact(n))
-                .zip(mu)
-            {
-                for (v, &i) in dst.iter_mut().zip(&rows) {
-                    *v = xcol[i] - mu_j;
-                }
-            }
-            let weighted_t = batch::sized(&mut ws.weighted_t, d, m);
-            for (dst, &i) in weighted_t.as_mut_slice().chunks_exact_mut(d).zip(&rows) {
-                let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
-                for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(mu) {
-                    *v = r[i] * (xv - mu_j);
-                }
-            }
-            cov.gemm(1.0, weighted_t, diff, 1.0);
         }
     }
-    let mut precisions_chol = Vec::with_capacity(k);
-    for (c, (mut cov, &nk_c)) in covs.into_iter().zip(&nk).enumerate() {
-        cov /= nk_c;
+    for (cov, &nk_c) in covs.iter_mut().zip(nk) {
+        *cov /= nk_c;
         for i in 0..d {
             cov[(i, i)] += reg_covar;
         }
-        precisions_chol
-            .push(precision_cholesky(&cov).ok_or(FitError::IllConditioned { component: c })?);
     }
-    Ok(Params {
-        weights,
-        means,
-        precisions_chol,
-    })
+    covs
+}
+
+/// Per component, k: the responsibility at or below which a point is left out of its
+/// covariance, [`NEGLIGIBLE`] times its largest. Such a point weighs at most that much in the
+/// weighted scatter (tested against the dense sum), and with separated components most points
+/// are far below it. Relative, so a dying component (all responsibilities tiny) keeps the points
+/// that still shape it, as scikit-learn's sum does.
+fn negligible_cuts(resp: &DMatrix<f64>) -> Vec<f64> {
+    resp.column_iter()
+        .map(|r| NEGLIGIBLE * r.iter().copied().fold(0.0, f64::max))
+        .collect()
+}
+
+/// `cov += sum_{i in rows} r_i (x_i - mu) (x_i - mu)^T` as one GEMM of `weighted_t` (d x m,
+/// `r_i (x_i - mu)` a column) by `diff` (m x d, `x_i - mu` a row), m = `rows.len()` > 0.
+/// `r`: n responsibilities of the component; `mu`: its d-vector mean.
+fn add_scatter(
+    ws: &mut Workspace,
+    pts: &Points,
+    r: &[f64],
+    mu: &[f64],
+    rows: &[usize],
+    cov: &mut DMatrix<f64>,
+) {
+    let (n, d) = pts.x.shape();
+    let m = rows.len();
+    // Both written contiguously into reused buffers sized first (pushing element by element
+    // through `extend` costs more than the GEMM). Every value is overwritten.
+    let diff = batch::sized(&mut ws.diff, m, d);
+    for ((dst, xcol), &mu_j) in diff
+        .as_mut_slice()
+        .chunks_exact_mut(m)
+        .zip(pts.x.as_slice().chunks_exact(n))
+        .zip(mu)
+    {
+        for (v, &i) in dst.iter_mut().zip(rows) {
+            *v = xcol[i] - mu_j;
+        }
+    }
+    let weighted_t = batch::sized(&mut ws.weighted_t, d, m);
+    for (dst, &i) in weighted_t.as_mut_slice().chunks_exact_mut(d).zip(rows) {
+        let xi = &pts.xt.as_slice()[i * d..(i + 1) * d];
+        for ((v, &xv), &mu_j) in dst.iter_mut().zip(xi).zip(mu) {
+            *v = r[i] * (xv - mu_j);
+        }
+    }
+    cov.gemm(1.0, weighted_t, diff, 1.0);
+}
+
+/// Precision-Cholesky factors, k of d x d upper triangular (scikit-learn's
+/// `_compute_precision_cholesky`); the first component whose covariance is not positive
+/// definite is named in the error.
+fn precisions_cholesky(covs: &[DMatrix<f64>]) -> Result<Vec<DMatrix<f64>>, FitError> {
+    covs.iter()
+        .enumerate()
+        .map(|(c, cov)| precision_cholesky(cov).ok_or(FitError::IllConditioned { component: c }))
+        .collect()
 }
 
 fn to_gmm(p: &Params, d: usize) -> Result<Gmm, FitError> {

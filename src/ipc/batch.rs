@@ -16,6 +16,14 @@ const UNSCORED: u32 =
 /// Batch flags under which the header cannot be trusted for a detection count: no records.
 const NO_RECORDS: u32 = BATCH_MALFORMED | BATCH_VERSION_MISMATCH;
 
+/// The wire code of a head ([`HEAD_SOFTMAX`] or [`HEAD_SIGMOID`]) in `LogitBatchHeader::head`.
+pub fn head_code(head: Head) -> u32 {
+    match head {
+        Head::Softmax => HEAD_SOFTMAX,
+        Head::Sigmoid => HEAD_SIGMOID,
+    }
+}
+
 /// What a logit batch's header allows: its flags and the shape of the verdict payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BatchPlan {
@@ -57,24 +65,29 @@ pub struct BatchScorer {
     head: u32,
     classes: usize,
     per_class: bool,
+    /// Set only by [`BatchScorer::transport_only`] (the `hooks` feature); false otherwise.
     transport_only: bool,
 }
 
 impl BatchScorer {
-    /// `per_class` appends every class's log-likelihood to scored batches; `transport_only`
-    /// answers with zeroed records (the transport's own cost, for benchmarks).
-    pub fn new(model: &Model, per_class: bool, transport_only: bool) -> Result<Self, KernelError> {
+    /// `per_class` appends every class's log-likelihood to scored batches.
+    pub fn new(model: &Model, per_class: bool) -> Result<Self, KernelError> {
         Ok(Self {
             scorer: Scorer::new(model)?,
             dim: model.dim() as u32,
-            head: match model.meta().head {
-                Head::Softmax => HEAD_SOFTMAX,
-                Head::Sigmoid => HEAD_SIGMOID,
-            },
+            head: head_code(model.meta().head),
             classes: model.num_classes(),
             per_class,
-            transport_only,
+            transport_only: false,
         })
+    }
+
+    /// Answers every batch with zeroed records, unscored: the transport's own cost, the round-trip
+    /// bench's floor. Only with the `hooks` feature.
+    #[cfg(feature = "hooks")]
+    pub fn transport_only(mut self) -> Self {
+        self.transport_only = true;
+        self
     }
 
     /// See [`Scorer::with_second_core`].
@@ -183,7 +196,7 @@ mod tests {
     #[test]
     fn plans_name_what_is_wrong() {
         let model = random_model(3, 2, 0); // D = 4
-        let b = BatchScorer::new(&model, true, false).unwrap();
+        let b = BatchScorer::new(&model, true).unwrap();
         let ok = b.plan(&header(2, 4), 2 * (META_WORDS + 4));
         assert_eq!((ok.flags, ok.detections, ok.classes), (0, 2, 3));
         let short = b.plan(&header(2, 4), 2 * (META_WORDS + 4) - 1);
@@ -205,7 +218,7 @@ mod tests {
     #[test]
     fn fill_scores_flags_and_counts() {
         let model = random_model(3, 2, 0);
-        let mut b = BatchScorer::new(&model, false, false).unwrap();
+        let mut b = BatchScorer::new(&model, false).unwrap();
         let mut payload = vec![Word::default(); 2 * (META_WORDS + 4)];
         payload[5].bits = 1; // label of detection 0
         payload[2 * META_WORDS + 4].bits = f32::NAN.to_bits(); // a logit of detection 1

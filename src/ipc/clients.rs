@@ -9,10 +9,12 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
+use super::batch::head_code;
 use super::detectors::DetectorTable;
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
+use crate::model::Head;
 use crate::signals::Signals;
 
 /// One frame's detections, borrowed from the detector's own buffers.
@@ -37,15 +39,18 @@ pub struct DetectorPublisher {
     notifier: Notifier<ipc::Service>,
     signals: &'static Signals,
     detector_id: u64,
+    /// The head's wire code ([`head_code`]), written into every header.
     head: u32,
     logit_dim: u32,
 }
 
 impl DetectorPublisher {
+    /// A publisher for detector `detector_id`, whose logits come from `head` and have
+    /// `logit_dim` values per detection (the scorer flags batches that differ from its model).
     pub fn new(
         service: &str,
         detector_id: u64,
-        head: u32,
+        head: Head,
         logit_dim: u32,
         qos: Qos,
     ) -> Result<Self, IpcError> {
@@ -68,7 +73,7 @@ impl DetectorPublisher {
             notifier,
             signals: Signals::install()?,
             detector_id,
-            head,
+            head: head_code(head),
             logit_dim,
         })
     }
@@ -150,7 +155,8 @@ impl DetectorPublisher {
     }
 
     /// Sends a batch with a header of the caller's choosing over `payload` words: for tests of
-    /// how the scorer treats a lying or foreign header.
+    /// how the scorer treats a lying or foreign header. Only with the `hooks` feature.
+    #[cfg(feature = "hooks")]
     pub fn publish_raw(
         &self,
         header: LogitBatchHeader,

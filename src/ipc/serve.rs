@@ -39,9 +39,6 @@ pub struct ServeOptions {
     pub qos: Qos,
     /// How often a tracing line reports progress.
     pub report_every: Duration,
-    /// Publish empty verdict records without scoring: the transport's own round trip, for
-    /// benchmarks (the floor under every scored round trip).
-    pub transport_only: bool,
     /// Frames of at least this many detections are scored on two cores
     /// ([`Scorer::with_second_core`]); `None`, the default, keeps to one.
     pub second_core_from: Option<usize>,
@@ -210,8 +207,8 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
-        let mut batches = BatchScorer::new(model, opts.per_class, opts.transport_only)
-            .map_err(|e| IpcError::Frame(e.to_string()))?;
+        let mut batches =
+            BatchScorer::new(model, opts.per_class).map_err(|e| IpcError::Frame(e.to_string()))?;
         if let Some(min) = opts.second_core_from {
             batches = batches.with_second_core(min);
         }
@@ -234,6 +231,14 @@ impl Server {
             warnings_left: WARNINGS_PER_PERIOD,
             last_report: Instant::now(),
         })
+    }
+
+    /// Publishes zeroed verdict records without scoring: the transport's own round trip, the
+    /// floor under every scored one (the round-trip bench). Only with the `hooks` feature.
+    #[cfg(feature = "hooks")]
+    pub fn transport_only(mut self) -> Self {
+        self.batches = self.batches.transport_only();
+        self
     }
 
     pub fn totals(&self) -> &ServeTotals {

@@ -1,6 +1,8 @@
 //! Shared by the integration tests: where the generated fixtures are.
 #![allow(dead_code)] // each test crate uses a part
 
+pub mod alloc;
+
 use std::path::PathBuf;
 
 /// A generated fixture directory: `$env`, else `target/fixtures/<sub>`. Missing fixtures fail

@@ -1,0 +1,145 @@
+//! Table III's mAPs at IoU 0.5 over the known classes: on the closed-set images with every
+//! detection, on all images with every detection, and on all images with only the detections
+//! GMM-Det accepts.
+
+use std::collections::HashSet;
+
+use super::ap::{ap50, voc07_ap50, ApDetection};
+use super::associate::Detection;
+use crate::dataset::{split::known_only, GroundTruth};
+use crate::kernel::KernelError;
+use crate::model::Model;
+use crate::scorer::{ScoreError, Scorer, Verdict};
+
+/// How AP is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ApMetric {
+    /// COCOeval's 101-point AP, at most 100 detections an image.
+    Coco,
+    /// Pascal VOC2007's 11-point AP.
+    Voc07,
+}
+
+impl ApMetric {
+    pub fn key(self) -> &'static str {
+        match self {
+            ApMetric::Coco => "coco",
+            ApMetric::Voc07 => "voc07",
+        }
+    }
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MeanAp {
+    /// The test images without unknown-class objects, every detection (the closed-set test set).
+    pub closed_set: f64,
+    /// All test images, every detection.
+    pub open_set: f64,
+    /// All test images, the detections GMM-Det accepts.
+    pub open_set_after_rejection: f64,
+    pub threshold: f64,
+    /// "coco" (COCOeval's 101-point AP) or "voc07" (11-point).
+    pub metric: &'static str,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MeanApError {
+    #[error("detections have {got} logits, the model {expected}")]
+    Dim { got: usize, expected: usize },
+    #[error(transparent)]
+    Kernel(#[from] KernelError),
+    #[error(transparent)]
+    Score(#[from] ScoreError),
+}
+
+/// The three mAPs of `detections` on `gt`, rejecting below `theta` (GMM-Det's log-likelihood).
+pub fn known_class_map(
+    model: &Model,
+    gt: &GroundTruth,
+    detections: &[Detection],
+    metric: ApMetric,
+    theta: f64,
+) -> Result<MeanAp, MeanApError> {
+    let known = model.num_classes();
+    let (all, accepted) = accepted_detections(model, detections, theta)?;
+    let (closed, closed_dets) = closed_set(gt, known, &all);
+    Ok(MeanAp {
+        closed_set: mean_known_ap(&closed, &closed_dets, metric, known),
+        open_set: mean_known_ap(gt, &all, metric, known),
+        open_set_after_rejection: mean_known_ap(gt, &accepted, metric, known),
+        threshold: theta,
+        metric: metric.key(),
+    })
+}
+
+/// Every detection, and those whose score is valid and at least `theta`, as AP detections.
+fn accepted_detections(
+    model: &Model,
+    detections: &[Detection],
+    theta: f64,
+) -> Result<(Vec<ApDetection>, Vec<ApDetection>), MeanApError> {
+    let mut scorer = Scorer::new(model)?;
+    let mut one = [Verdict::default()];
+    let mut all = Vec::with_capacity(detections.len());
+    let mut accepted = Vec::new();
+    for d in detections {
+        if d.logits.len() != model.dim() {
+            return Err(MeanApError::Dim {
+                got: d.logits.len(),
+                expected: model.dim(),
+            });
+        }
+        let ap = ApDetection {
+            image_id: d.image_id,
+            class: d.label,
+            bbox: d.bbox,
+            score: d.score,
+        };
+        let x: Vec<f32> = d.logits.iter().map(|&v| v as f32).collect();
+        scorer.score(&x, &mut one, None)?;
+        if one[0].valid() && one[0].max_log_likelihood as f64 >= theta {
+            accepted.push(ap.clone());
+        }
+        all.push(ap);
+    }
+    Ok((all, accepted))
+}
+
+/// The ground truth cut to the images without unknown-class objects, and the detections on them.
+fn closed_set(
+    gt: &GroundTruth,
+    known: usize,
+    all: &[ApDetection],
+) -> (GroundTruth, Vec<ApDetection>) {
+    let (clean, _) = known_only(gt, known);
+    let clean: HashSet<u64> = clean.into_iter().collect();
+    let closed = GroundTruth {
+        images: gt
+            .images
+            .iter()
+            .filter(|im| clean.contains(&im.id))
+            .cloned()
+            .collect(),
+        ..gt.clone()
+    };
+    let dets = all
+        .iter()
+        .filter(|d| clean.contains(&d.image_id))
+        .cloned()
+        .collect();
+    (closed, dets)
+}
+
+/// The mean of the first `known` classes' APs (classes without objects left out; 0 if none).
+fn mean_known_ap(gt: &GroundTruth, d: &[ApDetection], metric: ApMetric, known: usize) -> f64 {
+    let (_, per) = match metric {
+        ApMetric::Coco => ap50(gt, d, 100),
+        ApMetric::Voc07 => voc07_ap50(gt, d),
+    };
+    let v: Vec<f64> = per.iter().take(known).flatten().copied().collect();
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}

@@ -1,0 +1,74 @@
+//! The counting allocator of the allocation and memory tests: forwards every call to the system
+//! allocator unchanged and counts allocations (alloc, alloc_zeroed, realloc) and live and peak
+//! bytes. A test crate installs it with
+//! `#[global_allocator] static GLOBAL: common::alloc::Counting = common::alloc::Counting;`.
+//! The counters see every thread: tests that read them take turns or run alone in their crate.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+
+pub struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+/// Allocations so far (a realloc counts as one).
+pub fn allocations() -> usize {
+    ALLOCATIONS.load(SeqCst)
+}
+
+/// Bytes held now.
+pub fn live_bytes() -> usize {
+    LIVE.load(SeqCst)
+}
+
+/// Starts a new peak at what is held now; returns that.
+pub fn reset_peak() -> usize {
+    let now = LIVE.load(SeqCst);
+    PEAK.store(now, SeqCst);
+    now
+}
+
+/// The most bytes held since [`reset_peak`].
+pub fn peak_bytes() -> usize {
+    PEAK.load(SeqCst)
+}
+
+fn grew(by: usize) {
+    let now = LIVE.fetch_add(by, SeqCst) + by;
+    PEAK.fetch_max(now, SeqCst);
+}
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, SeqCst);
+        grew(layout.size());
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, SeqCst);
+        grew(layout.size());
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        LIVE.fetch_sub(layout.size(), SeqCst);
+        // SAFETY: ptr came from System.alloc with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    /// Bytes counted as growing in place: glibc moves blocks above its mmap threshold (at most
+    /// 32 MiB) with mremap, without a copy; below it a copy briefly holds both.
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, SeqCst);
+        if new_size >= layout.size() {
+            grew(new_size - layout.size());
+        } else {
+            LIVE.fetch_sub(layout.size() - new_size, SeqCst);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
