@@ -7,6 +7,9 @@
 //! - a conventional baseline: the same scorer behind a Unix domain socket, postcard-encoded;
 //! - the in-process kernel time of the same frames (the target: spin p50 within floor + kernel + 2 us).
 //!
+//! `--transport-only` exists only in a build with the `hooks` feature; `cargo bench` builds the
+//! binary with it (the crate's dev-dependency on itself turns it on).
+//!
 //! `cargo bench --bench roundtrip [-- --frames N | --quick] [--out DIR]` writes roundtrip.json,
 //! roundtrip.md and roundtrip.png (latency CDFs) to DIR (default bench/results).
 
@@ -153,8 +156,8 @@ fn over_iceoryx(
 }
 
 /// Runs `f` with this thread, and the processes it starts (affinity is inherited), on the first
-/// CPU it may use: the event round trip with both sides on one CPU. On this VM waking a process
-/// on the other vCPU costs far more than a context switch on the same one.
+/// CPU it may use: the event round trip with both sides on one CPU (on a VM, waking a process on
+/// another vCPU can cost far more than a context switch on the same one).
 fn on_one_cpu<T>(f: impl FnOnce() -> T) -> T {
     use rustix::thread::{sched_getaffinity, sched_setaffinity, CpuSet};
     let all = sched_getaffinity(None).expect("affinity");
@@ -328,11 +331,8 @@ fn plot(path: &str, series: &[(String, Histogram<u64>)]) -> Result<(), Box<dyn s
     Ok(())
 }
 
-fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    if let Some(i) = args.iter().position(|a| a == "--uds-server") {
-        return uds_server(&args[i + 1], &args[i + 2]);
-    }
+/// `--frames N` (default 100000, 2000 with `--quick`) and `--out DIR` (default bench/results).
+fn frames_and_out_dir(args: &[String]) -> (u64, String) {
     let quick = args.iter().any(|a| a == "--quick");
     let n: u64 = args
         .iter()
@@ -346,8 +346,89 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map_or("bench/results", |s| s.as_str())
         .to_string();
+    (n, out_dir)
+}
+
+/// Every round trip of one model, labelled, and the least of the in-process kernel medians.
+fn measure_model(
+    path: &Path,
+    model: &Model,
+    f: &Frames,
+    n: u64,
+) -> (Vec<(&'static str, Histogram<u64>)>, f64) {
+    // The in-process kernel is timed before the runs and just before and after the spin
+    // run it is compared with, and the least median kept: on a shared machine one
+    // measurement can catch a neighbour.
+    let mut kernel = kernel_median_us(model, f);
+    let runs = vec![
+        (
+            "transport floor, spin",
+            over_iceoryx(path, f, n, &["--transport-only", "--wait", "spin"], true),
+        ),
+        (
+            "transport floor, event",
+            over_iceoryx(path, f, n, &["--transport-only"], false),
+        ),
+        ("gmmdet serve, spin", {
+            kernel = kernel.min(kernel_median_us(model, f));
+            let h = over_iceoryx(path, f, n, &["--wait", "spin"], true);
+            kernel = kernel.min(kernel_median_us(model, f));
+            h
+        }),
+        ("gmmdet serve, event", over_iceoryx(path, f, n, &[], false)),
+        ("Unix socket + postcard", over_uds(path, f, n)),
+        (
+            "transport floor, event, one CPU",
+            on_one_cpu(|| over_iceoryx(path, f, n, &["--transport-only"], false)),
+        ),
+        (
+            "gmmdet serve, event, one CPU",
+            on_one_cpu(|| over_iceoryx(path, f, n, &[], false)),
+        ),
+    ];
+    (runs, kernel)
+}
+
+fn q(h: &Histogram<u64>, p: f64) -> f64 {
+    h.value_at_quantile(p) as f64 / 1000.0
+}
+
+/// The model's differences of medians (spin over floor and kernel, event over spin, UDS over
+/// spin), as JSON and as the line printed.
+fn summarise(
+    name: &str,
+    runs: &[(&str, Histogram<u64>)],
+    kernel: f64,
+) -> (serde_json::Value, String) {
+    let p50 = |label: &str| {
+        let (_, h) = runs
+            .iter()
+            .find(|r| r.0 == label)
+            .expect("a row of this run");
+        q(h, 0.5)
+    };
+    let (floor, spin, event, uds, event_one) = (
+        p50("transport floor, spin"),
+        p50("gmmdet serve, spin"),
+        p50("gmmdet serve, event"),
+        p50("Unix socket + postcard"),
+        p50("gmmdet serve, event, one CPU"),
+    );
+    let summary = json!({"model": name, "kernel_median_us": kernel, "spin_p50_minus_floor_minus_kernel_us": spin - floor - kernel,
+                        "event_p50_minus_spin_p50_us": event - spin, "event_one_cpu_p50_minus_spin_p50_us": event_one - spin,
+                        "uds_over_iceoryx_spin": uds / spin});
+    let line = format!("{name}: floor {floor:.1} us, kernel {kernel:.1} us, spin {spin:.1} us (floor + kernel + {:.1}), event {event:.1} us (spin + {:.1}), event on one CPU {event_one:.1} us (spin + {:.1}), UDS {uds:.1} us ({:.2}x spin)",
+             spin - floor - kernel, event - spin, event_one - spin, uds / spin);
+    (summary, line)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(i) = args.iter().position(|a| a == "--uds-server") {
+        return uds_server(&args[i + 1], &args[i + 2]);
+    }
+    let (n, out_dir) = frames_and_out_dir(&args);
     let dir = tempfile::tempdir().expect("temp dir");
-    let q = |h: &Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
     let mut rows = Vec::new();
     let mut md = format!("{n} frames per row, 100 detections each.\n\n| model | path | p50 us | p99 us | p99.9 us | max us |\n|---|---|---|---|---|---|\n");
     let mut curves = Vec::new();
@@ -357,39 +438,7 @@ fn main() {
         let path = dir.path().join(format!("{classes}.safetensors"));
         model.save(&path).expect("model");
         let f = frames(classes);
-        // The in-process kernel is timed before the runs and just before and after the spin
-        // run it is compared with, and the least median kept: on this shared VM one 3000-frame
-        // measurement can catch a neighbour and read twice the time.
-        let mut kernel = kernel_median_us(&model, &f);
-        let runs = [
-            (
-                "transport floor, spin",
-                over_iceoryx(&path, &f, n, &["--transport-only", "--wait", "spin"], true),
-            ),
-            (
-                "transport floor, event",
-                over_iceoryx(&path, &f, n, &["--transport-only"], false),
-            ),
-            ("gmmdet serve, spin", {
-                kernel = kernel.min(kernel_median_us(&model, &f));
-                let h = over_iceoryx(&path, &f, n, &["--wait", "spin"], true);
-                kernel = kernel.min(kernel_median_us(&model, &f));
-                h
-            }),
-            (
-                "gmmdet serve, event",
-                over_iceoryx(&path, &f, n, &[], false),
-            ),
-            ("Unix socket + postcard", over_uds(&path, &f, n)),
-            (
-                "transport floor, event, one CPU",
-                on_one_cpu(|| over_iceoryx(&path, &f, n, &["--transport-only"], false)),
-            ),
-            (
-                "gmmdet serve, event, one CPU",
-                on_one_cpu(|| over_iceoryx(&path, &f, n, &[], false)),
-            ),
-        ];
+        let (runs, kernel) = measure_model(&path, &model, &f, n);
         for (label, h) in &runs {
             md += &format!(
                 "| {name} | {label} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
@@ -401,26 +450,10 @@ fn main() {
             rows.push(json!({"model": name, "path": label, "p50_us": q(h, 0.5), "p99_us": q(h, 0.99), "p999_us": q(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
             curves.push((format!("{name}: {label}"), h.clone()));
         }
-        let p50 = |label: &str| {
-            let (_, h) = runs
-                .iter()
-                .find(|r| r.0 == label)
-                .expect("a row of this run");
-            q(h, 0.5)
-        };
-        let (floor, spin, event, uds, event_one) = (
-            p50("transport floor, spin"),
-            p50("gmmdet serve, spin"),
-            p50("gmmdet serve, event"),
-            p50("Unix socket + postcard"),
-            p50("gmmdet serve, event, one CPU"),
-        );
-        summary.push(json!({"model": name, "kernel_median_us": kernel, "spin_p50_minus_floor_minus_kernel_us": spin - floor - kernel,
-                            "event_p50_minus_spin_p50_us": event - spin, "event_one_cpu_p50_minus_spin_p50_us": event_one - spin,
-                            "uds_over_iceoryx_spin": uds / spin}));
+        let (s, line) = summarise(name, &runs, kernel);
+        summary.push(s);
         md += &format!("| {name} | kernel alone (in process) | {kernel:.1} | | | |\n");
-        println!("{name}: floor {floor:.1} us, kernel {kernel:.1} us, spin {spin:.1} us (floor + kernel + {:.1}), event {event:.1} us (spin + {:.1}), event on one CPU {event_one:.1} us (spin + {:.1}), UDS {uds:.1} us ({:.2}x spin)",
-                 spin - floor - kernel, event - spin, event_one - spin, uds / spin);
+        println!("{line}");
     }
     std::fs::create_dir_all(&out_dir).expect("results dir");
     std::fs::write(

@@ -31,25 +31,36 @@ static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// The one allocation iceoryx2 0.10.0 makes in `loan_slice_uninit`.
 const TRANSPORT_ALLOCATIONS_PER_BATCH: usize = 1;
 
+/// A spinning scorer in this process (driven by `process_pending`), a verdict subscriber and a
+/// softmax detector (id 5, D = 7) on `service`.
+fn in_process(
+    model: &Model,
+    service: &str,
+    per_class: bool,
+) -> (Server, VerdictSubscriber, DetectorPublisher) {
+    let opts = ServeOptions {
+        service: service.to_string(),
+        wait: WaitMode::Spin,
+        per_class,
+        qos: Qos::default(),
+        report_every: Duration::from_secs(3600),
+        second_core_from: None,
+    };
+    let lock = ScorerLock::acquire(service).unwrap();
+    let server = Server::new(model, 1, opts, lock).unwrap();
+    let sub = VerdictSubscriber::new(service, Qos::default()).unwrap();
+    let det = DetectorPublisher::new(service, 5, Head::Softmax, 7, Qos::default()).unwrap();
+    (server, sub, det)
+}
+
 #[test]
 fn processing_a_batch_allocates_nothing() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
     let service = unique_service("noalloc");
     for per_class in [false, true] {
-        let opts = ServeOptions {
-            service: format!("{service}-{per_class}"),
-            wait: WaitMode::Spin,
-            per_class,
-            qos: Qos::default(),
-            report_every: Duration::from_secs(3600),
-            second_core_from: None,
-        };
-        let lock = ScorerLock::acquire(&opts.service).unwrap();
-        let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
-        let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
-        let det =
-            DetectorPublisher::new(&opts.service, 5, Head::Softmax, 7, Qos::default()).unwrap();
+        let (mut server, mut sub, det) =
+            in_process(&model, &format!("{service}-{per_class}"), per_class);
         let n = 100;
         let frame = FrameArrays {
             boxes: vec![[0.0, 0.0, 1.0, 1.0]; n],
@@ -90,18 +101,7 @@ fn processing_a_batch_allocates_nothing() {
 fn any_pattern_of_detector_ids_allocates_nothing() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
-    let opts = ServeOptions {
-        service: unique_service("noalloc-ids"),
-        wait: WaitMode::Spin,
-        per_class: false,
-        qos: Qos::default(),
-        report_every: Duration::from_secs(3600),
-        second_core_from: None,
-    };
-    let lock = ScorerLock::acquire(&opts.service).unwrap();
-    let mut server = Server::new(&model, 1, opts.clone(), lock).unwrap();
-    let mut sub = VerdictSubscriber::new(&opts.service, Qos::default()).unwrap();
-    let det = DetectorPublisher::new(&opts.service, 5, Head::Softmax, 7, Qos::default()).unwrap();
+    let (mut server, mut sub, det) = in_process(&model, &unique_service("noalloc-ids"), false);
     let mut payload = vec![Word::default(); META_WORDS + 9]; // room for either dimension
     payload[META_WORDS].bits = 5.0f32.to_bits();
     let ids = 100_000u64;

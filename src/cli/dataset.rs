@@ -167,21 +167,8 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
             (coco::parse(ann, &coco_bytes)?, Vec::new(), 50)
         }
         None => {
-            let mut merged: Option<GroundTruth> = None;
-            let mut origin = Vec::new();
-            for (r, root) in a.voc_root.iter().enumerate() {
-                let g = voc::load(root, &a.image_set)?;
-                let m = merged.get_or_insert_with(|| GroundTruth {
-                    images: Vec::new(),
-                    ..g.clone()
-                });
-                for mut im in g.images {
-                    origin.push((r, im.file_name.clone()));
-                    im.id = m.images.len() as u64;
-                    m.images.push(im);
-                }
-            }
-            (merged.context("no --voc-root")?, origin, 15)
+            let (gt, origin) = merge_voc_roots(&a.voc_root, &a.image_set)?;
+            (gt, origin, 15)
         }
     };
     let source = a
@@ -212,25 +199,58 @@ fn split(a: SplitArgs) -> anyhow::Result<()> {
             a.seed,
             &report,
         )?,
-        Outputs::Voc(outs) => {
-            for (r, (root, out)) in a.voc_root.iter().zip(outs).enumerate() {
-                let lines: Vec<&str> = ids
-                    .iter()
-                    .map(|&i| &origin[i as usize])
-                    .filter(|(rr, _)| *rr == r)
-                    .map(|(_, id)| id.as_str())
-                    .collect();
-                out.write_bytes((lines.join("\n") + "\n").as_bytes())?;
-                eprintln!(
-                    "{}: {} of its images kept -> {}",
-                    root.display(),
-                    lines.len(),
-                    out.path().display()
-                );
-            }
-        }
+        Outputs::Voc(outs) => write_voc_lists(&a.voc_root, outs, &ids, &origin)?,
     }
     print_report(&report, a.json)
+}
+
+/// The VOC roots' image sets as one ground truth, images numbered in order; `origin[i]` is the
+/// root and VOC id image i came from.
+fn merge_voc_roots(
+    roots: &[std::path::PathBuf],
+    image_set: &str,
+) -> anyhow::Result<(GroundTruth, Vec<(usize, String)>)> {
+    let mut merged: Option<GroundTruth> = None;
+    let mut origin = Vec::new();
+    for (r, root) in roots.iter().enumerate() {
+        let g = voc::load(root, image_set)?;
+        let m = merged.get_or_insert_with(|| GroundTruth {
+            images: Vec::new(),
+            ..g.clone()
+        });
+        for mut im in g.images {
+            origin.push((r, im.file_name.clone()));
+            im.id = m.images.len() as u64;
+            m.images.push(im);
+        }
+    }
+    Ok((merged.context("no --voc-root")?, origin))
+}
+
+/// Per VOC root, the ids of its kept images (`ids`, numbered as by [`merge_voc_roots`]), one a
+/// line.
+fn write_voc_lists(
+    roots: &[std::path::PathBuf],
+    outs: &[OutputFile],
+    ids: &[u64],
+    origin: &[(usize, String)],
+) -> anyhow::Result<()> {
+    for (r, (root, out)) in roots.iter().zip(outs).enumerate() {
+        let lines: Vec<&str> = ids
+            .iter()
+            .map(|&i| &origin[i as usize])
+            .filter(|(rr, _)| *rr == r)
+            .map(|(_, id)| id.as_str())
+            .collect();
+        out.write_bytes((lines.join("\n") + "\n").as_bytes())?;
+        eprintln!(
+            "{}: {} of its images kept -> {}",
+            root.display(),
+            lines.len(),
+            out.path().display()
+        );
+    }
+    Ok(())
 }
 
 /// Writes the COCO input back filtered, so every field the file has (info, licenses, ...) survives.

@@ -71,8 +71,8 @@ pub struct Args {
     #[cfg(feature = "hooks")]
     #[arg(long)]
     pub transport_only: bool,
-    /// Score frames of at least N detections on two cores (a scoped thread per such frame:
-    /// about half the time for large frames; off by default, one core).
+    /// Score frames of at least N detections on two cores (a scoped thread per such frame, for
+    /// large frames; off by default, one core).
     #[arg(long, value_name = "N", value_parser = count(1, MAX_DETECTIONS as u64))]
     pub second_core_from: Option<usize>,
     /// When the service already has a live scorer, wait and take over when it exits (instead

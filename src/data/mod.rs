@@ -283,69 +283,14 @@ impl Detections {
         Self::from_columns(Path::new(name), columns)
     }
 
+    /// Checks the columns' shape (rows, one dimension), lengths and integer codes.
     fn from_columns(file: &Path, c: Columns) -> Result<Self, DataError> {
         let file = file.to_owned();
-        let row_err = |key, row, problem| DataError::Row {
-            file: file.clone(),
-            key,
-            row,
-            problem,
-        };
-        let RowShape {
-            rows: n,
-            dim,
-            first_odd,
-        } = c.shape;
-        if n == 0 {
-            return Err(DataError::Empty { file });
-        }
-        // The first row that is empty or differs from row 0, as a row-by-row scan finds it.
-        if dim == 0 {
-            return Err(row_err("logits", 0, Problem::EmptyRow));
-        }
-        match first_odd {
-            Some((row, 0)) => return Err(row_err("logits", row, Problem::EmptyRow)),
-            Some((row, got)) => {
-                return Err(row_err(
-                    "logits",
-                    row,
-                    Problem::Ragged { got, expected: dim },
-                ))
-            }
-            None => debug_assert_eq!(c.logits.len(), n * dim, "rows of equal length fill logits"),
-        }
-        for (key, col) in [
-            ("labels", &c.labels),
-            ("type", &c.types),
-            ("scores", &c.scores),
-            ("ious", &c.ious),
-        ] {
-            if let Some(v) = col {
-                if v.len() != n {
-                    return Err(DataError::Length {
-                        file,
-                        key,
-                        got: v.len(),
-                        expected: n,
-                    });
-                }
-            }
-        }
-        let integers = |key, v: Vec<f64>| -> Result<Vec<i64>, DataError> {
-            v.into_iter()
-                .enumerate()
-                .map(|(row, x)| {
-                    if x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x < 1e15 {
-                        Ok(x as i64)
-                    } else {
-                        Err(row_err(key, row, Problem::NotInteger(x)))
-                    }
-                })
-                .collect()
-        };
+        let (n, dim) = check_shape(&file, &c)?;
+        check_lengths(&file, &c, n)?;
         let labels = match c.labels {
             Some(v) => Some(
-                integers("labels", v)?
+                integer_column(&file, "labels", v)?
                     .into_iter()
                     .map(|l| l as usize)
                     .collect(),
@@ -353,16 +298,7 @@ impl Detections {
             None => None,
         };
         let types = match c.types {
-            Some(v) => Some(
-                integers("type", v)?
-                    .into_iter()
-                    .enumerate()
-                    .map(|(row, t)| {
-                        DetectionType::from_code(t)
-                            .ok_or_else(|| row_err("type", row, Problem::UnknownType(t)))
-                    })
-                    .collect::<Result<_, _>>()?,
-            ),
+            Some(v) => Some(type_column(&file, v)?),
             None => None,
         };
         Ok(Self {
@@ -460,6 +396,94 @@ impl Detections {
     pub fn require_types(&self) -> Result<&[DetectionType], DataError> {
         self.types.as_deref().ok_or_else(|| self.missing("type"))
     }
+}
+
+fn row_error(file: &Path, key: &'static str, row: usize, problem: Problem) -> DataError {
+    DataError::Row {
+        file: file.to_owned(),
+        key,
+        row,
+        problem,
+    }
+}
+
+/// (rows, dimension) of the logits: some rows, none empty, all of row 0's length (the first row
+/// that is empty or differs is the one a row-by-row scan finds).
+fn check_shape(file: &Path, c: &Columns) -> Result<(usize, usize), DataError> {
+    let RowShape {
+        rows: n,
+        dim,
+        first_odd,
+    } = c.shape;
+    if n == 0 {
+        return Err(DataError::Empty {
+            file: file.to_owned(),
+        });
+    }
+    if dim == 0 {
+        return Err(row_error(file, "logits", 0, Problem::EmptyRow));
+    }
+    match first_odd {
+        Some((row, 0)) => Err(row_error(file, "logits", row, Problem::EmptyRow)),
+        Some((row, got)) => Err(row_error(
+            file,
+            "logits",
+            row,
+            Problem::Ragged { got, expected: dim },
+        )),
+        None => {
+            debug_assert_eq!(c.logits.len(), n * dim, "rows of equal length fill logits");
+            Ok((n, dim))
+        }
+    }
+}
+
+/// Every other column present has one value per row.
+fn check_lengths(file: &Path, c: &Columns, n: usize) -> Result<(), DataError> {
+    for (key, col) in [
+        ("labels", &c.labels),
+        ("type", &c.types),
+        ("scores", &c.scores),
+        ("ious", &c.ious),
+    ] {
+        if let Some(v) = col {
+            if v.len() != n {
+                return Err(DataError::Length {
+                    file: file.to_owned(),
+                    key,
+                    got: v.len(),
+                    expected: n,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A column of non-negative integers below 10^15, stored as f64.
+fn integer_column(file: &Path, key: &'static str, v: Vec<f64>) -> Result<Vec<i64>, DataError> {
+    v.into_iter()
+        .enumerate()
+        .map(|(row, x)| {
+            if x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x < 1e15 {
+                Ok(x as i64)
+            } else {
+                Err(row_error(file, key, row, Problem::NotInteger(x)))
+            }
+        })
+        .collect()
+}
+
+/// The `type` column: integer codes of [`DetectionType`].
+fn type_column(file: &Path, v: Vec<f64>) -> Result<Vec<DetectionType>, DataError> {
+    integer_column(file, "type", v)?
+        .into_iter()
+        .enumerate()
+        .map(|(row, t)| {
+            DetectionType::from_code(t)
+                .ok_or_else(|| row_error(file, "type", row, Problem::UnknownType(t)))
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -10,18 +10,16 @@ use nalgebra::DMatrix;
 
 use super::Gmm;
 
-/// Rows per block of the E-step's product: a block's `y` (rows x k d) stays in L2 while its
-/// norms are taken (the whole product of a 20000-point class was 122 MB; at k = 15, D = 51, 256
-/// rows are 1.6 MB and 512 rows 3.1 MB: 20000 points fitted 15% faster in blocks of 256). Sets
-/// of up to two blocks are one block: there the GEMM calls' fixed cost weighs more (the
-/// 400-point sets of the selection sweep).
+/// Rows per block of the E-step's product: a block's `y` (rows x k d, 8 bytes each) stays in L2
+/// while its norms are taken, at COCO-sized k = 15, D = 51 (the whole product of a large class
+/// would not). Sets of up to two blocks are one block: there the GEMM calls' fixed cost weighs
+/// more (the small sets of the selection sweep).
 const BLOCK: usize = 256;
 
 /// Columns per strip of the factors. Column `j` of an upper-triangular factor has nonzeros in
 /// rows `0..=j` only, so the strip of columns `s..s + STRIP` needs the first `s + STRIP` point
-/// coordinates: at D = 51 the strips do 58% of the full product's work. Narrower strips skip
-/// more zeros but make more, smaller GEMMs (8 was the fastest of 8, 16, 24 at D = 51, k = 15:
-/// 1.48x the full product).
+/// coordinates, so the strips skip most of the zero triangle. Narrower strips skip more zeros but
+/// make more, smaller GEMMs; 8 is the measured best of 8, 16 and 24 at COCO size.
 const STRIP: usize = 8;
 
 /// Columns `s..e` of the factors, and how many leading coordinates (`e`) they read.
@@ -30,8 +28,8 @@ fn strips(d: usize) -> impl Iterator<Item = (usize, usize)> {
 }
 
 /// Matrices of the blocked E-step, kept across EM iterations and runs (reshaped by [`sized`]
-/// when a run's shapes differ): allocating the product block zeroed every iteration cost page
-/// faults and memset (about 7% of a selection sweep). Every use overwrites what it reads.
+/// when a run's shapes differ), so no iteration pays page faults and memset for a zeroed
+/// product block. Every use overwrites what it reads.
 #[derive(Default)]
 pub(crate) struct Workspace {
     /// Per strip, the factors' columns `s..e` of every component side by side (`e x k (e - s)`).
@@ -43,7 +41,7 @@ pub(crate) struct Workspace {
 
 /// `m`, reshaped to `r x c` when it is not already, in its own allocation where that is large
 /// enough: the values left are stale, but every use overwrites what it reads, and a fresh
-/// zeroed matrix for each EM run was page faults and memset (8% of a selection sweep).
+/// zeroed matrix for each EM run would cost page faults and memset.
 pub(super) fn sized(m: &mut DMatrix<f64>, r: usize, c: usize) -> &mut DMatrix<f64> {
     if m.shape() != (r, c) {
         let mut v: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();

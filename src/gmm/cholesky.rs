@@ -2,10 +2,10 @@
 //! `_compute_precision_cholesky`: `P = (L^-1)^T` for `Sigma = L L^T`, upper triangular with
 //! `Sigma^-1 = P P^T`.
 //!
-//! EM needs one per component per M-step (42000 in the COCO-sized selection sweep): at D = 51
-//! nalgebra's factorisation and a scalar triangular inverse took 21 us each, a fifth of the
-//! sweep. Here both run in panels of four columns (rank-4 updates) over columns padded to whole
-//! 4-wide vectors (no scalar tails), compiled for AVX2 + FMA when the CPU has them: 10 us.
+//! EM needs one per component per M-step, tens of thousands in a COCO-sized selection sweep,
+//! so it is a visible share of fitting. Both the factorisation and the triangular inverse run in
+//! panels of four columns (rank-4 updates) over columns padded to whole 4-wide vectors (no
+//! scalar tails), compiled for AVX2 + FMA when the CPU has them.
 
 use nalgebra::DMatrix;
 
@@ -65,6 +65,9 @@ fn madd<const FUSED: bool>(a: f64, x: f64, y: f64) -> f64 {
     }
 }
 
+/// `P = (L^-1)^T` for `cov = L L^T` (d x d), or `None` when `cov` is not positive definite or
+/// the result is not finite. Every step is `inline(always)` so that it is compiled with the
+/// caller's target features.
 #[inline(always)]
 fn precision_cholesky_in<const FUSED: bool>(cov: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     let d = cov.nrows();
@@ -76,10 +79,26 @@ fn precision_cholesky_in<const FUSED: bool>(cov: &DMatrix<f64>) -> Option<DMatri
     for (j, col) in cov.as_slice().chunks_exact(d).enumerate() {
         l[j * dp..j * dp + d].copy_from_slice(col);
     }
+    let inv_diag = factor_in_panels::<FUSED>(&mut l, d, dp)?;
+    let x = invert_lower::<FUSED>(&l, &inv_diag, d, dp);
+    // Checked on the slice: nalgebra's element iterator is far slower.
+    let ok = inv_diag.iter().all(|&v| v > 0.0) && x.iter().all(|v| v.is_finite());
+    ok.then(|| {
+        let mut p = DMatrix::zeros(d, d);
+        for (col, row) in p.as_mut_slice().chunks_exact_mut(d).zip(x.chunks_exact(dp)) {
+            col.copy_from_slice(&row[..d]);
+        }
+        p
+    })
+}
+
+/// Right-looking Cholesky in place on `l` (column-major, columns padded to `dp`), lower, in
+/// panels of 4 columns: a panel is factored column by column, then every column to its right
+/// takes the panel's rank-4 update in one pass (rather than one short axpy per column pair).
+/// Returns `1 / L_jj` per column, or `None` at a pivot that is not positive (or NaN).
+#[inline(always)]
+fn factor_in_panels<const FUSED: bool>(l: &mut [f64], d: usize, dp: usize) -> Option<Vec<f64>> {
     let mut inv_diag = vec![0.0; d];
-    // Right-looking Cholesky, column-major lower, in panels of 4 columns: a panel is factored
-    // column by column, then every column to its right takes the panel's rank-4 update in one
-    // pass. (Column by column, the per-update overhead of ~2600 short axpys was most of the time.)
     for jb in (0..d).step_by(4) {
         let je = (jb + 4).min(d);
         for j in jb..je {
@@ -112,9 +131,14 @@ fn precision_cholesky_in<const FUSED: bool>(cov: &DMatrix<f64>) -> Option<DMatri
             axpy4::<FUSED>(&mut col[q0..], a, panel.map(|c| &c[q0..]));
         }
     }
-    // X = L^-1 row by row, row-major: X_p = (e_p - sum_{t<p} L_pt X_t) / L_pp, right-looking in
-    // blocks of 4 rows like the factorisation. Row p of X is column p of P = X^T, so the rows
-    // are P's columns in nalgebra's column-major order.
+    Some(inv_diag)
+}
+
+/// X = L^-1 row by row, row-major (rows padded to `dp`): X_p = (e_p - sum_{t<p} L_pt X_t) /
+/// L_pp, right-looking in blocks of 4 rows like the factorisation. Row p of X is column p of
+/// P = X^T, so the rows are P's columns in nalgebra's column-major order.
+#[inline(always)]
+fn invert_lower<const FUSED: bool>(l: &[f64], inv_diag: &[f64], d: usize, dp: usize) -> Vec<f64> {
     let mut x = vec![0.0; d * dp];
     for q in 0..d {
         x[q * dp + q] = 1.0;
@@ -143,15 +167,7 @@ fn precision_cholesky_in<const FUSED: bool>(cov: &DMatrix<f64>) -> Option<DMatri
             axpy4::<FUSED>(&mut row[..pe], a, block);
         }
     }
-    // Checked on the slice: nalgebra's element iterator cost a quarter of the function.
-    let ok = inv_diag.iter().all(|&v| v > 0.0) && x.iter().all(|v| v.is_finite());
-    ok.then(|| {
-        let mut p = DMatrix::zeros(d, d);
-        for (col, row) in p.as_mut_slice().chunks_exact_mut(d).zip(x.chunks_exact(dp)) {
-            col.copy_from_slice(&row[..d]);
-        }
-        p
-    })
+    x
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use super::batch::{BatchCounts, BatchPlan, BatchScorer};
@@ -150,6 +151,9 @@ pub struct Server {
     warnings_left: u32,
     last_report: Instant,
 }
+
+/// A loaned verdict batch.
+type VerdictSample = SampleMut<ipc::Service, [Word], VerdictBatchHeader>;
 
 /// Bad-batch warnings logged per report period at most.
 const WARNINGS_PER_PERIOD: u32 = 8;
@@ -328,13 +332,8 @@ impl Server {
     ) -> Result<(), IpcError> {
         let receive_ns = monotonic_ns();
         let h = *sample.user_header();
-        let plan = self.batches.plan(&h, sample.payload().len());
-        self.note_detector(&h, plan.flags, sample.payload().len());
-        let out = self
-            .publisher
-            .loan_slice_uninit(plan.words())
-            .map_err(iox("loaning a verdict sample"))?;
-        let mut out = out.write_from_fn(|_| Word::default());
+        let plan = self.check(&h, sample.payload().len());
+        let mut out = self.loan(&plan)?;
         let counts = self
             .batches
             .fill(&plan, sample.payload(), out.payload_mut());
@@ -345,6 +344,27 @@ impl Server {
         self.sequence += 1;
         self.totals
             .count(&plan, counts, publish_ns.saturating_sub(receive_ns));
+        self.send(out)
+    }
+
+    /// Plans the batch against the model and notes its detector's frame ids.
+    fn check(&mut self, h: &LogitBatchHeader, payload_words: usize) -> BatchPlan {
+        let plan = self.batches.plan(h, payload_words);
+        self.note_detector(h, plan.flags, payload_words);
+        plan
+    }
+
+    /// A verdict sample of the plan's size, zeroed (every word is then written by `fill`).
+    fn loan(&self, plan: &BatchPlan) -> Result<VerdictSample, IpcError> {
+        let out = self
+            .publisher
+            .loan_slice_uninit(plan.words())
+            .map_err(iox("loaning a verdict sample"))?;
+        Ok(out.write_from_fn(|_| Word::default()))
+    }
+
+    /// Publishes and notifies; a batch no subscriber was connected for is counted.
+    fn send(&mut self, out: VerdictSample) -> Result<(), IpcError> {
         let heard = out.send().map_err(iox("sending verdicts"))?;
         self.totals.unheard += (heard == 0) as u64;
         self.notifier
