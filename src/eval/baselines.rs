@@ -8,7 +8,8 @@ use super::measures::{self, Measure, Spherical};
 use crate::data::{DataError, DetectionType, Detections};
 use crate::kernel::KernelError;
 use crate::model::{Head, Model};
-use crate::scorer::{ScoreError, Scorer, Verdict};
+use crate::scorer::{ScoreError, Scorer};
+use crate::Verdict;
 
 /// Why a set cannot be scored.
 #[derive(Debug, thiserror::Error)]

@@ -9,7 +9,8 @@ use super::associate::Detection;
 use crate::dataset::{split::known_only, GroundTruth};
 use crate::kernel::KernelError;
 use crate::model::Model;
-use crate::scorer::{ScoreError, Scorer, Verdict};
+use crate::scorer::{ScoreError, Scorer};
+use crate::Verdict;
 
 /// How AP is computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,5 +142,84 @@ fn mean_known_ap(gt: &GroundTruth, d: &[ApDetection], metric: ApMetric, known: u
         0.0
     } else {
         v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{Image, Object};
+
+    /// Image 1 holds one known object (class 0), image 2 one unknown (class 2): only image 1 is
+    /// closed-set.
+    fn gt() -> GroundTruth {
+        let object = |class| Object {
+            bbox: [0.0, 0.0, 10.0, 10.0],
+            class,
+            ignore: false,
+        };
+        GroundTruth {
+            classes: vec!["a".into(), "b".into(), "unknown".into()],
+            class_ids: vec![1, 2, 3],
+            images: vec![
+                Image {
+                    id: 1,
+                    file_name: "1.jpg".into(),
+                    objects: vec![object(0)],
+                },
+                Image {
+                    id: 2,
+                    file_name: "2.jpg".into(),
+                    objects: vec![object(2)],
+                },
+            ],
+        }
+    }
+
+    #[test]
+    fn rejection_removes_detections_from_the_open_set_map_only() {
+        let model = crate::synthetic::random_model(2, 1, 0); // D = 3, two known classes
+        let det = |image_id, bbox| Detection {
+            image_id,
+            bbox,
+            score: 0.9,
+            label: 0,
+            logits: vec![1.0, 0.0, 0.0],
+        };
+        // A hit on image 1, and a false positive on the unknown object of image 2 at a lower
+        // score, so it costs nothing: AP 1 either way.
+        let dets = [
+            det(1, [0.0, 0.0, 10.0, 10.0]),
+            Detection {
+                score: 0.5,
+                ..det(2, [0.0, 0.0, 10.0, 10.0])
+            },
+        ];
+        let keep_all =
+            known_class_map(&model, &gt(), &dets, ApMetric::Coco, f64::NEG_INFINITY).unwrap();
+        // COCOeval's precision divides by tp + fp + eps: one below 1 by an ulp.
+        for m in [
+            keep_all.closed_set,
+            keep_all.open_set,
+            keep_all.open_set_after_rejection,
+        ] {
+            assert!((m - 1.0).abs() < 1e-12, "{m}");
+        }
+        let reject_all =
+            known_class_map(&model, &gt(), &dets, ApMetric::Voc07, f64::INFINITY).unwrap();
+        assert_eq!(reject_all.metric, "voc07");
+        assert_eq!(reject_all.open_set_after_rejection, 0.0);
+        assert!(reject_all.closed_set > 0.0);
+        let short = [Detection {
+            logits: vec![1.0],
+            ..dets[0].clone()
+        }];
+        assert!(matches!(
+            known_class_map(&model, &gt(), &short, ApMetric::Coco, 0.0),
+            Err(MeanApError::Dim {
+                got: 1,
+                expected: 3
+            })
+        ));
     }
 }
