@@ -1,6 +1,6 @@
 //! The scorer service's per-batch path (receive, score into the loaned sample, send, notify)
-//! allocates nothing of its own: counted with a wrapping global allocator around
-//! `Server::process_pending`.
+//! allocates nothing of its own: counted on the calling thread by a wrapping global allocator
+//! around `Server::process_pending` (which does all that work on that thread).
 //!
 //! iceoryx2 0.10.0 itself allocates once per loan: `Publisher::loan_slice_uninit` boxes a 48-byte
 //! shared chunk state (`sample_mut_uninit.rs:327`, seen in a backtrace from this allocator). No
@@ -25,7 +25,7 @@ use gmmdet::Model;
 #[global_allocator]
 static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
-/// The allocator counts every thread: the tests take turns.
+/// One test at a time: the counts are per thread, but two scorers at once only slow each other.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// The one allocation iceoryx2 0.10.0 makes in `loan_slice_uninit`.
@@ -75,9 +75,9 @@ fn processing_a_batch_allocates_nothing() {
             det.publish(&frame.frame(frame_id, monotonic_ns())).unwrap();
             // Warm up on the first frames (first loans size the publisher's pool).
             let measure = frame_id >= 4;
-            let before = common::alloc::allocations();
+            let before = common::alloc::allocations_here();
             let done = server.process_pending();
-            let allocated = common::alloc::allocations() - before;
+            let allocated = common::alloc::allocations_here() - before;
             assert_eq!(done, 1);
             if measure {
                 assert_eq!(
@@ -119,9 +119,9 @@ fn any_pattern_of_detector_ids_allocates_nothing() {
         };
         det.publish_raw(header, &payload).unwrap();
         let measure = i >= 8;
-        let before = common::alloc::allocations();
+        let before = common::alloc::allocations_here();
         assert_eq!(server.process_pending(), 1);
-        let allocated = common::alloc::allocations() - before;
+        let allocated = common::alloc::allocations_here() - before;
         if measure {
             assert_eq!(
                 allocated, TRANSPORT_ALLOCATIONS_PER_BATCH,

@@ -2,9 +2,11 @@
 //! allocator unchanged and counts allocations (alloc, alloc_zeroed, realloc) and live and peak
 //! bytes. A test crate installs it with
 //! `#[global_allocator] static GLOBAL: common::alloc::Counting = common::alloc::Counting;`.
-//! The counters see every thread: tests that read them take turns or run alone in their crate.
+//! The byte counters and [`allocations`] see every thread; [`allocations_here`] only the calling
+//! one (the test harness's own thread allocates now and then while a test runs).
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
 
 pub struct Counting;
@@ -13,9 +15,19 @@ static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 static LIVE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Const-initialised, no destructor: reading it never allocates.
+    static HERE: Cell<usize> = const { Cell::new(0) };
+}
+
 /// Allocations so far (a realloc counts as one).
 pub fn allocations() -> usize {
     ALLOCATIONS.load(SeqCst)
+}
+
+/// Allocations so far on this thread.
+pub fn allocations_here() -> usize {
+    HERE.with(|c| c.get())
 }
 
 /// Bytes held now.
@@ -35,6 +47,12 @@ pub fn peak_bytes() -> usize {
     PEAK.load(SeqCst)
 }
 
+fn counted() {
+    ALLOCATIONS.fetch_add(1, SeqCst);
+    // Err only while this thread's locals are torn down: nothing to count there.
+    let _ = HERE.try_with(|c| c.set(c.get() + 1));
+}
+
 fn grew(by: usize) {
     let now = LIVE.fetch_add(by, SeqCst) + by;
     PEAK.fetch_max(now, SeqCst);
@@ -43,13 +61,13 @@ fn grew(by: usize) {
 // SAFETY: forwards every call to the system allocator unchanged; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, SeqCst);
+        counted();
         grew(layout.size());
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, SeqCst);
+        counted();
         grew(layout.size());
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc_zeroed(layout) }
@@ -62,7 +80,7 @@ unsafe impl GlobalAlloc for Counting {
     /// Bytes counted as growing in place: glibc moves blocks above its mmap threshold (at most
     /// 32 MiB) with mremap, without a copy; below it a copy briefly holds both.
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, SeqCst);
+        counted();
         if new_size >= layout.size() {
             grew(new_size - layout.size());
         } else {
