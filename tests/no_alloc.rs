@@ -1,34 +1,13 @@
-//! The per-frame scoring path allocates nothing: counted with a wrapping global allocator.
+//! The per-frame scoring path allocates nothing: counted on the scoring thread by a wrapping
+//! global allocator (one core: the scorer starts no thread).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+mod common;
 
 use gmmdet::synthetic::random_model;
 use gmmdet::{Model, Scorer, Verdict};
 
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: ptr came from System.alloc with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 #[test]
 fn scoring_a_frame_allocates_nothing() {
@@ -44,7 +23,7 @@ fn scoring_a_frame_allocates_nothing() {
     scorer
         .score(&logits, &mut out, Some(&mut per_class))
         .unwrap(); // warm-up
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = common::alloc::allocations_here();
     for _ in 0..100 {
         scorer
             .score(&logits, &mut out, Some(&mut per_class))
@@ -54,26 +33,25 @@ fn scoring_a_frame_allocates_nothing() {
         // accumulators of every column block held in registers).
         scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = common::alloc::allocations_here();
     assert_eq!(after - before, 0, "the scoring path allocated");
     assert!(out.iter().all(|v| v.valid()));
 
     // A model whose two packings exceed a core's L2 (400 components at D = 51): a frame
     // of whole tiles and one detection more scores that one as a quad with the whole tiles
     // (the path choice is asserted in the scorer's unit tests); one detection alone takes the
-    // component-lane path for models past 16 dimensions (centred rows kept in scratch). In
-    // this same test: the counter is global, and tests of one binary run in parallel.
+    // component-lane path for models past 16 dimensions (centred rows kept in scratch).
     let mut scorer = Scorer::new(&random_model(50, 8, 0)).unwrap();
     let (d, n) = (51, 6 * scorer.isa().lanes() + 1);
     let logits: Vec<f32> = (0..n * d).map(|i| (i % 13) as f32 - 6.0).collect();
     let mut out = vec![Verdict::default(); n];
     scorer.score(&logits, &mut out, None).unwrap(); // warm-up
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = common::alloc::allocations_here();
     for _ in 0..5 {
         scorer.score(&logits, &mut out, None).unwrap();
         scorer.score(&logits[..d], &mut out[..1], None).unwrap();
     }
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = common::alloc::allocations_here();
     assert_eq!(
         after - before,
         0,

@@ -9,6 +9,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use super::batch::{BatchCounts, BatchPlan, BatchScorer};
@@ -39,9 +40,6 @@ pub struct ServeOptions {
     pub qos: Qos,
     /// How often a tracing line reports progress.
     pub report_every: Duration,
-    /// Publish empty verdict records without scoring: the transport's own round trip, for
-    /// benchmarks (the floor under every scored round trip).
-    pub transport_only: bool,
     /// Frames of at least this many detections are scored on two cores
     /// ([`Scorer::with_second_core`]); `None`, the default, keeps to one.
     pub second_core_from: Option<usize>,
@@ -154,6 +152,9 @@ pub struct Server {
     last_report: Instant,
 }
 
+/// A loaned verdict batch.
+type VerdictSample = SampleMut<ipc::Service, [Word], VerdictBatchHeader>;
+
 /// Bad-batch warnings logged per report period at most.
 const WARNINGS_PER_PERIOD: u32 = 8;
 /// Longest sleep between looks at the signal flags (a signal that lands just before the
@@ -210,8 +211,8 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
-        let mut batches = BatchScorer::new(model, opts.per_class, opts.transport_only)
-            .map_err(|e| IpcError::Frame(e.to_string()))?;
+        let mut batches =
+            BatchScorer::new(model, opts.per_class).map_err(|e| IpcError::Frame(e.to_string()))?;
         if let Some(min) = opts.second_core_from {
             batches = batches.with_second_core(min);
         }
@@ -234,6 +235,14 @@ impl Server {
             warnings_left: WARNINGS_PER_PERIOD,
             last_report: Instant::now(),
         })
+    }
+
+    /// Publishes zeroed verdict records without scoring: the transport's own round trip, the
+    /// floor under every scored one (the round-trip bench). Only with the `hooks` feature.
+    #[cfg(feature = "hooks")]
+    pub fn transport_only(mut self) -> Self {
+        self.batches = self.batches.transport_only();
+        self
     }
 
     pub fn totals(&self) -> &ServeTotals {
@@ -323,13 +332,8 @@ impl Server {
     ) -> Result<(), IpcError> {
         let receive_ns = monotonic_ns();
         let h = *sample.user_header();
-        let plan = self.batches.plan(&h, sample.payload().len());
-        self.note_detector(&h, plan.flags, sample.payload().len());
-        let out = self
-            .publisher
-            .loan_slice_uninit(plan.words())
-            .map_err(iox("loaning a verdict sample"))?;
-        let mut out = out.write_from_fn(|_| Word::default());
+        let plan = self.check(&h, sample.payload().len());
+        let mut out = self.loan(&plan)?;
         let counts = self
             .batches
             .fill(&plan, sample.payload(), out.payload_mut());
@@ -340,6 +344,27 @@ impl Server {
         self.sequence += 1;
         self.totals
             .count(&plan, counts, publish_ns.saturating_sub(receive_ns));
+        self.send(out)
+    }
+
+    /// Plans the batch against the model and notes its detector's frame ids.
+    fn check(&mut self, h: &LogitBatchHeader, payload_words: usize) -> BatchPlan {
+        let plan = self.batches.plan(h, payload_words);
+        self.note_detector(h, plan.flags, payload_words);
+        plan
+    }
+
+    /// A verdict sample of the plan's size, zeroed (every word is then written by `fill`).
+    fn loan(&self, plan: &BatchPlan) -> Result<VerdictSample, IpcError> {
+        let out = self
+            .publisher
+            .loan_slice_uninit(plan.words())
+            .map_err(iox("loaning a verdict sample"))?;
+        Ok(out.write_from_fn(|_| Word::default()))
+    }
+
+    /// Publishes and notifies; a batch no subscriber was connected for is counted.
+    fn send(&mut self, out: VerdictSample) -> Result<(), IpcError> {
         let heard = out.send().map_err(iox("sending verdicts"))?;
         self.totals.unheard += (heard == 0) as u64;
         self.notifier
