@@ -1,5 +1,5 @@
 //! The message contract, as `ipc_schemas/SCHEMA.md` specifies it; `ipc_schemas/c/gmmdet_ipc.h`
-//! and `ipc_schemas/python/gmmdet/schema.py` are its other bindings (tests/ipc_schema.rs keeps the
+//! and `python/gmmdet/schema.py` are its other bindings (tests/ipc_schema.rs keeps the
 //! three identical). iceoryx2 checks only type names, sizes and alignments, so every header
 //! carries [`SCHEMA_VERSION`].
 //!
