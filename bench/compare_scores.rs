@@ -30,11 +30,13 @@ const MODELS: [(usize, usize); 9] = [
     (50, 15),
     (80, 5),
 ];
-/// Detections per frame: 1, 4 and 7 (a partial tile alone: component lanes, or a tile of its
-/// own), 100 and 105 (whole tiles and a partial one: component lanes where both packings fit
-/// the L2, else a quad (4 of 16, 1 of 8 lanes) or a tile of its own), 128 (one whole chunk),
-/// 129 (a chunk and one), 1000 and 1001 (several chunks, the last whole or not).
-const FRAMES: [usize; 9] = [1, 4, 7, 100, 105, 128, 129, 1000, 1001];
+/// Detections per frame: every size from 1 to 40 (a partial tile alone, on 8 and 16 lanes; then
+/// whole tiles with every remainder: component lanes, quad or a tile of its own, whichever the
+/// plan takes for the model), 100 and 105 (whole tiles and a partial one), 128 (one whole
+/// chunk), 129 (a chunk and one), 1000 and 1001 (several chunks, the last whole or not).
+fn frames() -> impl Iterator<Item = usize> {
+    (1..=40).chain([100, 105, 128, 129, 1000, 1001])
+}
 
 struct Args {
     old: PathBuf,
@@ -116,7 +118,7 @@ fn main() {
     let a = args();
     let work = tempfile::tempdir().expect("a temporary directory");
     let mut md = String::from(
-        "| ISA | classes | D | k | detections | result |\n|---|---|---|---|---|---|\n",
+        "| ISA | classes | D | k | frames compared | identical | sizes that differ |\n|---|---|---|---|---|---|---|\n",
     );
     let (mut same, mut differ) = (0, 0);
     for &(classes, k) in &MODELS {
@@ -125,26 +127,38 @@ fn main() {
         random_model(classes, k, 1)
             .save(&model_path)
             .expect("writing a model");
-        for &n in &FRAMES {
-            let input = work.path().join(format!("f{classes}_{k}_{n}.json"));
-            std::fs::write(&input, frame_json(n, d, n as u64)).expect("writing a frame");
-            for &isa in &a.isas {
+        let inputs: Vec<(usize, PathBuf)> = frames()
+            .map(|n| {
+                let input = work.path().join(format!("f{classes}_{k}_{n}.json"));
+                std::fs::write(&input, frame_json(n, d, n as u64)).expect("writing a frame");
+                (n, input)
+            })
+            .collect();
+        for &isa in &a.isas {
+            let mut differing = Vec::new();
+            for (n, input) in &inputs {
                 let [old, new] =
                     ["old", "new"].map(|which| work.path().join(format!("{which}.json")));
-                let old = score(&a.old, isa, &model_path, &input, &old);
-                let new = score(&a.new, isa, &model_path, &input, &new);
-                let result = if old == new {
+                let old = score(&a.old, isa, &model_path, input, &old);
+                let new = score(&a.new, isa, &model_path, input, &new);
+                if old == new {
                     same += 1;
-                    "identical"
                 } else {
                     differ += 1;
-                    "DIFFERENT"
-                };
-                md += &format!(
-                    "| {} | {classes} | {d} | {k} | {n} | {result} |\n",
-                    isa.name()
-                );
+                    differing.push(n.to_string());
+                }
             }
+            md += &format!(
+                "| {} | {classes} | {d} | {k} | {} | {} | {} |\n",
+                isa.name(),
+                inputs.len(),
+                inputs.len() - differing.len(),
+                if differing.is_empty() {
+                    "none".to_string()
+                } else {
+                    differing.join(", ")
+                }
+            );
         }
     }
     let names: Vec<&str> = a.isas.iter().map(|i| i.name()).collect();

@@ -1,12 +1,21 @@
 #!/usr/bin/env bash
-# Bit identity of `gmmdet score` between a base commit's build and this tree's, on every ISA this
-# CPU has (bench/compare_scores.rs). OLD_BIN: the base build (default: /work/wt-fuzz's release
-# binary); OLD_ISAS: the ISAs it can be forced to (a base build that does not read GMMDET_ISA
-# runs only the best one: pass OLD_ISAS=avx2 on an AVX2 machine, avx512 on an AVX-512 one).
-# Writes bench/results/compare_scores.md; exits 1 on any difference.
+# Bit identity of `gmmdet score` between a base build and this tree's, on every ISA this CPU has
+# (bench/compare_scores.rs). Usage: bench/compare_scores.sh BASE_COMMIT, which builds BASE_COMMIT
+# in a temporary worktree (a cold release build), or OLD_BIN=PATH bench/compare_scores.sh.
+# OLD_ISAS: the ISAs the base can be forced to (a base older than GMMDET_ISA runs only the best
+# one: pass OLD_ISAS=avx2 on an AVX2 machine, avx512 on an AVX-512 one).
+# Writes ${OUT:-bench/results}/compare_scores.md; exits 1 on any difference.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-old="${OLD_BIN:-/work/wt-fuzz/target/release/gmmdet}"
+old="${OLD_BIN:-}"
+if [ -z "$old" ]; then
+  base="${1:?usage: bench/compare_scores.sh BASE_COMMIT (or OLD_BIN=PATH)}"
+  tree=$(mktemp -d)
+  trap 'git worktree remove --force "$tree"' EXIT
+  git worktree add --detach "$tree" "$base"
+  cargo build --locked --release --bin gmmdet --manifest-path "$tree/Cargo.toml"
+  old="$tree/target/release/gmmdet"
+fi
 cargo build --locked --release --bin gmmdet
 new="$PWD/target/release/gmmdet"
 isas=()

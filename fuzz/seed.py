@@ -1,6 +1,6 @@
 """Writes the fuzz seed corpus: fuzz/corpus/<target>/ (small valid and near-valid inputs).
 
-    /work/main/.venv/bin/python fuzz/seed.py            # numpy, scikit-learn, safetensors
+    .venv/bin/python fuzz/seed.py         # numpy, scikit-learn, safetensors
 
 npz files by numpy (np.savez, np.savez_compressed, Fortran order, every dtype gmmdet reads),
 JSON as the authors' code writes it (bare NaN / Infinity), and model files by
