@@ -45,7 +45,9 @@ struct Args {
     isas: Vec<Isa>,
 }
 
-fn args() -> Args {
+/// The command line, or `None` when `--old` or `--new` is missing (a plain `cargo bench`, which
+/// runs every bench with no arguments).
+fn args() -> Option<Args> {
     let argv: Vec<String> = std::env::args().collect();
     let value = |flag: &str| {
         argv.iter()
@@ -60,14 +62,14 @@ fn args() -> Args {
             .collect(),
         None => [Isa::Avx512, Isa::Avx2, Isa::Portable].to_vec(),
     };
-    Args {
-        old: value("--old").expect("--old OLD_BIN").into(),
-        new: value("--new").expect("--new NEW_BIN").into(),
+    Some(Args {
+        old: value("--old")?.into(),
+        new: value("--new")?.into(),
         out: value("--out")
             .unwrap_or_else(|| "bench/results".into())
             .into(),
         isas: isas.into_iter().filter(|i| i.supported()).collect(),
-    }
+    })
 }
 
 /// A frame of `n` rows of dimension `d` as `gmmdet score` reads it, near and far from the
@@ -115,7 +117,10 @@ fn score(bin: &Path, isa: Isa, model: &Path, input: &Path, out: &Path) -> Vec<u8
 }
 
 fn main() {
-    let a = args();
+    let Some(a) = args() else {
+        eprintln!("compare_scores: needs --old OLD_BIN --new NEW_BIN (bench/compare_scores.sh); nothing compared");
+        return;
+    };
     let work = tempfile::tempdir().expect("a temporary directory");
     let mut md = String::from(
         "| ISA | classes | D | k | frames compared | identical | sizes that differ |\n|---|---|---|---|---|---|---|\n",

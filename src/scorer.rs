@@ -53,10 +53,10 @@ impl Scorer {
     }
 
     /// Frames of at least `min_batch` detections (and at least two kernel chunks) are split in
-    /// two at a chunk boundary and the second half is scored on a scoped thread: large frames
-    /// take about half the time. The rows' results are bit-identical to one core's. That path
-    /// spawns a thread per frame (an allocation and syscalls), so it is off by default and meant
-    /// for frames where the kernel's time dwarfs a thread start (tens of microseconds).
+    /// two at a chunk boundary and the second half is scored on a scoped thread, so two cores
+    /// share a large frame. The rows' results are bit-identical to one core's. That path spawns
+    /// a thread per frame (an allocation and syscalls), so it is off by default and meant for
+    /// frames where the kernel's time dwarfs a thread start (bench/README.md).
     pub fn with_second_core(mut self, min_batch: usize) -> Self {
         self.second_core = Some((self.kernel.clone(), min_batch));
         self

@@ -628,3 +628,56 @@ fn models_with_a_changed_byte_are_refused_naming_the_file() {
         );
     }
 }
+
+/// `GMMDET_ISA` names the kernel every scoring command uses; a name it does not know, or an
+/// instruction set this CPU lacks, stops the command with that error: `fit` must not quietly
+/// select k on the f64 reference instead of the kernel it will deploy.
+#[test]
+fn a_bad_gmmdet_isa_is_an_error_in_fit_and_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.safetensors");
+    let run = |isa: &str, args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+            .env("GMMDET_ISA", isa)
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (train, val) = (fixture("train.json"), fixture("val.json"));
+    let fit = [
+        "fit",
+        "--train",
+        s(&train),
+        "--val",
+        s(&val),
+        "--out",
+        s(&model),
+        "--components",
+        "3..4",
+    ];
+    let (code, stderr) = run("sse9", &fit);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("GMMDET_ISA=\"sse9\""), "{stderr}");
+    assert!(!model.exists(), "no model written");
+
+    let (code, stderr) = run("portable", &fit);
+    assert_eq!(code, Some(0), "{stderr}");
+    let scores = dir.path().join("s.json");
+    let score = [
+        "score",
+        "--model",
+        s(&model),
+        "--input",
+        s(&val),
+        "--out",
+        s(&scores),
+    ];
+    let (code, stderr) = run("sse9", &score);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("GMMDET_ISA=\"sse9\""), "{stderr}");
+    assert!(!scores.exists(), "no scores written");
+}

@@ -63,6 +63,8 @@ pub enum PipelineError {
     },
     #[error("no component count to try")]
     NoComponents,
+    #[error("the scoring kernel: {0}")]
+    Kernel(crate::kernel::KernelError),
     #[error("{}: {source}; a model of it could not be scored", file.display())]
     Unscorable {
         file: std::path::PathBuf,

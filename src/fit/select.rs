@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::{build_model, fit_all, FitSettings, PipelineError, Progress, Training};
 use crate::data::{scores_of, DetectionType, Detections};
 use crate::eval::auroc;
-use crate::kernel::Kernel;
+use crate::kernel::{Kernel, KernelError};
 use crate::model::{Model, SelectionRow};
 use crate::verdict::Verdict;
 
@@ -21,8 +21,9 @@ pub struct Selection {
 
 /// Validation AUROC of a model: type 0 positives, type 1 negatives, scored by the f32 kernel
 /// `serve` uses (so k is chosen on the scores that will be deployed; within 1e-3 + 1e-5 |ll| of
-/// the f64 reference), rows in parallel. Models the kernel cannot take fall back to the batched
-/// f64 reference.
+/// the f64 reference), rows in parallel. Models the kernel cannot take (too many components, too
+/// large a D) fall back to the batched f64 reference; a kernel that cannot run here (a bad or
+/// unsupported `GMMDET_ISA`) is an error, not a silent switch to other scores.
 pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, PipelineError> {
     let types = val.require_types()?;
     let rows: Vec<usize> = (0..val.len())
@@ -35,7 +36,10 @@ pub fn validation_auroc(model: &Model, val: &Detections) -> Result<f64, Pipeline
         .collect();
     let scores = match Kernel::new(model) {
         Ok(kernel) => kernel_scores(kernel, val, &rows),
-        Err(_) => reference_scores(model, val, &rows),
+        Err(KernelError::TooManyComponents { .. } | KernelError::TooLarge(_)) => {
+            reference_scores(model, val, &rows)
+        }
+        Err(e) => return Err(PipelineError::Kernel(e)),
     };
     let row_types: Vec<DetectionType> = rows.iter().map(|&i| types[i]).collect();
     let pick = |t| scores_of(&scores, &row_types, t);

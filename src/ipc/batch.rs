@@ -65,7 +65,8 @@ pub struct BatchScorer {
     head: u32,
     classes: usize,
     per_class: bool,
-    /// Set only by [`BatchScorer::transport_only`] (the `hooks` feature); false otherwise.
+    /// Set only by [`BatchScorer::transport_only`]; absent from builds without `hooks`.
+    #[cfg(feature = "hooks")]
     transport_only: bool,
 }
 
@@ -78,6 +79,7 @@ impl BatchScorer {
             head: head_code(model.meta().head),
             classes: model.num_classes(),
             per_class,
+            #[cfg(feature = "hooks")]
             transport_only: false,
         })
     }
@@ -143,6 +145,7 @@ impl BatchScorer {
         let (records, per_class) = out.split_at_mut(n * VERDICT_WORDS);
         let verdicts: &mut [Verdict] = bytemuck::cast_slice_mut(records);
         let metas: &[DetectionMeta] = bytemuck::cast_slice(&payload[..n * META_WORDS]);
+        #[cfg(feature = "hooks")]
         if self.transport_only {
             verdicts.fill(Verdict::default());
             return BatchCounts::default();
