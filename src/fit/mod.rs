@@ -25,6 +25,20 @@ pub struct FitSettings {
     pub em: EmSettings,
 }
 
+impl FitSettings {
+    /// Refuses thresholds outside [0, 1] (NaN included): a NaN threshold selects nothing and
+    /// cannot be written to the model's JSON metadata. EM's own settings are checked by EM.
+    pub fn check(&self) -> Result<(), PipelineError> {
+        let unit = |x: f64| (0.0..=1.0).contains(&x);
+        match unit(self.iou_thresh) && unit(self.conf_thresh) {
+            true => Ok(()),
+            false => Err(PipelineError::Settings(
+                "iou_thresh and conf_thresh must be within [0, 1]",
+            )),
+        }
+    }
+}
+
 impl Default for FitSettings {
     fn default() -> Self {
         Self {
@@ -63,6 +77,8 @@ pub enum PipelineError {
     },
     #[error("no component count to try")]
     NoComponents,
+    #[error("invalid settings: {0}")]
+    Settings(&'static str),
     #[error("the scoring kernel: {0}")]
     Kernel(crate::kernel::KernelError),
     #[error("{}: {source}; a model of it could not be scored", file.display())]
@@ -175,6 +191,7 @@ pub fn fit_model(
     s: &FitSettings,
     progress: Progress,
 ) -> Result<Model, PipelineError> {
+    s.check()?;
     let t = Training::check(train, s.head)?;
     let f = fit_all(&t, &[k], s, progress)?.pop().expect("one k");
     Ok(build_model(&t, k, &[k], f, s, Vec::new()))
@@ -217,4 +234,28 @@ pub(crate) fn build_model(
         producer: format!("gmmdet {}", env!("CARGO_PKG_VERSION")),
     };
     Model::new(meta, gmms).expect("the pipeline builds consistent models")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thresholds_outside_the_unit_interval_are_refused() {
+        assert!(FitSettings::default().check().is_ok());
+        for x in [f64::NAN, -0.1, 1.5, f64::INFINITY] {
+            for s in [
+                FitSettings {
+                    iou_thresh: x,
+                    ..Default::default()
+                },
+                FitSettings {
+                    conf_thresh: x,
+                    ..Default::default()
+                },
+            ] {
+                assert!(matches!(s.check(), Err(PipelineError::Settings(_))), "{x}");
+            }
+        }
+    }
 }

@@ -106,6 +106,7 @@ pub fn select(
     if ks.is_empty() {
         return Err(PipelineError::NoComponents);
     }
+    s.check()?;
     let t = Training::check(train, s.head)?;
     if val.dim != train.dim {
         return Err(PipelineError::Dimension {

@@ -86,8 +86,11 @@ pub fn fit(points: &[f64], dim: usize, k: usize, s: &EmSettings) -> Result<FitRe
             "dim, k, n_init and max_iter must be >= 1",
         ));
     }
-    if !(s.tol >= 0.0 && s.reg_covar >= 0.0) {
-        return Err(FitError::Settings("tol and reg_covar must be >= 0"));
+    // Written so that NaN fails too.
+    if !((0.0..f64::INFINITY).contains(&s.tol) && (0.0..f64::INFINITY).contains(&s.reg_covar)) {
+        return Err(FitError::Settings(
+            "tol and reg_covar must be finite and >= 0",
+        ));
     }
     if n < k.max(2) {
         return Err(FitError::TooFewSamples { n, k });
@@ -574,5 +577,28 @@ mod tests {
             fit(&[1.0, 2.0], 1, 3, &EmSettings::default()).unwrap_err(),
             FitError::TooFewSamples { n: 2, k: 3 }
         );
+    }
+
+    #[test]
+    fn non_finite_or_negative_settings_are_refused() {
+        let pts = two_blobs(40);
+        for (tol, reg_covar) in [
+            (f64::NAN, 1e-6),
+            (f64::INFINITY, 1e-6),
+            (-1.0, 1e-6),
+            (1e-3, f64::NAN),
+            (1e-3, f64::INFINITY),
+            (1e-3, -1e-6),
+        ] {
+            let s = EmSettings {
+                tol,
+                reg_covar,
+                ..Default::default()
+            };
+            assert!(
+                matches!(fit(&pts, 2, 2, &s), Err(FitError::Settings(_))),
+                "tol {tol}, reg_covar {reg_covar}"
+            );
+        }
     }
 }
