@@ -195,6 +195,7 @@ impl Params {
     /// The chunk's lane results as verdicts (row order restored), rows `start..start + m` of the
     /// frame; a row is valid when its logits are finite and its likelihood too (finite logits
     /// can still overflow f32, |l| near 1e19), accepted when valid and not below `threshold`.
+    /// An invalid row's likelihood is NaN and its best class `u32::MAX`.
     /// Per-class rows (`[frame row][num_classes]`) get the classes that have a GMM.
     pub(crate) fn write_verdicts(
         &self,
@@ -210,7 +211,12 @@ impl Params {
             let accept = valid & (ll >= threshold);
             *v = Verdict {
                 max_log_likelihood: if valid { ll } else { f32::NAN },
-                best_class: sc.best_class[r] as u32,
+                // Defined on every record (SCHEMA.md): no class on a row that was not scored.
+                best_class: if valid {
+                    sc.best_class[r] as u32
+                } else {
+                    u32::MAX
+                },
                 predicted_class: u32::MAX,
                 flags: (ACCEPT * accept as u32) | (INVALID_INPUT * !valid as u32),
             };

@@ -415,8 +415,11 @@ fn extreme_values_are_masked_not_propagated() {
         let mut k = Kernel::with_isa(&model, isa).unwrap();
         let mut out = vec![Verdict::default(); 40];
         let invalid = |out: &[Verdict]| {
-            out.iter()
-                .all(|v| v.flags == INVALID_INPUT && v.max_log_likelihood.is_nan())
+            out.iter().all(|v| {
+                v.flags == INVALID_INPUT
+                    && v.max_log_likelihood.is_nan()
+                    && v.best_class == u32::MAX
+            })
         };
         k.score(&[f32::NAN; 40 * 5], THRESHOLD, &mut out, None);
         assert!(invalid(&out), "{isa:?}");
