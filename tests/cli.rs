@@ -680,4 +680,19 @@ fn a_bad_gmmdet_isa_is_an_error_in_fit_and_score() {
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("GMMDET_ISA=\"sse9\""), "{stderr}");
     assert!(!scores.exists(), "no scores written");
+    // A kernel this CPU lacks (AVX-512 on an AVX2 machine) is refused by the variable's name.
+    use gmmdet::kernel::Isa;
+    if let Some(isa) = [Isa::Avx512, Isa::Avx2]
+        .into_iter()
+        .find(|i| !i.supported())
+    {
+        let (code, stderr) = run(isa.name(), &score);
+        assert_eq!(code, Some(1), "{stderr}");
+        let named = format!(
+            "GMMDET_ISA={} asks for a kernel this CPU does not support",
+            isa.name()
+        );
+        assert!(stderr.contains(&named), "{stderr}");
+        assert!(!scores.exists(), "no scores written");
+    }
 }

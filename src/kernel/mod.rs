@@ -100,11 +100,16 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The instruction set [`Kernel::new`] uses: `GMMDET_ISA` when set, else [`Isa::detect`].
+    /// The instruction set [`Kernel::new`] uses: `GMMDET_ISA` when set (refused when this CPU
+    /// lacks it, naming the variable), else [`Isa::detect`].
     pub fn chosen() -> Result<Self, KernelError> {
-        match std::env::var("GMMDET_ISA") {
-            Ok(name) => Isa::from_name(&name).ok_or(KernelError::UnknownIsa(name)),
-            Err(_) => Ok(Isa::detect()),
+        let Ok(name) = std::env::var("GMMDET_ISA") else {
+            return Ok(Isa::detect());
+        };
+        match Isa::from_name(&name) {
+            Some(isa) if isa.supported() => Ok(isa),
+            Some(isa) => Err(KernelError::UnsupportedIsa(isa.name())),
+            None => Err(KernelError::UnknownIsa(name)),
         }
     }
 
@@ -170,6 +175,10 @@ pub enum KernelError {
     TooLarge(usize),
     #[error("this CPU does not support the {0} kernel")]
     Unsupported(&'static str),
+    #[error(
+        "GMMDET_ISA={0} asks for a kernel this CPU does not support (unset it, or choose portable)"
+    )]
+    UnsupportedIsa(&'static str),
     #[error("GMMDET_ISA={0:?} names no kernel (avx512, avx2, portable)")]
     UnknownIsa(String),
 }
