@@ -369,6 +369,17 @@ impl Model {
         Self::from_bytes_checked(&bytes, path)
     }
 
+    /// [`Model::load`], with the model's id: FNV-1a 64 of the file's bytes
+    /// ([`crate::ipc::schema::fnv1a`]), as `gmmdet serve` puts it in every verdict header.
+    pub fn load_with_id(path: &Path) -> Result<(Self, u64), ModelError> {
+        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+            file: path.to_owned(),
+            source,
+        })?;
+        let model = Self::from_bytes(&bytes, path)?;
+        Ok((model, crate::ipc::schema::fnv1a(&bytes)))
+    }
+
     /// Parses, verifies and validates; `file` only names the source in errors and the warning.
     pub fn from_bytes(bytes: &[u8], file: &Path) -> Result<Self, ModelError> {
         let (model, integrity) = Self::from_bytes_checked(bytes, file)?;

@@ -47,9 +47,11 @@ extern "C" {
 #define GMMDET_ABI_VERSION_MAJOR 1u
 #define GMMDET_ABI_VERSION_MINOR 0u
 #define GMMDET_ABI_VERSION ((GMMDET_ABI_VERSION_MAJOR << 16) | GMMDET_ABI_VERSION_MINOR)
-/* True when a library reporting `lib` serves a program built against this header. */
+/* True when a library reporting `lib` serves a program built against this header. (The minor
+ * is compared as `minor + 1 > MINOR`, not `minor >= MINOR`: with MINOR 0 the latter is always
+ * true and fails -Wextra -Werror's -Wtype-limits.) */
 #define GMMDET_ABI_COMPATIBLE(lib) \
-    (((lib) >> 16) == GMMDET_ABI_VERSION_MAJOR && ((lib) & 0xffffu) >= GMMDET_ABI_VERSION_MINOR)
+    (((lib) >> 16) == GMMDET_ABI_VERSION_MAJOR && ((lib) & 0xffffu) + 1u > GMMDET_ABI_VERSION_MINOR)
 
 typedef int32_t gmmdet_status;
 

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use gmmdet::ipc::schema::{fnv1a, MAX_DETECTIONS};
+use gmmdet::ipc::schema::MAX_DETECTIONS;
 use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
 use gmmdet::signals::Signals;
 use gmmdet::Model;
@@ -88,9 +88,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // First: from here on SIGTERM means "finish and report", even while standing by.
     let signals = Signals::install()?;
     signals.catch_hangup()?;
-    let bytes =
-        std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let model = Model::from_bytes(&bytes, &a.model)?;
+    let (model, model_id) = Model::load_with_id(&a.model)?;
     let Some(lock) = take_service(&a.service, a.standby, signals)? else {
         say("stopped: before taking over the service");
         return Ok(());
@@ -107,7 +105,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         second_core_from: a.second_core_from,
     };
     let server =
-        Server::new(&model, fnv1a(&bytes), opts, lock).context("starting the scorer service")?;
+        Server::new(&model, model_id, opts, lock).context("starting the scorer service")?;
     #[cfg(feature = "hooks")]
     let server = if a.transport_only {
         server.transport_only()

@@ -8,6 +8,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
 
 use super::batch::head_code;
 use super::detectors::DetectorTable;
@@ -31,22 +32,89 @@ pub struct Frame<'a> {
     pub logits: &'a [f32],
 }
 
+/// Who handles SIGINT and SIGTERM in a process that uses the clients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SignalPolicy {
+    /// gmmdet installs its flags ([`Signals::install`], chained in front of iceoryx2's
+    /// handler): waits end at once after SIGINT or SIGTERM. A Rust program's default.
+    #[default]
+    Handle,
+    /// No handler is installed and iceoryx2's is disabled on the client's node: the host
+    /// (a C++ program with its own SIGINT/SIGTERM handling) keeps every signal. A wait cut short
+    /// by any signal returns [`Received::Interrupted`] so the host can look at its own flags.
+    LeaveToHost,
+}
+
+impl SignalPolicy {
+    /// The process's flags under [`SignalPolicy::Handle`]; none otherwise.
+    fn install(self) -> Result<Option<&'static Signals>, IpcError> {
+        match self {
+            SignalPolicy::Handle => Ok(Some(Signals::install()?)),
+            SignalPolicy::LeaveToHost => Ok(None),
+        }
+    }
+
+    fn iceoryx_mode(self) -> SignalHandlingMode {
+        match self {
+            SignalPolicy::Handle => SignalHandlingMode::HandleTerminationRequests,
+            SignalPolicy::LeaveToHost => SignalHandlingMode::Disabled,
+        }
+    }
+}
+
 /// Publishes logit batches for one detector.
 pub struct DetectorPublisher {
     _node: Node<ipc::Service>,
     _services: (LogitService, EventService),
     publisher: Publisher<ipc::Service, [Word], LogitBatchHeader>,
     notifier: Notifier<ipc::Service>,
-    signals: &'static Signals,
+    /// `None` under [`SignalPolicy::LeaveToHost`].
+    signals: Option<&'static Signals>,
     detector_id: u64,
     /// The head's wire code ([`head_code`]), written into every header.
     head: u32,
     logit_dim: u32,
 }
 
+/// A loaned logit sample of a fixed number of detections, in shared memory: write its metas
+/// and logits in place ([`LoanedFrame::parts_mut`]), then [`DetectorPublisher::send`] it.
+/// Dropping it unsent gives the sample back.
+pub struct LoanedFrame {
+    sample: SampleMut<ipc::Service, [Word], LogitBatchHeader>,
+    num_detections: u32,
+    logit_dim: u32,
+}
+
+impl LoanedFrame {
+    pub fn num_detections(&self) -> usize {
+        self.num_detections as usize
+    }
+    pub fn logit_dim(&self) -> usize {
+        self.logit_dim as usize
+    }
+    /// The `n` detection records, in shared memory.
+    pub fn metas_mut(&mut self) -> &mut [DetectionMeta] {
+        self.parts_mut().0
+    }
+    /// The row-major `[n, logit_dim]` logits, in shared memory.
+    pub fn logits_mut(&mut self) -> &mut [f32] {
+        self.parts_mut().1
+    }
+    /// Both views at once (a C caller holds both pointers while it writes).
+    pub fn parts_mut(&mut self) -> (&mut [DetectionMeta], &mut [f32]) {
+        let n = self.num_detections as usize;
+        let (metas, logits) = self.sample.payload_mut().split_at_mut(n * META_WORDS);
+        (
+            bytemuck::cast_slice_mut(metas),
+            bytemuck::cast_slice_mut(logits),
+        )
+    }
+}
+
 impl DetectorPublisher {
     /// A publisher for detector `detector_id`, whose logits come from `head` and have
     /// `logit_dim` values per detection (the scorer flags batches that differ from its model).
+    /// Installs gmmdet's signal flags ([`SignalPolicy::Handle`]).
     pub fn new(
         service: &str,
         detector_id: u64,
@@ -54,7 +122,30 @@ impl DetectorPublisher {
         logit_dim: u32,
         qos: Qos,
     ) -> Result<Self, IpcError> {
-        let node = super::node(&format!("gmmdet-detector-{detector_id}"))?;
+        Self::open(
+            service,
+            detector_id,
+            head,
+            logit_dim,
+            qos,
+            SignalPolicy::Handle,
+        )
+    }
+
+    /// [`DetectorPublisher::new`] with the signal handling chosen.
+    pub fn open(
+        service: &str,
+        detector_id: u64,
+        head: Head,
+        logit_dim: u32,
+        qos: Qos,
+        policy: SignalPolicy,
+    ) -> Result<Self, IpcError> {
+        let signals = policy.install()?;
+        let node = super::node_with(
+            &format!("gmmdet-detector-{detector_id}"),
+            policy.iceoryx_mode(),
+        )?;
         let (ps, ev) = qos.logits(&node, service)?;
         let publisher = ps
             .publisher_builder()
@@ -71,15 +162,20 @@ impl DetectorPublisher {
             _services: (ps, ev),
             publisher,
             notifier,
-            signals: Signals::install()?,
+            signals,
             detector_id,
             head: head_code(head),
             logit_dim,
         })
     }
 
+    pub fn logit_dim(&self) -> u32 {
+        self.logit_dim
+    }
+
     /// Sleeps for `d`; false once SIGINT or SIGTERM arrived (and at once then). Other signals
-    /// (job control, SIGUSR1, ...) neither cut the sleep short nor end it.
+    /// (job control, SIGUSR1, ...) neither cut the sleep short nor end it. Under
+    /// [`SignalPolicy::LeaveToHost`] it sleeps the whole time and returns true.
     pub fn wait(&self, d: Duration) -> bool {
         let end = Instant::now() + d;
         loop {
@@ -87,7 +183,7 @@ impl DetectorPublisher {
             let _ = self
                 ._node
                 .wait(end.saturating_duration_since(Instant::now()));
-            if self.signals.stop_requested() {
+            if self.signals.is_some_and(Signals::stop_requested) {
                 return false;
             }
             if Instant::now() >= end {
@@ -97,11 +193,92 @@ impl DetectorPublisher {
     }
 
     /// Scorers currently subscribed (a test or a detector may wait for one before publishing).
+    /// A scorer subscribes once its verdict publisher is up, so a count above 0 means frames
+    /// sent now get verdicts.
     pub fn scorers(&self) -> usize {
         self._services.0.dynamic_config().number_of_subscribers()
     }
 
-    /// Copies the frame once, into shared memory, then sends and notifies. Returns how many
+    /// Waits up to `timeout` for a scorer to subscribe, looking every millisecond (no iceoryx2
+    /// wait, so no signal handler is installed); true once one has.
+    pub fn wait_for_scorer(&self, timeout: Duration) -> bool {
+        let end = Instant::now() + timeout;
+        loop {
+            if self.scorers() > 0 {
+                return true;
+            }
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            std::thread::sleep(left.min(Duration::from_millis(1)));
+        }
+    }
+
+    /// Loans a sample for `n` detections (at most [`MAX_DETECTIONS`]). Its words are whatever
+    /// the shared memory held (no zeroing: the caller writes every one).
+    pub fn loan(&self, n: usize) -> Result<LoanedFrame, IpcError> {
+        if n > MAX_DETECTIONS as usize {
+            return Err(IpcError::Frame(format!(
+                "a frame of {n} detections: at most {MAX_DETECTIONS}"
+            )));
+        }
+        let words = logit_batch_words(n as u32, self.logit_dim)
+            .ok_or_else(|| IpcError::Frame(format!("{n} x {} logits overflow", self.logit_dim)))?;
+        let sample = self
+            .publisher
+            .loan_slice_uninit(words)
+            .map_err(iox("loaning a logit sample"))?;
+        // SAFETY: the payload lies in shared memory that iceoryx2 mapped from the OS (mmap of a
+        // shared-memory object): its bytes are initialised as far as this process is concerned,
+        // zero when the pages are fresh, else a previous sample's words. Every bit pattern is a
+        // valid `Word` (a plain u32, bytemuck::Pod), so treating them as initialised is sound;
+        // the caller overwrites them before sending. Zeroing would cost a pass over the sample
+        // on the hot path for no safety gain.
+        let sample = unsafe { sample.assume_init() };
+        Ok(LoanedFrame {
+            sample,
+            num_detections: n as u32,
+            logit_dim: self.logit_dim,
+        })
+    }
+
+    /// Writes the header (schema version, head, ids, publish time), sends and notifies.
+    /// Returns how many subscribers received it.
+    pub fn send(
+        &self,
+        mut frame: LoanedFrame,
+        frame_id: u64,
+        capture_ns: u64,
+    ) -> Result<usize, IpcError> {
+        if frame.sample.header().publisher_id() != self.publisher.id() {
+            return Err(IpcError::Frame(format!(
+                "frame {frame_id}: the loan belongs to another publisher"
+            )));
+        }
+        *frame.sample.user_header_mut() = self.header(frame.num_detections, frame_id, capture_ns);
+        let heard = frame.sample.send().map_err(iox("sending logits"))?;
+        self.notifier
+            .notify()
+            .map_err(iox("notifying the scorer"))?;
+        Ok(heard)
+    }
+
+    /// The header of every batch this publisher sends.
+    fn header(&self, num_detections: u32, frame_id: u64, capture_ns: u64) -> LogitBatchHeader {
+        LogitBatchHeader {
+            schema_version: SCHEMA_VERSION,
+            head: self.head,
+            detector_id: self.detector_id,
+            frame_id,
+            capture_ns,
+            publish_ns: monotonic_ns(),
+            num_detections,
+            logit_dim: self.logit_dim,
+        }
+    }
+
+    /// Copies the frame once, into a loaned sample, then sends and notifies. Returns how many
     /// subscribers received it.
     pub fn publish(&self, f: &Frame) -> Result<usize, IpcError> {
         let (n, d) = (f.boxes.len(), self.logit_dim as usize);
@@ -116,42 +293,21 @@ impl DetectorPublisher {
                 n
             )));
         }
-        let words = n * (META_WORDS + d);
-        let sample = self
-            .publisher
-            .loan_slice_uninit(words)
-            .map_err(iox("loaning a logit sample"))?;
-        let mut sample = sample.write_from_fn(|i| {
-            if i < n * META_WORDS {
-                let (det, field) = (i / META_WORDS, i % META_WORDS);
-                Word {
-                    bits: match field {
-                        0..=3 => f.boxes[det][field].to_bits(),
-                        4 => f.scores[det].to_bits(),
-                        _ => f.labels[det],
-                    },
-                }
-            } else {
-                Word {
-                    bits: f.logits[i - n * META_WORDS].to_bits(),
-                }
-            }
-        });
-        *sample.user_header_mut() = LogitBatchHeader {
-            schema_version: SCHEMA_VERSION,
-            head: self.head,
-            detector_id: self.detector_id,
-            frame_id: f.frame_id,
-            capture_ns: f.capture_ns,
-            publish_ns: monotonic_ns(),
-            num_detections: n as u32,
-            logit_dim: self.logit_dim,
-        };
-        let heard = sample.send().map_err(iox("sending logits"))?;
-        self.notifier
-            .notify()
-            .map_err(iox("notifying the scorer"))?;
-        Ok(heard)
+        let mut frame = self.loan(n)?;
+        let (metas, logits) = frame.parts_mut();
+        for (i, m) in metas.iter_mut().enumerate() {
+            let [x1, y1, x2, y2] = f.boxes[i];
+            *m = DetectionMeta {
+                x1,
+                y1,
+                x2,
+                y2,
+                score: f.scores[i],
+                label: f.labels[i],
+            };
+        }
+        logits.copy_from_slice(f.logits);
+        self.send(frame, f.frame_id, f.capture_ns)
     }
 
     /// Sends a batch with a header of the caller's choosing over `payload` words: for tests of
@@ -215,7 +371,8 @@ pub struct VerdictSubscriber {
     _services: (VerdictService, EventService),
     subscriber: Subscriber<ipc::Service, [Word], VerdictBatchHeader>,
     listener: Listener<ipc::Service>,
-    signals: &'static Signals,
+    /// `None` under [`SignalPolicy::LeaveToHost`].
+    signals: Option<&'static Signals>,
     detectors: DetectorTable,
     scorers: ScorerTable,
     lost_frames: u64,
@@ -224,9 +381,26 @@ pub struct VerdictSubscriber {
     rejected_batches: u64,
 }
 
+/// What [`VerdictSubscriber::wait_for`] saw.
+pub enum Received {
+    Batch(VerdictBatch),
+    /// Nothing within the timeout.
+    Timeout,
+    /// Under [`SignalPolicy::Handle`]: SIGINT or SIGTERM arrived. Under
+    /// [`SignalPolicy::LeaveToHost`]: any signal cut the wait short.
+    Interrupted,
+}
+
 impl VerdictSubscriber {
+    /// A subscriber that installs gmmdet's signal flags ([`SignalPolicy::Handle`]).
     pub fn new(service: &str, qos: Qos) -> Result<Self, IpcError> {
-        let node = super::node("gmmdet-verdicts")?;
+        Self::open(service, qos, SignalPolicy::Handle)
+    }
+
+    /// [`VerdictSubscriber::new`] with the signal handling chosen.
+    pub fn open(service: &str, qos: Qos, policy: SignalPolicy) -> Result<Self, IpcError> {
+        let signals = policy.install()?;
+        let node = super::node_with("gmmdet-verdicts", policy.iceoryx_mode())?;
         let (ps, ev) = qos.verdicts(&node, service)?;
         let subscriber = ps
             .subscriber_builder()
@@ -242,7 +416,7 @@ impl VerdictSubscriber {
             _services: (ps, ev),
             subscriber,
             listener,
-            signals: Signals::install()?,
+            signals,
             detectors: DetectorTable::new(),
             scorers: ScorerTable::default(),
             lost_frames: 0,
@@ -299,21 +473,43 @@ impl VerdictSubscriber {
     }
 
     /// Waits up to `timeout` for a batch (sleeping on the verdict event service). Returns
-    /// `None` only once the timeout has passed, or at once after SIGINT or SIGTERM.
+    /// `None` once the timeout has passed, or at once after SIGINT or SIGTERM (under
+    /// [`SignalPolicy::LeaveToHost`], after any signal: [`VerdictSubscriber::wait_for`] tells
+    /// the two apart).
     pub fn wait(&mut self, timeout: Duration) -> Result<Option<VerdictBatch>, IpcError> {
+        Ok(match self.wait_for(timeout)? {
+            Received::Batch(b) => Some(b),
+            Received::Timeout | Received::Interrupted => None,
+        })
+    }
+
+    /// Waits up to `timeout` for a batch; a zero timeout only looks.
+    pub fn wait_for(&mut self, timeout: Duration) -> Result<Received, IpcError> {
         let end = Instant::now() + timeout;
         loop {
             if let Some(b) = self.receive()? {
-                return Ok(Some(b));
+                return Ok(Received::Batch(b));
+            }
+            if self.signals.is_some_and(Signals::stop_requested) {
+                return Ok(Received::Interrupted);
             }
             let left = end.saturating_duration_since(Instant::now());
-            if left.is_zero() || self.signals.stop_requested() {
-                return Ok(None);
+            if left.is_zero() {
+                return Ok(Received::Timeout);
             }
-            // A notification without a sample (one already taken by `receive`) or a signal
-            // ends this sleep early; the loop then sleeps for the rest.
+            // A notification without a sample (one already taken by `receive`) ends this sleep
+            // early; the loop then sleeps for the rest. So does a signal: under `Handle` the
+            // flags say whether it ends the wait, under `LeaveToHost` it always does.
             match self.listener.timed_wait(|_| {}, left) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Ok(_) => {}
+                Err(ListenerWaitError::InterruptSignal) if self.signals.is_some() => {}
+                Err(ListenerWaitError::InterruptSignal) => {
+                    // A batch that arrived with the signal is still delivered first.
+                    return Ok(match self.receive()? {
+                        Some(b) => Received::Batch(b),
+                        None => Received::Interrupted,
+                    });
+                }
                 Err(e) => return Err(iox("waiting for verdicts")(e)),
             }
         }

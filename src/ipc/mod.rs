@@ -14,7 +14,9 @@ pub mod schema;
 mod serve;
 
 pub use batch::{BatchCounts, BatchPlan, BatchScorer};
-pub use clients::{DetectorPublisher, Frame, VerdictBatch, VerdictSubscriber};
+pub use clients::{
+    DetectorPublisher, Frame, LoanedFrame, Received, SignalPolicy, VerdictBatch, VerdictSubscriber,
+};
 pub use domain::Domain;
 pub use exclusive::ScorerLock;
 pub use qos::Qos;
@@ -77,11 +79,21 @@ pub(crate) fn service_name(base: &str, leg: &str) -> Result<ServiceName, IpcErro
 
 /// A node in this process's [`Domain`].
 pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    node_with(name, SignalHandlingMode::HandleTerminationRequests)
+}
+
+/// [`node`] with iceoryx2's signal handling chosen: `Disabled` keeps `Node::wait` from
+/// installing iceoryx2's SIGINT/SIGTERM handler (for hosts that keep their own).
+pub(crate) fn node_with(
+    name: &str,
+    signals: SignalHandlingMode,
+) -> Result<Node<ipc::Service>, IpcError> {
     let domain = Domain::get()?;
     let name = NodeName::new(name).map_err(|_| IpcError::ServiceName(name.into()))?;
     let node = NodeBuilder::new()
         .name(&name)
         .config(domain.config())
+        .signal_handling_mode(signals)
         .create::<ipc::Service>()
         .map_err(iox("creating a node"))?;
     domain.close_global_files();

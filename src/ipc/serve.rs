@@ -182,20 +182,6 @@ impl Server {
         }
         let (logits, logit_events) = opts.qos.logits(&node, &opts.service)?;
         let (verdicts, verdict_events) = opts.qos.verdicts(&node, &opts.service)?;
-        let subscriber = logits
-            .subscriber_builder()
-            .buffer_size(opts.qos.buffer)
-            .create()
-            .map_err(iox("creating the logit subscriber"))?;
-        let listener = match opts.wait {
-            WaitMode::Event => Some(
-                logit_events
-                    .listener_builder()
-                    .create()
-                    .map_err(iox("creating the logit listener"))?,
-            ),
-            WaitMode::Spin => None,
-        };
         let per_class = if opts.per_class {
             model.num_classes()
         } else {
@@ -211,6 +197,24 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
+        // The logit subscriber comes last, after the verdict publisher and its notifier: a
+        // detector that sees a subscriber on NAME/logits (`DetectorPublisher::scorers`, the C
+        // ABI's gmmdet_publisher_scorers) may rely on verdicts being published for what it
+        // sends from then on.
+        let subscriber = logits
+            .subscriber_builder()
+            .buffer_size(opts.qos.buffer)
+            .create()
+            .map_err(iox("creating the logit subscriber"))?;
+        let listener = match opts.wait {
+            WaitMode::Event => Some(
+                logit_events
+                    .listener_builder()
+                    .create()
+                    .map_err(iox("creating the logit listener"))?,
+            ),
+            WaitMode::Spin => None,
+        };
         let mut batches =
             BatchScorer::new(model, opts.per_class).map_err(|e| IpcError::Frame(e.to_string()))?;
         if let Some(min) = opts.second_core_from {
