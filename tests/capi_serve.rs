@@ -340,3 +340,63 @@ fn the_copying_publish_and_a_wrong_dimension() {
     drop(c);
     serve.stop();
 }
+
+#[test]
+fn two_views_at_most_and_tokens_name_one_view_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("capi-views");
+    let serve = ServeProcess::start(&model_path, &service, &[]);
+    let c = Clients::open(&service, 3, D as u32);
+    let other = Clients::open(&service, 4, D as u32);
+    let x = rows(2, 0, &[]);
+    let labels = labels(&x, D);
+    for f in 0..3 {
+        c.send(f, &x, &labels, D);
+    }
+    let (mut v1, mut v2, mut v3, mut foreign) =
+        (empty_view(), empty_view(), empty_view(), empty_view());
+    // SAFETY: live subscribers on this thread; views are writable structs.
+    unsafe {
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v1));
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v2));
+        assert_eq!(((*v1.header).frame_id, (*v2.header).frame_id), (0, 1));
+        let s = gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v3);
+        assert_eq!(s, GMMDET_ERR_LIMIT);
+        assert!(
+            last_error().contains("2 views are held"),
+            "{}",
+            last_error()
+        );
+        // A copy of a view is released once; the other subscriber's view is refused and kept.
+        let mut copy = gmmdet_verdict_view { ..v1 };
+        ok(gmmdet_subscriber_release(c.subscriber, &mut v1));
+        assert!(v1.header.is_null() && v1.token == 0);
+        assert_eq!(
+            gmmdet_subscriber_release(c.subscriber, &mut copy),
+            GMMDET_ERR_HANDLE
+        );
+        assert!(last_error().contains("not a view held by this subscriber"));
+        ok(gmmdet_subscriber_wait(
+            other.subscriber,
+            10 * SECOND,
+            &mut foreign,
+        ));
+        let token = foreign.token;
+        assert_eq!(
+            gmmdet_subscriber_release(c.subscriber, &mut foreign),
+            GMMDET_ERR_HANDLE
+        );
+        assert_eq!(foreign.token, token, "left for its owner");
+        ok(gmmdet_subscriber_release(other.subscriber, &mut foreign));
+        // The frame that waited is still there once a view is free.
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v3));
+        assert_eq!((*v3.header).frame_id, 2);
+        ok(gmmdet_subscriber_release(c.subscriber, &mut v3));
+        // Closing with a view held gives it back.
+        assert!(!v2.header.is_null());
+    }
+    drop(other);
+    drop(c);
+    serve.stop();
+}

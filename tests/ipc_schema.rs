@@ -1,7 +1,9 @@
 //! The three bindings of the message contract agree: Rust (src/ipc/schema.rs), C
 //! (ipc_schemas/c/gmmdet_ipc.h, compiled here with cc) and Python (python/gmmdet/schema.py).
 //! Each prints one line per type (name, iceoryx2 type name, size, alignment, field offsets) and
-//! one per constant; the lines must be identical.
+//! one per constant; the lines must be identical. The same is done for the C ABI's header
+//! (ipc_schemas/c/gmmdet.h) against its Rust mirrors in capi/ (crate gmmdet-c), which must
+//! also compile as strict C99 and C++17.
 
 use std::collections::BTreeSet;
 use std::mem::{align_of, offset_of, size_of};
@@ -150,6 +152,181 @@ assert s.VERDICT_DTYPE.itemsize == ctypes.sizeof(s.Verdict)
 assert s.DETECTION_META_DTYPE.itemsize == ctypes.sizeof(s.DetectionMeta)
 "#;
 
+/// The C ABI's structs and constants as the Rust mirrors in capi/ have them.
+fn abi_rust_lines() -> BTreeSet<String> {
+    use gmmdet_c::*;
+    let mut l = BTreeSet::from([
+        layout!(
+            gmmdet_qos,
+            "qos",
+            "-",
+            [max_detectors, max_verdict_subscribers, buffer, max_nodes]
+        ),
+        layout!(
+            gmmdet_loan,
+            "loan",
+            "-",
+            [metas, logits, num_detections, logit_dim, token]
+        ),
+        layout!(
+            gmmdet_verdict_view,
+            "verdict_view",
+            "-",
+            [
+                header,
+                records,
+                per_class,
+                num_detections,
+                num_classes,
+                token
+            ]
+        ),
+        layout!(
+            gmmdet_loss_counters,
+            "loss_counters",
+            "-",
+            [
+                lost_frames,
+                lost_batches,
+                scorer_restarts,
+                detector_restarts,
+                rejected_batches
+            ]
+        ),
+        layout!(
+            gmmdet_model_info,
+            "model_info",
+            "-",
+            [
+                logit_dim,
+                head,
+                num_classes,
+                has_threshold,
+                threshold,
+                reserved,
+                model_id
+            ]
+        ),
+    ]);
+    for (code, name) in STATUSES {
+        l.insert(format!("status {} {code}", name.to_str().unwrap()));
+    }
+    l.insert(format!("status_type {}", size_of::<gmmdet_status>()));
+    l.insert(format!(
+        "abi {} {} {}",
+        ABI_MAJOR,
+        ABI_MINOR,
+        gmmdet_abi_version()
+    ));
+    l.insert(format!("max_detections {MAX_DETECTIONS}"));
+    l
+}
+
+const ABI_C_PROGRAM: &str = r#"
+#include <stdio.h>
+#include <stdalign.h>
+#include "gmmdet.h"
+#define T(t, name) printf("%s - %zu %zu ", name, sizeof(t), alignof(t))
+#define F(t, f, last) printf("%s@%zu%s", #f, offsetof(t, f), last ? "\n" : ",")
+#define S(name) printf("status %s %d\n", #name, (int)name)
+int main(void) {
+    T(gmmdet_qos, "qos"); F(gmmdet_qos, max_detectors, 0); F(gmmdet_qos, max_verdict_subscribers, 0);
+    F(gmmdet_qos, buffer, 0); F(gmmdet_qos, max_nodes, 1);
+    T(gmmdet_loan, "loan"); F(gmmdet_loan, metas, 0); F(gmmdet_loan, logits, 0);
+    F(gmmdet_loan, num_detections, 0); F(gmmdet_loan, logit_dim, 0); F(gmmdet_loan, token, 1);
+    T(gmmdet_verdict_view, "verdict_view"); F(gmmdet_verdict_view, header, 0);
+    F(gmmdet_verdict_view, records, 0); F(gmmdet_verdict_view, per_class, 0);
+    F(gmmdet_verdict_view, num_detections, 0); F(gmmdet_verdict_view, num_classes, 0);
+    F(gmmdet_verdict_view, token, 1);
+    T(gmmdet_loss_counters, "loss_counters"); F(gmmdet_loss_counters, lost_frames, 0);
+    F(gmmdet_loss_counters, lost_batches, 0); F(gmmdet_loss_counters, scorer_restarts, 0);
+    F(gmmdet_loss_counters, detector_restarts, 0); F(gmmdet_loss_counters, rejected_batches, 1);
+    T(gmmdet_model_info, "model_info"); F(gmmdet_model_info, logit_dim, 0); F(gmmdet_model_info, head, 0);
+    F(gmmdet_model_info, num_classes, 0); F(gmmdet_model_info, has_threshold, 0);
+    F(gmmdet_model_info, threshold, 0); F(gmmdet_model_info, reserved, 0); F(gmmdet_model_info, model_id, 1);
+    S(GMMDET_OK); S(GMMDET_TIMEOUT); S(GMMDET_INTERRUPTED); S(GMMDET_ERR_NULL); S(GMMDET_ERR_ARGUMENT);
+    S(GMMDET_ERR_SIZE); S(GMMDET_ERR_HANDLE); S(GMMDET_ERR_THREAD); S(GMMDET_ERR_LIMIT);
+    S(GMMDET_ERR_TRANSPORT); S(GMMDET_ERR_MODEL); S(GMMDET_ERR_PANIC);
+    printf("status_type %zu\n", sizeof(gmmdet_status));
+    printf("abi %u %u %u\n", GMMDET_ABI_VERSION_MAJOR, GMMDET_ABI_VERSION_MINOR, GMMDET_ABI_VERSION);
+    printf("max_detections %u\n", GMMDET_MAX_DETECTIONS);
+    return 0;
+}
+"#;
+
+/// Includes the header and uses its compatibility macro, to be compiled strictly.
+const ABI_STRICT_PROGRAM: &str = r#"
+#include "gmmdet.h"
+int main(void) {
+    return GMMDET_ABI_COMPATIBLE(GMMDET_ABI_VERSION) && !GMMDET_ABI_COMPATIBLE(2u << 16) ? 0 : 1;
+}
+"#;
+
+/// Compiles `program` with `compiler` and `flags` against ipc_schemas/c; returns the
+/// executable.
+fn compile(
+    dir: &std::path::Path,
+    stem: &str,
+    program: &str,
+    compiler: &str,
+    flags: &[&str],
+) -> PathBuf {
+    let src = dir.join(stem);
+    std::fs::write(&src, program).unwrap();
+    let exe = dir.join(format!("{stem}.out"));
+    let st = Command::new(compiler)
+        .args(flags)
+        .arg("-I")
+        .arg(root().join("ipc_schemas/c"))
+        .arg(&src)
+        .arg("-o")
+        .arg(&exe)
+        .status()
+        .unwrap_or_else(|e| panic!("running {compiler}: {e}"));
+    assert!(
+        st.success(),
+        "{stem} must compile cleanly with {compiler} {flags:?}"
+    );
+    exe
+}
+
+#[test]
+fn c_abi_header_matches_the_rust_mirrors() {
+    let dir = tempfile::tempdir().unwrap();
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let exe = compile(
+        dir.path(),
+        "abi.c",
+        ABI_C_PROGRAM,
+        &cc,
+        &["-std=c11", "-Wall", "-Werror"],
+    );
+    assert_eq!(
+        lines(Command::new(&exe).output().unwrap(), "the ABI program"),
+        abi_rust_lines()
+    );
+}
+
+#[test]
+fn c_abi_header_compiles_as_strict_c99_and_cpp17() {
+    let dir = tempfile::tempdir().unwrap();
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
+    let strict = ["-Wall", "-Wextra", "-Werror", "-pedantic"];
+    for (compiler, std, stem) in [
+        (&cc, "-std=c99", "strict.c"),
+        (&cxx, "-std=c++17", "strict.cpp"),
+    ] {
+        let mut flags = vec![std];
+        flags.extend(strict);
+        let exe = compile(dir.path(), stem, ABI_STRICT_PROGRAM, compiler, &flags);
+        assert!(
+            Command::new(&exe).status().unwrap().success(),
+            "{stem}: GMMDET_ABI_COMPATIBLE"
+        );
+    }
+}
+
 fn lines(out: std::process::Output, what: &str) -> BTreeSet<String> {
     assert!(
         out.status.success(),
@@ -166,19 +343,14 @@ fn lines(out: std::process::Output, what: &str) -> BTreeSet<String> {
 #[test]
 fn c_header_matches_rust() {
     let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("layout.c");
-    std::fs::write(&src, C_PROGRAM).unwrap();
-    let exe = dir.path().join("layout");
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-    let st = Command::new(&cc)
-        .args(["-std=c11", "-Wall", "-Werror", "-I"])
-        .arg(root().join("ipc_schemas/c"))
-        .arg(&src)
-        .arg("-o")
-        .arg(&exe)
-        .status()
-        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
-    assert!(st.success(), "the header must compile cleanly");
+    let exe = compile(
+        dir.path(),
+        "layout.c",
+        C_PROGRAM,
+        &cc,
+        &["-std=c11", "-Wall", "-Werror"],
+    );
     assert_eq!(
         lines(Command::new(&exe).output().unwrap(), "the C program"),
         rust_lines()

@@ -171,14 +171,17 @@ fn too_many_loans() -> Error {
     ))
 }
 
-/// Takes the loan `*loan` names out of its slot and zeroes `*loan`.
+/// Takes the loan `*loan` names out of its slot and zeroes `*loan`. A token that names no
+/// loan of this publisher leaves `*loan` as it was (it may be another publisher's, still live).
 fn take_loan(st: &mut State, loan: &mut gmmdet_loan) -> Result<LoanedFrame, Error> {
-    let token = std::mem::replace(loan, gmmdet_loan::EMPTY).token;
-    st.loans.take(token).ok_or_else(|| {
+    let token = loan.token;
+    let frame = st.loans.take(token).ok_or_else(|| {
         Error::Handle(format!(
             "loan token {token:#x} is not an outstanding loan of this publisher (sent, discarded, copied, or another publisher's)"
         ))
-    })
+    })?;
+    *loan = gmmdet_loan::EMPTY;
+    Ok(frame)
 }
 
 /// # Safety

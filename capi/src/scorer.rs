@@ -251,3 +251,32 @@ pub unsafe extern "C" fn gmmdet_scorer_close(scorer: *mut *mut gmmdet_scorer) ->
         unsafe { handle::close(scorer, "scorer", idle) }
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::status::GMMDET_ERR_THREAD;
+
+    /// A scorer held by one thread (its flag set, as during a score call) refuses to close,
+    /// and closes once released.
+    #[test]
+    fn a_scorer_in_use_refuses_to_close() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        gmmdet::synthetic::random_model(2, 1, 3)
+            .save(&path)
+            .unwrap();
+        let c = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+        let mut s = std::ptr::null_mut();
+        // SAFETY: a valid path and out pointer; then the live handle, closed once.
+        unsafe {
+            assert_eq!(gmmdet_scorer_open(c.as_ptr(), &mut s), GMMDET_OK);
+            let turn = InUse::take(&(*s).in_use).unwrap();
+            assert_eq!(gmmdet_scorer_close(&mut s), GMMDET_ERR_THREAD);
+            assert!(!s.is_null());
+            drop(turn);
+            assert_eq!(gmmdet_scorer_close(&mut s), GMMDET_OK);
+            assert!(s.is_null());
+        }
+    }
+}

@@ -182,6 +182,18 @@ pub(crate) fn status_name(status: gmmdet_status) -> &'static CStr {
         .map_or(c"unknown status", |(_, name)| name)
 }
 
+/// An entry point that panics, for the test that no panic crosses the boundary.
+#[cfg(test)]
+#[no_mangle]
+pub extern "C" fn gmmdet_test_panic(code: i32) -> gmmdet_status {
+    guard("gmmdet_test_panic", || {
+        if code != 0 {
+            panic!("boom {code}");
+        }
+        Ok(GMMDET_OK)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -196,7 +208,7 @@ mod tests {
 
     #[test]
     fn a_panic_becomes_err_panic_with_its_message() {
-        let s = guard("gmmdet_test_panic", || panic!("boom {}", 7));
+        let s = gmmdet_test_panic(7);
         assert_eq!(s, GMMDET_ERR_PANIC);
         let m = last();
         assert!(
@@ -206,6 +218,8 @@ mod tests {
         let s = guard("gmmdet_test_panic", || std::panic::panic_any(5u8));
         assert_eq!(s, GMMDET_ERR_PANIC);
         assert!(last().contains("without a message"));
+        assert_eq!(gmmdet_test_panic(0), GMMDET_OK);
+        assert_eq!(last(), "");
         assert_eq!(guard("ok", || Ok(GMMDET_TIMEOUT)), GMMDET_TIMEOUT);
         assert_eq!(last(), "", "a success clears the message");
     }

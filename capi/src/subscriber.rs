@@ -191,10 +191,13 @@ pub unsafe extern "C" fn gmmdet_subscriber_release(
         let st = unsafe { live(subscriber) }?;
         // SAFETY: as this function's contract.
         let view = unsafe { args::out(view, "view") }?;
-        let token = std::mem::replace(view, gmmdet_verdict_view::EMPTY).token;
+        // A token that names no view of this subscriber leaves `*view` as it was (it may be
+        // another subscriber's, still held).
+        let token = view.token;
         match st.views.take(token) {
             Some(batch) => {
                 drop(batch);
+                *view = gmmdet_verdict_view::EMPTY;
                 Ok(GMMDET_OK)
             }
             None => Err(Error::Handle(format!(
