@@ -400,3 +400,94 @@ fn two_views_at_most_and_tokens_name_one_view_once() {
     drop(c);
     serve.stop();
 }
+
+/// gmmdet_publisher_scorers' promise: once a scorer is subscribed to the logits, its verdict
+/// publisher is up, so the very next frame is answered. The clients open first; serve starts
+/// while the publisher waits for it.
+#[test]
+fn a_scorer_seen_on_the_logits_answers_the_next_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("capi-ready");
+    let name = CString::new(service.as_str()).unwrap();
+    let (mut p, mut s) = (null_mut(), null_mut());
+    // SAFETY: a valid name and writable out pointers.
+    unsafe {
+        ok(gmmdet_subscriber_open(
+            name.as_ptr(),
+            std::ptr::null(),
+            &mut s,
+        ));
+        ok(gmmdet_publisher_open(
+            name.as_ptr(),
+            9,
+            D as u32,
+            HEAD_SOFTMAX,
+            std::ptr::null(),
+            &mut p,
+        ));
+        let mut n = 7;
+        ok(gmmdet_publisher_scorers(p, &mut n));
+        assert_eq!(n, 0, "no scorer yet");
+    }
+    let starter = {
+        let (m, s) = (model_path.clone(), service.clone());
+        std::thread::spawn(move || ServeProcess::start(&m, &s, &[]))
+    };
+    // SAFETY: live handles on this thread.
+    unsafe { ok(gmmdet_publisher_wait_for_scorer(p, 30 * SECOND)) };
+    // SAFETY: as above. The longest timeout a C caller can pass ends at once when met.
+    unsafe { ok(gmmdet_publisher_wait_for_scorer(p, u64::MAX)) };
+    let x = rows(3, 5, &[]);
+    let metas = [DetectionMeta::default(); 3];
+    let mut view = empty_view();
+    // SAFETY: 3 metas and 3 x D logits; a writable view.
+    unsafe {
+        ok(gmmdet_publisher_publish(
+            p,
+            0,
+            0,
+            3,
+            metas.as_ptr(),
+            x.as_ptr(),
+            x.len(),
+            null_mut(),
+        ));
+        ok(gmmdet_subscriber_wait(s, 10 * SECOND, &mut view));
+        assert_eq!(((*view.header).frame_id, view.num_detections), (0, 3));
+        ok(gmmdet_subscriber_release(s, &mut view));
+        // The longest timeout, bounded by a watchdog that fails the run instead of hanging it.
+        ok(gmmdet_publisher_publish(
+            p,
+            1,
+            0,
+            3,
+            metas.as_ptr(),
+            x.as_ptr(),
+            x.len(),
+            null_mut(),
+        ));
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let watchdog = {
+            let done = std::sync::Arc::clone(&done);
+            std::thread::spawn(move || {
+                let t = std::time::Instant::now();
+                while !done.load(std::sync::atomic::Ordering::SeqCst) {
+                    if t.elapsed() > std::time::Duration::from_secs(60) {
+                        eprintln!("gmmdet_subscriber_wait(UINT64_MAX) hung");
+                        std::process::abort();
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+            })
+        };
+        ok(gmmdet_subscriber_wait(s, u64::MAX, &mut view));
+        done.store(true, std::sync::atomic::Ordering::SeqCst);
+        watchdog.join().unwrap();
+        assert_eq!((*view.header).frame_id, 1);
+        ok(gmmdet_subscriber_release(s, &mut view));
+        ok(gmmdet_publisher_close(&mut p));
+        ok(gmmdet_subscriber_close(&mut s));
+    }
+    starter.join().unwrap().stop();
+}

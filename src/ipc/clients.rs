@@ -32,6 +32,18 @@ pub struct Frame<'a> {
     pub logits: &'a [f32],
 }
 
+/// The longest single sleep of a wait; a longer timeout sleeps again (iceoryx2 turns the
+/// timeout into OS time structures, which must not overflow).
+const LONGEST_SLEEP: Duration = Duration::from_secs(3600);
+
+/// When a wait of `timeout` from now ends; a timeout past what `Instant` can hold (a C caller's
+/// `UINT64_MAX` nanoseconds, say) is capped at a century.
+fn deadline(timeout: Duration) -> Instant {
+    const CENTURY: Duration = Duration::from_secs(100 * 365 * 24 * 3600);
+    let now = Instant::now();
+    now.checked_add(timeout.min(CENTURY)).unwrap_or(now)
+}
+
 /// Who handles SIGINT and SIGTERM in a process that uses the clients.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SignalPolicy {
@@ -177,12 +189,13 @@ impl DetectorPublisher {
     /// (job control, SIGUSR1, ...) neither cut the sleep short nor end it. Under
     /// [`SignalPolicy::LeaveToHost`] it sleeps the whole time and returns true.
     pub fn wait(&self, d: Duration) -> bool {
-        let end = Instant::now() + d;
+        let end = deadline(d);
         loop {
             // Err is a termination request or any other signal: the flags say which.
-            let _ = self
-                ._node
-                .wait(end.saturating_duration_since(Instant::now()));
+            let _ = self._node.wait(
+                end.saturating_duration_since(Instant::now())
+                    .min(LONGEST_SLEEP),
+            );
             if self.signals.is_some_and(Signals::stop_requested) {
                 return false;
             }
@@ -202,7 +215,7 @@ impl DetectorPublisher {
     /// Waits up to `timeout` for a scorer to subscribe, looking every millisecond (no iceoryx2
     /// wait, so no signal handler is installed); true once one has.
     pub fn wait_for_scorer(&self, timeout: Duration) -> bool {
-        let end = Instant::now() + timeout;
+        let end = deadline(timeout);
         loop {
             if self.scorers() > 0 {
                 return true;
@@ -485,7 +498,7 @@ impl VerdictSubscriber {
 
     /// Waits up to `timeout` for a batch; a zero timeout only looks.
     pub fn wait_for(&mut self, timeout: Duration) -> Result<Received, IpcError> {
-        let end = Instant::now() + timeout;
+        let end = deadline(timeout);
         loop {
             if let Some(b) = self.receive()? {
                 return Ok(Received::Batch(b));
@@ -500,7 +513,7 @@ impl VerdictSubscriber {
             // A notification without a sample (one already taken by `receive`) ends this sleep
             // early; the loop then sleeps for the rest. So does a signal: under `Handle` the
             // flags say whether it ends the wait, under `LeaveToHost` it always does.
-            match self.listener.timed_wait(|_| {}, left) {
+            match self.listener.timed_wait(|_| {}, left.min(LONGEST_SLEEP)) {
                 Ok(_) => {}
                 Err(ListenerWaitError::InterruptSignal) if self.signals.is_some() => {}
                 Err(ListenerWaitError::InterruptSignal) => {

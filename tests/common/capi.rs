@@ -107,11 +107,9 @@ pub fn assert_equals_cli(
     for (i, v) in records.iter().enumerate() {
         let valid = cli["valid"][i].as_bool().unwrap();
         assert_eq!(v.valid(), valid, "{what} row {i}: valid");
-        assert_eq!(
-            v.accept(),
-            cli["accept"][i].as_bool().unwrap(),
-            "{what} row {i}: accept"
-        );
+        // Without a threshold `gmmdet score` writes no accept list: every valid row is accepted.
+        let accept = cli.get("accept").map_or(valid, |a| a[i].as_bool().unwrap());
+        assert_eq!(v.accept(), accept, "{what} row {i}: accept");
         if !valid {
             assert!(v.max_log_likelihood.is_nan(), "{what} row {i}");
             continue;
