@@ -2,8 +2,8 @@
 //! that kind is refused, best effort), the thread it belongs to, the open/close life cycle,
 //! and fixed slots for loans and views whose tokens name slot and generation.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
-use std::thread::ThreadId;
 
 use crate::status::{gmmdet_status, Error, GMMDET_OK};
 
@@ -84,21 +84,42 @@ pub(crate) unsafe fn close<T: Handle>(
 }
 
 /// The thread a publisher or subscriber was opened on: iceoryx2 ports may not move.
+///
+/// Threads are told apart by an id of our own rather than `std::thread::ThreadId`: reading
+/// that needs `thread::current()`, which allocates a handle on a thread Rust did not start (every
+/// thread of a C host) and never frees the main thread's, a leak memory checkers report.
 #[derive(Debug)]
-pub(crate) struct Owner(ThreadId);
+pub(crate) struct Owner(u64);
+
+thread_local! {
+    /// This thread's id, 0 until first asked for. Const-initialised without a destructor:
+    /// reading it never allocates.
+    static THREAD_ID: Cell<u64> = const { Cell::new(0) };
+}
+
+/// A number no other thread of the process has (ids are never reused).
+fn thread_id() -> u64 {
+    static NEXT: AtomicU64 = AtomicU64::new(1);
+    THREAD_ID.with(|id| {
+        if id.get() == 0 {
+            id.set(NEXT.fetch_add(1, Ordering::Relaxed));
+        }
+        id.get()
+    })
+}
 
 impl Owner {
     pub(crate) fn here() -> Self {
-        Owner(std::thread::current().id())
+        Owner(thread_id())
     }
 
     pub(crate) fn check(&self, kind: &str) -> Result<(), Error> {
-        let me = std::thread::current().id();
+        let me = thread_id();
         if me == self.0 {
             Ok(())
         } else {
             Err(Error::Thread(format!(
-                "this {kind} belongs to the thread that opened it ({:?}), not to this one ({me:?}); open one per thread",
+                "this {kind} belongs to the thread that opened it (gmmdet thread {}), not to this one (gmmdet thread {me}); open one per thread",
                 self.0
             )))
         }
