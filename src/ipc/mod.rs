@@ -101,9 +101,18 @@ pub(crate) fn node_with(
 }
 
 /// CLOCK_MONOTONIC in nanoseconds: the clock every timestamp in the schema uses (Python's
-/// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the vDSO, no syscall.
+/// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the C library,
+/// which takes it from the vDSO without a syscall. (Not rustix's own vDSO reader: it parses the
+/// vDSO's ELF image itself, which faults under valgrind, where a C host of the C ABI runs its
+/// memory checks.)
 pub fn monotonic_ns() -> u64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid, writable timespec; CLOCK_MONOTONIC exists on every Linux, so the
+    // call cannot fail (and on failure `t` stays 0, still a valid value).
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
