@@ -8,9 +8,11 @@ use gmmdet::model::Head;
 
 use crate::status::Error;
 
-/// The largest logit dimension a publisher may state: far above any detector's class count,
-/// low enough that a frame's sample size cannot overflow.
-pub const MAX_LOGIT_DIM: u32 = 1 << 16;
+/// The largest logit dimension a publisher may state: above any detector's class count (LVIS's
+/// 1203 classes and background fit three times over), and low enough that the largest frame
+/// (GMMDET_MAX_DETECTIONS rows) stays near a gibibyte of shared memory. A larger one would let a
+/// loan map a sample bigger than /dev/shm can back, and writing it would end the host with SIGBUS.
+pub const MAX_LOGIT_DIM: u32 = 1 << 12;
 
 /// A required output: non-NULL and aligned.
 ///

@@ -187,9 +187,9 @@ fn publisher_open_refuses_each_bad_argument() {
             &["logit_dim 0"],
         );
         expect(
-            open(name.as_ptr(), 65537, 0, null(), &mut p),
+            open(name.as_ptr(), 4097, 0, null(), &mut p),
             GMMDET_ERR_ARGUMENT,
-            &["logit_dim 65537"],
+            &["logit_dim 4097", "1..=4096"],
         );
         expect(
             open(name.as_ptr(), 7, 2, null(), &mut p),
@@ -226,6 +226,14 @@ fn publisher_open_refuses_each_bad_argument() {
         );
         let mut first = first;
         ok(gmmdet_publisher_close(&mut first));
+        // The largest dimension is fine, and so are its frames.
+        let widest = service("widest");
+        ok(open(widest.as_ptr(), MAX_LOGIT_DIM, 0, null(), &mut p));
+        let mut l = empty_loan();
+        ok(gmmdet_publisher_loan(p, 1000, &mut l));
+        assert_eq!(l.logit_dim, MAX_LOGIT_DIM);
+        ok(gmmdet_publisher_discard(p, &mut l));
+        ok(gmmdet_publisher_close(&mut p));
         // Sigmoid heads are fine.
         ok(open(name.as_ptr(), 5, HEAD_SIGMOID, null(), &mut p));
         ok(gmmdet_publisher_close(&mut p));
