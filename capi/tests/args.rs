@@ -574,6 +574,33 @@ fn subscriber_arguments_and_timeouts() {
         );
         assert!(t.elapsed() >= std::time::Duration::from_millis(30));
         assert!(view.header.is_null() && view.token == 0);
+        // Timeouts of a microsecond or less: iceoryx2 would take what truncates to 0 us as
+        // "block forever"; a watchdog fails the run instead of letting it hang.
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let watchdog = {
+            let done = std::sync::Arc::clone(&done);
+            std::thread::spawn(move || {
+                let t = std::time::Instant::now();
+                while !done.load(Ordering::SeqCst) {
+                    if t.elapsed() > std::time::Duration::from_secs(30) {
+                        eprintln!("gmmdet_subscriber_wait with a sub-microsecond timeout hung");
+                        std::process::abort();
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+            })
+        };
+        for _ in 0..20 {
+            for timeout_ns in [1, 300, 700, 999, 1000, 1200, 1999] {
+                expect(
+                    gmmdet_subscriber_wait(s, timeout_ns, &mut view),
+                    GMMDET_TIMEOUT,
+                    &[],
+                );
+            }
+        }
+        done.store(true, Ordering::SeqCst);
+        watchdog.join().unwrap();
         expect(
             gmmdet_subscriber_release(s, &mut view),
             GMMDET_ERR_HANDLE,

@@ -36,6 +36,13 @@ pub struct Frame<'a> {
 /// timeout into OS time structures, which must not overflow).
 const LONGEST_SLEEP: Duration = Duration::from_secs(3600);
 
+/// The sleep to ask of a listener for `left` (not zero): iceoryx2 0.10 passes it to the socket as
+/// SO_RCVTIMEO in whole microseconds, and a timeout that truncates to 0 there means "block
+/// forever", so less than a microsecond is rounded up to one.
+fn listener_sleep(left: Duration) -> Duration {
+    left.clamp(Duration::from_micros(1), LONGEST_SLEEP)
+}
+
 /// When a wait of `timeout` from now ends; a timeout past what `Instant` can hold (a C caller's
 /// `UINT64_MAX` nanoseconds, say) is capped at a century.
 fn deadline(timeout: Duration) -> Instant {
@@ -513,7 +520,7 @@ impl VerdictSubscriber {
             // A notification without a sample (one already taken by `receive`) ends this sleep
             // early; the loop then sleeps for the rest. So does a signal: under `Handle` the
             // flags say whether it ends the wait, under `LeaveToHost` it always does.
-            match self.listener.timed_wait(|_| {}, left.min(LONGEST_SLEEP)) {
+            match self.listener.timed_wait(|_| {}, listener_sleep(left)) {
                 Ok(_) => {}
                 Err(ListenerWaitError::InterruptSignal) if self.signals.is_some() => {}
                 Err(ListenerWaitError::InterruptSignal) => {
@@ -573,7 +580,25 @@ impl ScorerTable {
 
 #[cfg(test)]
 mod tests {
-    use super::ScorerTable;
+    use super::{listener_sleep, ScorerTable, LONGEST_SLEEP};
+    use std::time::Duration;
+
+    #[test]
+    fn a_listener_sleep_never_truncates_to_forever() {
+        assert_eq!(
+            listener_sleep(Duration::from_nanos(1)),
+            Duration::from_micros(1)
+        );
+        assert_eq!(
+            listener_sleep(Duration::from_nanos(999)),
+            Duration::from_micros(1)
+        );
+        assert_eq!(
+            listener_sleep(Duration::from_millis(20)),
+            Duration::from_millis(20)
+        );
+        assert_eq!(listener_sleep(Duration::MAX), LONGEST_SLEEP);
+    }
 
     #[test]
     fn sequence_gaps_per_scorer() {
