@@ -14,7 +14,9 @@ pub mod schema;
 mod serve;
 
 pub use batch::{BatchCounts, BatchPlan, BatchScorer};
-pub use clients::{DetectorPublisher, Frame, VerdictBatch, VerdictSubscriber};
+pub use clients::{
+    DetectorPublisher, Frame, LoanedFrame, Received, SignalPolicy, VerdictBatch, VerdictSubscriber,
+};
 pub use domain::Domain;
 pub use exclusive::ScorerLock;
 pub use qos::Qos;
@@ -77,11 +79,21 @@ pub(crate) fn service_name(base: &str, leg: &str) -> Result<ServiceName, IpcErro
 
 /// A node in this process's [`Domain`].
 pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    node_with(name, SignalHandlingMode::HandleTerminationRequests)
+}
+
+/// [`node`] with iceoryx2's signal handling chosen: `Disabled` keeps `Node::wait` from
+/// installing iceoryx2's SIGINT/SIGTERM handler (for hosts that keep their own).
+pub(crate) fn node_with(
+    name: &str,
+    signals: SignalHandlingMode,
+) -> Result<Node<ipc::Service>, IpcError> {
     let domain = Domain::get()?;
     let name = NodeName::new(name).map_err(|_| IpcError::ServiceName(name.into()))?;
     let node = NodeBuilder::new()
         .name(&name)
         .config(domain.config())
+        .signal_handling_mode(signals)
         .create::<ipc::Service>()
         .map_err(iox("creating a node"))?;
     domain.close_global_files();
@@ -89,9 +101,18 @@ pub(crate) fn node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
 }
 
 /// CLOCK_MONOTONIC in nanoseconds: the clock every timestamp in the schema uses (Python's
-/// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the vDSO, no syscall.
+/// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the C library,
+/// which takes it from the vDSO without a syscall. (Not rustix's own vDSO reader: it parses the
+/// vDSO's ELF image itself, which faults under valgrind, where a C host of the C ABI runs its
+/// memory checks.)
 pub fn monotonic_ns() -> u64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid, writable timespec; CLOCK_MONOTONIC exists on every Linux, so the
+    // call cannot fail (and on failure `t` stays 0, still a valid value).
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
