@@ -351,6 +351,13 @@ public:
         if (!taken) {
             detail::fail(GMMDET_ERR_HANDLE, "send: the loan is empty (sent, discarded or moved)");
         }
+        if (handle_ == nullptr) {
+            detail::fail(GMMDET_ERR_NULL, "send: the publisher is closed or moved from");
+        }
+        if (taken.publisher_ != handle_) {
+            // Not consumed: `taken` goes back to its own publisher as the exception unwinds.
+            detail::fail(GMMDET_ERR_HANDLE, "send: the loan is another publisher's");
+        }
         std::uint32_t subscribers = 0;
         gmmdet_loan raw = taken.loan_;
         taken.forget(); // the C call consumes it, error or not

@@ -127,6 +127,14 @@ void publisher_checks(const std::string &service) {
         p.publish(1, 0, metas, gmmdet::Span<const float>(logits.data(), 13));
     });
     p.publish(1, 0, metas, logits);
+    {
+        gmmdet::Publisher other(service, 2, 7, gmmdet::Head::softmax);
+        gmmdet::Loan foreign = other.loan(1);
+        expect_error(GMMDET_ERR_HANDLE, "send", [&] { p.send(std::move(foreign), 5, 0); });
+        gmmdet::Loan x = other.loan(1), y = other.loan(1);
+        expect(static_cast<bool>(x) && static_cast<bool>(y),
+               "a loan refused by another publisher went back to its own");
+    }
     gmmdet_status other = GMMDET_OK;
     std::thread([&] {
         try {
@@ -139,6 +147,7 @@ void publisher_checks(const std::string &service) {
     gmmdet::Publisher q(std::move(p));
     expect(q.scorers() == 0, "a moved publisher works");
     expect_error(GMMDET_ERR_NULL, "gmmdet_publisher_scorers", [&] { (void)p.scorers(); });
+    expect_error(GMMDET_ERR_NULL, "send", [&] { p.send(q.loan(1), 9, 0); });
     q.close();
     expect_error(GMMDET_ERR_NULL, "gmmdet_publisher_loan", [&] { q.loan(1); });
 }
