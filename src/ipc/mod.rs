@@ -102,9 +102,13 @@ pub(crate) fn node_with(
 
 /// CLOCK_MONOTONIC in nanoseconds: the clock every timestamp in the schema uses (Python's
 /// `time.monotonic_ns()`, C's `clock_gettime(CLOCK_MONOTONIC)`); read through the vDSO, no syscall.
+/// Through libc's clock_gettime (iceoryx2's POSIX layer), not rustix's: rustix parses the vDSO
+/// itself, which crashes any process of libgmmdet_c under valgrind (rustix issue #1559).
 pub fn monotonic_ns() -> u64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
-    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+    use iceoryx2_bb_posix::clock::{ClockType, Time};
+    // Linux always has CLOCK_MONOTONIC; the only errors are ENOSYS and EINVAL for a missing clock.
+    let t = Time::now_with_clock(ClockType::Monotonic).expect("CLOCK_MONOTONIC is readable");
+    t.seconds() * 1_000_000_000 + t.nanoseconds() as u64
 }
 
 /// Quiets iceoryx2's own logger unless IOX2_LOG_LEVEL says otherwise (it warns on every start
