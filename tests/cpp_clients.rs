@@ -955,134 +955,148 @@ fn refused(cmd: &mut Command, code: i32, says: &str) {
     );
 }
 
+/// Each case: the program's arguments, the exit code, what stderr must say.
+type Refusal = (Vec<String>, i32, &'static str);
+
+fn v(args: &[&str]) -> Vec<String> {
+    args.iter().map(|a| a.to_string()).collect()
+}
+
+fn refusals(program: &Path, cases: &[Refusal]) {
+    for (args, code, says) in cases {
+        refused(Command::new(program).args(args), *code, says);
+    }
+}
+
+/// The detector names every bad flag: exit 2.
+fn detector_flag_refusals(b: &Path, dir: &Path) {
+    let (logits, _) = write_detector_input(dir, &rows(0, 10), D);
+    let l = logits.to_str().unwrap();
+    let base = ["--dim", "7", "--logits", l];
+    let with = |extra: &[&str]| -> Vec<String> {
+        base.iter().chain(extra).map(|a| a.to_string()).collect()
+    };
+    let cases: Vec<Refusal> = vec![
+        (v(&[]), 2, "--dim, --logits and --frame-size are required"),
+        (v(&["--dim", "0"]), 2, "--dim: 0 is not in 1..4096"),
+        (
+            v(&["--dim", "-3"]),
+            2,
+            "--dim: '-3' is not an unsigned integer",
+        ),
+        (v(&["--bogus", "1"]), 2, "unknown flag '--bogus'"),
+        (v(&["--dim"]), 2, "--dim needs a value"),
+        (with(&["--frame-size", "70000"]), 2, "more than 65536"),
+        (with(&["--frame-size", "1,"]), 2, "is not N or N1,N2"),
+        (
+            with(&["--frame-size", "1", "--head", "tanh"]),
+            2,
+            "neither softmax nor sigmoid",
+        ),
+        (
+            with(&["--frame-size", "1", "--rate", "nan"]),
+            2,
+            "--rate: 'nan' is not a number",
+        ),
+    ];
+    refusals(&b.join("detector"), &cases);
+}
+
+/// The detector names every bad input file, and a missing scorer: exit 1.
+fn detector_input_refusals(b: &Path, dir: &Path) {
+    let (logits, _) = write_detector_input(dir, &rows(0, 10), D);
+    let short_meta = dir.join("short.txt");
+    std::fs::write(&short_meta, "0 0 1 1 0.5 0\n0 0 1 1 0.5 1\n").unwrap();
+    let (l, m) = (logits.to_str().unwrap(), short_meta.to_str().unwrap());
+    let nobody = unique_service("nobody");
+    let base = ["--dim", "7", "--logits", l];
+    let with = |extra: &[&str]| -> Vec<String> {
+        base.iter().chain(extra).map(|a| a.to_string()).collect()
+    };
+    let cases: Vec<Refusal> = vec![
+        (
+            with(&["--frame-size", "3"]),
+            1,
+            "10 rows, not a multiple of it",
+        ),
+        (
+            with(&["--frame-size", "4,4"]),
+            1,
+            "add up to 8 rows, the logits hold 10",
+        ),
+        (
+            with(&["--frame-size", "1", "--meta", m]),
+            1,
+            "has 2 lines, the logits 10 rows",
+        ),
+        (
+            with(&["--frame-size", "1", "--service", ""]),
+            1,
+            "gmmdet_publisher_open",
+        ),
+        (
+            v(&["--dim", "6", "--logits", l, "--frame-size", "1"]),
+            1,
+            "not a whole number of rows of D = 6",
+        ),
+        (
+            v(&[
+                "--dim",
+                "7",
+                "--logits",
+                "/nonexistent.f32",
+                "--frame-size",
+                "1",
+            ]),
+            1,
+            "cannot open /nonexistent.f32",
+        ),
+        (
+            with(&[
+                "--frame-size",
+                "5",
+                "--scorer-timeout",
+                "0.2",
+                "--service",
+                &nobody,
+            ]),
+            1,
+            "no scorer on",
+        ),
+    ];
+    refusals(&b.join("detector"), &cases);
+}
+
 #[test]
 fn the_examples_and_install_c_refuse_bad_arguments_by_name() {
     let b = plain_build();
     let dir = scratch("bad-args");
-    let (logits, _) = write_detector_input(&dir, &rows(0, 10), D);
-    let short_meta = dir.join("short.txt");
-    std::fs::write(&short_meta, "0 0 1 1 0.5 0\n0 0 1 1 0.5 1\n").unwrap();
-    let l = logits.to_str().unwrap();
-    let m = short_meta.to_str().unwrap();
+    detector_flag_refusals(b, &dir);
+    detector_input_refusals(b, &dir);
     let nobody = unique_service("nobody");
-    let det = |args: &[String]| {
-        let mut c = Command::new(b.join("detector"));
-        c.args(args);
-        c
-    };
-    let owned = |args: &[&str]| -> Vec<String> { args.iter().map(|s| s.to_string()).collect() };
-    let base = ["--dim", "7", "--logits", l];
-    let with = |extra: &[&str]| -> Vec<String> {
-        base.iter().chain(extra).map(|s| s.to_string()).collect()
-    };
-    refused(
-        &mut det(&owned(&[])),
-        2,
-        "--dim, --logits and --frame-size are required",
-    );
-    refused(
-        &mut det(&owned(&["--dim", "0"])),
-        2,
-        "--dim: 0 is not in 1..4096",
-    );
-    refused(
-        &mut det(&owned(&["--dim", "-3"])),
-        2,
-        "--dim: '-3' is not an unsigned integer",
-    );
-    refused(
-        &mut det(&owned(&["--bogus", "1"])),
-        2,
-        "unknown flag '--bogus'",
-    );
-    refused(&mut det(&owned(&["--dim"])), 2, "--dim needs a value");
-    refused(
-        &mut det(&with(&["--frame-size", "70000"])),
-        2,
-        "more than 65536",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "1,"])),
-        2,
-        "is not N or N1,N2",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "1", "--head", "tanh"])),
-        2,
-        "neither softmax nor sigmoid",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "1", "--rate", "nan"])),
-        2,
-        "--rate",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "3"])),
-        1,
-        "10 rows, not a multiple of it",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "4,4"])),
-        1,
-        "add up to 8 rows, the logits hold 10",
-    );
-    refused(
-        &mut det(&owned(&["--dim", "6", "--logits", l, "--frame-size", "1"])),
-        1,
-        "not a whole number of rows of D = 6",
-    );
-    refused(
-        &mut det(&owned(&[
-            "--dim",
-            "7",
-            "--logits",
-            "/nonexistent.f32",
-            "--frame-size",
-            "1",
-        ])),
-        1,
-        "cannot open /nonexistent.f32",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "1", "--meta", m])),
-        1,
-        "has 2 lines, the logits 10 rows",
-    );
-    refused(
-        &mut det(&with(&["--frame-size", "1", "--service", ""])),
-        1,
-        "gmmdet_publisher_open",
-    );
-    let lonely = with(&["--frame-size", "5", "--scorer-timeout", "0.2", "--service"]);
-    refused(det(&lonely).arg(&nobody), 1, "no scorer on");
-    let sub = |args: &[&str]| {
-        let mut c = Command::new(b.join("subscriber"));
-        c.args(args);
-        c
-    };
-    refused(&mut sub(&["--timeout", "-1"]), 2, "--timeout: '-1'");
-    refused(
-        &mut sub(&["--frames", "x"]),
-        2,
-        "--frames: 'x' is not a count",
-    );
-    refused(
-        &mut sub(&["--service", &nobody, "--frames", "1", "--timeout", "0.2"]),
-        1,
-        "0 of 1 batches",
-    );
-    refused(
-        &mut Command::new(b.join("plain_c")),
-        2,
-        "usage: plain_c SERVICE MODEL",
-    );
-    refused(
-        Command::new(b.join("plain_c")).args([&nobody, "/nonexistent.safetensors"]),
-        1,
-        "gmmdet_scorer_open",
-    );
-    let install = || Command::new(repo().join("scripts/install-c"));
-    refused(&mut install(), 2, "--prefix DIR is required");
-    refused(install().arg("--prefix"), 2, "--prefix needs a directory");
-    refused(install().args(["--frob"]), 2, "unknown argument '--frob'");
+    let subscriber: Vec<Refusal> = vec![
+        (v(&["--timeout", "-1"]), 2, "--timeout: '-1'"),
+        (v(&["--frames", "x"]), 2, "--frames: 'x' is not a count"),
+        (
+            v(&["--service", &nobody, "--frames", "1", "--timeout", "0.2"]),
+            1,
+            "0 of 1 batches",
+        ),
+    ];
+    refusals(&b.join("subscriber"), &subscriber);
+    let plain_c: Vec<Refusal> = vec![
+        (v(&[]), 2, "usage: plain_c SERVICE MODEL"),
+        (
+            v(&[&nobody, "/nonexistent.safetensors"]),
+            1,
+            "gmmdet_scorer_open",
+        ),
+    ];
+    refusals(&b.join("plain_c"), &plain_c);
+    let install_c: Vec<Refusal> = vec![
+        (v(&[]), 2, "--prefix DIR is required"),
+        (v(&["--prefix"]), 2, "--prefix needs a directory"),
+        (v(&["--frob"]), 2, "unknown argument '--frob'"),
+    ];
+    refusals(&repo().join("scripts/install-c"), &install_c);
 }
