@@ -87,12 +87,20 @@ inline gmmdet_status check(gmmdet_status status, const char *call) {
     throw Error(status, std::string("gmmdet: ") + gmmdet_status_name(status) + ": " + what);
 }
 
-/// A std::chrono duration as the C calls' nanoseconds; a negative one is an argument error.
-inline std::uint64_t to_ns(std::chrono::nanoseconds timeout, const char *call) {
-    if (timeout.count() < 0) {
-        fail(GMMDET_ERR_ARGUMENT, std::string(call) + ": the timeout is negative");
+/// Any std::chrono duration as the C calls' nanoseconds: negative or NaN is an argument error;
+/// one beyond what int64 nanoseconds hold (hours::max(), say) saturates to UINT64_MAX, which
+/// the library takes as "wait indefinitely", rather than overflowing in the conversion.
+template <class Rep, class Period>
+std::uint64_t to_ns(std::chrono::duration<Rep, Period> timeout, const char *call) {
+    const double ns = std::chrono::duration<double, std::nano>(timeout).count();
+    if (!(ns >= 0.0)) {
+        fail(GMMDET_ERR_ARGUMENT, std::string(call) + ": the timeout is negative or NaN");
     }
-    return static_cast<std::uint64_t>(timeout.count());
+    if (ns >= 9.0e18) {
+        return UINT64_MAX;
+    }
+    return static_cast<std::uint64_t>(
+        std::chrono::duration_cast<std::chrono::nanoseconds>(timeout).count());
 }
 
 /// A length that must fit the C call's uint32_t count.
@@ -385,8 +393,10 @@ public:
         return n;
     }
 
-    /// Waits up to `timeout` for a scorer to subscribe; false on timeout.
-    bool wait_for_scorer(std::chrono::nanoseconds timeout) const {
+    /// Waits up to `timeout` (any std::chrono duration) for a scorer to subscribe; false on
+    /// timeout.
+    template <class Rep, class Period>
+    bool wait_for_scorer(std::chrono::duration<Rep, Period> timeout) const {
         return detail::check(gmmdet_publisher_wait_for_scorer(
                                  handle_, detail::to_ns(timeout, "wait_for_scorer")),
                              "gmmdet_publisher_wait_for_scorer") == GMMDET_OK;
@@ -426,6 +436,7 @@ public:
 
     /// True while the batch holds its sample (not released or moved from).
     explicit operator bool() const noexcept { return subscriber_ != nullptr; }
+    /// The header; only while the batch holds its sample (operator bool).
     const VerdictBatchHeader &header() const noexcept { return *view_.header; }
     std::size_t size() const noexcept { return view_.num_detections; }
     std::size_t num_classes() const noexcept { return view_.num_classes; }
@@ -486,10 +497,11 @@ public:
     }
     ~Subscriber() { close_quietly(); }
 
-    /// The next verdict batch within `timeout` (0: do not wait); std::nullopt on timeout.
-    /// Throws Interrupted when a signal the host handles cuts the wait short. At most two
-    /// Batches may be alive at once (then Error GMMDET_ERR_LIMIT).
-    std::optional<Batch> wait(std::chrono::nanoseconds timeout) {
+    /// The next verdict batch within `timeout` (any std::chrono duration; 0: do not wait);
+    /// std::nullopt on timeout. Throws Interrupted when a signal the host handles cuts the wait
+    /// short. At most two Batches may be alive at once (then Error GMMDET_ERR_LIMIT).
+    template <class Rep, class Period>
+    std::optional<Batch> wait(std::chrono::duration<Rep, Period> timeout) {
         gmmdet_verdict_view view{};
         const gmmdet_status s =
             detail::check(gmmdet_subscriber_wait(handle_, detail::to_ns(timeout, "wait"), &view),

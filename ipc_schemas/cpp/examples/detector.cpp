@@ -273,8 +273,7 @@ int run(const Options &o) {
     const EngineOutput out = load_engine_output(o);
     const std::vector<std::size_t> plan = frame_plan(o, out.rows);
     gmmdet::Publisher publisher(o.service, o.detector_id, o.dim, o.head);
-    const auto wait = std::chrono::duration<double>(o.scorer_timeout);
-    if (!publisher.wait_for_scorer(std::chrono::duration_cast<std::chrono::nanoseconds>(wait))) {
+    if (!publisher.wait_for_scorer(std::chrono::duration<double>(o.scorer_timeout))) {
         std::fprintf(stderr, "detector: no scorer on %s/logits within %g s\n", o.service.c_str(),
                      o.scorer_timeout);
         return 1;

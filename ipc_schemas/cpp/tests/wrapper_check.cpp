@@ -12,6 +12,7 @@
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
+#include <limits>
 #include <string>
 #include <thread>
 #include <type_traits>
@@ -171,7 +172,9 @@ void interruption_check(gmmdet::Subscriber &s) {
     });
     bool interrupted = false;
     try {
-        (void)s.wait(5s);
+        // hours::max() saturates (no overflow into a negative or tiny timeout): only the
+        // signal can end this wait.
+        (void)s.wait(std::chrono::hours::max());
     } catch (const gmmdet::Interrupted &) {
         interrupted = true;
     }
@@ -184,6 +187,11 @@ void subscriber_checks(const std::string &service) {
     gmmdet::Subscriber s(service);
     expect(!s.wait(0ns).has_value() && !s.wait(10ms).has_value(), "nothing arrives");
     expect_error(GMMDET_ERR_ARGUMENT, "wait", [&] { (void)s.wait(-1ms); });
+    expect_error(GMMDET_ERR_ARGUMENT, "wait", [&] {
+        (void)s.wait(std::chrono::duration<double>(std::numeric_limits<double>::quiet_NaN()));
+    });
+    expect(!s.wait(std::chrono::duration<double, std::milli>(2.5)).has_value(),
+           "a fractional timeout");
     const gmmdet::LossCounters c = s.counters();
     expect(c.lost_frames == 0 && c.lost_batches == 0 && s.scorers() == 0, "nothing counted");
     interruption_check(s);
