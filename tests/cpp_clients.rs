@@ -942,6 +942,7 @@ fn the_package_works_from_a_moved_prefix_and_matches_versions_by_abi() {
             .args(["--cflags", "--libs", "gmmdet"]),
     );
     assert!(cflags.contains(&moved.display().to_string()), "{cflags}");
+    std::fs::remove_dir_all(&moved).unwrap(); // a copy of the libraries, >100 MB
 }
 
 /// Runs `cmd`; asserts its exit code and that stderr says `says`.
