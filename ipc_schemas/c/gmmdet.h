@@ -47,9 +47,12 @@ extern "C" {
 #define GMMDET_ABI_VERSION_MAJOR 1u
 #define GMMDET_ABI_VERSION_MINOR 0u
 #define GMMDET_ABI_VERSION ((GMMDET_ABI_VERSION_MAJOR << 16) | GMMDET_ABI_VERSION_MINOR)
-/* True when a library reporting `lib` serves a program built against this header. */
-#define GMMDET_ABI_COMPATIBLE(lib) \
-    (((lib) >> 16) == GMMDET_ABI_VERSION_MAJOR && ((lib) & 0xffffu) >= GMMDET_ABI_VERSION_MINOR)
+/* True when a library reporting `lib` serves a program built against this header. (minor + 1 >
+ * MINOR, not minor >= MINOR: with MINOR 0 the latter is always true, which -Wextra's
+ * -Wtype-limits turns into an error under -Werror.) */
+#define GMMDET_ABI_COMPATIBLE(lib)                  \
+    (((lib) >> 16) == GMMDET_ABI_VERSION_MAJOR &&   \
+     ((lib) & 0xffffu) + 1u > GMMDET_ABI_VERSION_MINOR)
 
 typedef int32_t gmmdet_status;
 
