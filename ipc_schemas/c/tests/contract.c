@@ -217,6 +217,9 @@ static void check_publisher_open(const char *service) {
            "head");
     EXPECT(gmmdet_publisher_open(service, 1, 0, GMMDET_HEAD_SOFTMAX, NULL, &p),
            GMMDET_ERR_ARGUMENT, "logit_dim");
+    /* A dimension whose frames could not be sized: refused at the open, not at a loan. */
+    EXPECT(gmmdet_publisher_open(service, 1, UINT32_MAX, GMMDET_HEAD_SOFTMAX, NULL, &p),
+           GMMDET_ERR_ARGUMENT, "logit_dim");
     CHECK(p == NULL);
 }
 
@@ -732,7 +735,7 @@ static void big_frame_free(struct big_frame *b) {
 static void check_score_arguments(gmmdet_scorer *s, const struct big_frame *big) {
     float logits[2 * DIM];
     uint32_t labels[2] = {0, 1};
-    gmmdet_verdict rec[3];
+    gmmdet_verdict rec[4]; /* 64 bytes: room for 2 x DIM floats in the overlap cases */
     float pc[3 * (DIM - 1)];
     const size_t c = DIM - 1;
     memset(logits, 0, sizeof logits);
@@ -760,6 +763,14 @@ static void check_score_arguments(gmmdet_scorer *s, const struct big_frame *big)
     EXPECT(gmmdet_scorer_score(s, big->logits, BIG + 1, DIM, NULL, big->records[0], BIG + 1, NULL,
                                0),
            GMMDET_ERR_ARGUMENT, "num_detections");
+    /* Misaligned and overlapping buffers are refused, not read or written. */
+    EXPECT(gmmdet_scorer_score(s, (const float *)(const void *)((const char *)logits + 1), 2, DIM,
+                               NULL, rec, 2, NULL, 0),
+           GMMDET_ERR_ARGUMENT, "logits");
+    EXPECT(gmmdet_scorer_score(s, logits, 2, DIM, NULL, rec, 2, (float *)(void *)rec, 2 * c),
+           GMMDET_ERR_ARGUMENT, "overlap");
+    EXPECT(gmmdet_scorer_score(s, (const float *)(const void *)rec, 2, DIM, NULL, rec, 2, NULL, 0),
+           GMMDET_ERR_ARGUMENT, "overlap");
     EXPECT_OK(gmmdet_scorer_score(s, logits, 2, DIM, labels, rec, 2, pc, 2 * c));
     CHECK(rec[0].predicted_class == 0 && rec[1].predicted_class == 1);
     EXPECT_OK(gmmdet_scorer_score(s, logits, 2, DIM, NULL, rec, 2, NULL, 0));
