@@ -5,6 +5,13 @@
 Per model (VOC-sized and COCO-sized, k=5) and wait mode (spin, event): p50 / p99 / p99.9 / max of
 the time from just before `DetectorPublisher.publish` to the verdict batch in hand. Writes
 DIR/python_roundtrip.{json,md}. The serve binary is target/release/gmmdet (built if missing).
+
+    .venv/bin/python bench/python_roundtrip.py --client SERVICE --pool FILE --dim D --frames N
+        --warmup W --detector-id K (--spin | --event) --out-ns FILE
+
+is the Python client of bench/c_side_by_side.rs: against a `gmmdet serve` already running on
+SERVICE, the frames of FILE (little-endian f32, 100 x D per frame), the N round trips after W
+written to --out-ns as little-endian u64 nanoseconds.
 """
 
 import argparse
@@ -29,37 +36,43 @@ from gmmdet.ipc import DetectorPublisher, VerdictSubscriber, configure_logging  
 BATCH = 100
 
 
-def run(binary, model, classes, frames, wait, spin_client):
-    service = f"gmmdet-pyrt-{os.getpid()}-{time.monotonic_ns()}"
-    p = subprocess.Popen(
-        [binary, "serve", "--model", model, "--service", service, "--wait", wait], stdout=subprocess.PIPE, text=True
-    )
-    assert p.stdout.readline().startswith("ready")
-    det = DetectorPublisher(service, detector_id=1, logit_dim=classes + 1)
+def client(service, dim, pool, frames, warmup, spin_client, detector_id=1, boxes=None):
+    """Round trips of `frames` frames after `warmup` against the scorer on `service`, in ns."""
+    det = DetectorPublisher(service, detector_id=detector_id, logit_dim=dim)
     sub = VerdictSubscriber(service)
     end = time.monotonic() + 10
     while (det.scorers() == 0 or sub.scorers() == 0) and time.monotonic() < end:
         time.sleep(0.001)
-    rng = np.random.default_rng(0)
-    pool = [logits_for(classes, BATCH, rng, spread=2.0)[0].astype(np.float32) for _ in range(16)]
     boxes, scores, labels = (
-        np.zeros((BATCH, 4), np.float32),
+        np.zeros((BATCH, 4), np.float32) if boxes is None else boxes,
         np.full(BATCH, 0.9, np.float32),
         np.zeros(BATCH, np.uint32),
     )
     rtt = []
-    for i in range(frames + 100):
+    for i in range(frames + warmup):
         t = time.monotonic_ns()
-        det.publish(i, boxes, scores, labels, pool[i % 16], capture_ns=t)
+        det.publish(i, boxes, scores, labels, pool[i % len(pool)], capture_ns=t)
         while True:
             b = sub.receive() if spin_client else sub.wait(1.0)
             if b is not None:
                 break
         with b:
             assert b.header.frame_id == i
-        if i >= 100:
+        if i >= warmup:
             rtt.append(time.monotonic_ns() - t)
     assert sub.lost == 0
+    return rtt
+
+
+def run(binary, model, classes, frames, wait, spin_client):
+    service = f"gmmdet-pyrt-{os.getpid()}-{time.monotonic_ns()}"
+    p = subprocess.Popen(
+        [binary, "serve", "--model", model, "--service", service, "--wait", wait], stdout=subprocess.PIPE, text=True
+    )
+    assert p.stdout.readline().startswith("ready")
+    rng = np.random.default_rng(0)
+    pool = [logits_for(classes, BATCH, rng, spread=2.0)[0].astype(np.float32) for _ in range(16)]
+    rtt = client(service, classes + 1, pool, frames, 100, spin_client)
     p.send_signal(signal.SIGTERM)
     p.wait(10)
     us = np.array(rtt) / 1000.0
@@ -72,13 +85,32 @@ def run(binary, model, classes, frames, wait, spin_client):
     }
 
 
+def client_main(a):
+    """--client: one client run for bench/c_side_by_side.rs, the same frames and boxes as its
+    Rust and C++ clients."""
+    pool = np.fromfile(a.pool, dtype="<f4").reshape(-1, BATCH, a.dim)
+    boxes = np.tile(np.array([0.0, 0.0, 10.0, 10.0], np.float32), (BATCH, 1))
+    rtt = client(a.client, a.dim, list(pool), a.frames, a.warmup, a.spin, a.detector_id, boxes)
+    np.array(rtt, dtype="<u8").tofile(a.out_ns)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "results"))
+    ap.add_argument("--client", metavar="SERVICE", help="one client run against a running serve")
+    ap.add_argument("--pool")
+    ap.add_argument("--dim", type=int)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--detector-id", type=int, default=1)
+    ap.add_argument("--spin", action="store_true")
+    ap.add_argument("--event", dest="spin", action="store_false")
+    ap.add_argument("--out-ns")
     a = ap.parse_args()
     configure_logging()  # iceoryx2: errors only (or IOX2_LOG_LEVEL)
+    if a.client:
+        return client_main(a)
     frames = 300 if a.quick else a.frames
     binary = os.path.join(ROOT, "target", "release", "gmmdet")
     subprocess.run(["cargo", "build", "--release", "-q"], cwd=ROOT, check=True)
