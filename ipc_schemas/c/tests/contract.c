@@ -158,10 +158,10 @@ static void check_qos_ranges(const char *service) {
         uint32_t value;
         const char *word;
     } bad[] = {
-        {0, 0, "max_detectors"},           {0, 49, "max_detectors"},
-        {1, 0, "max_verdict_subscribers"}, {1, 49, "max_verdict_subscribers"},
+        {0, 0, "max detectors"},           {0, 49, "max detectors"},
+        {1, 0, "max verdict subscribers"}, {1, 49, "max verdict subscribers"},
         {2, 0, "buffer"},                  {2, 257, "buffer"},
-        {3, 0, "max_nodes"},               {3, UINT32_MAX, "max_nodes"},
+        {3, 0, "max nodes"},               {3, UINT32_MAX, "max nodes"},
     };
     size_t i;
     for (i = 0; i < sizeof bad / sizeof bad[0]; i++) {
@@ -421,7 +421,7 @@ static void check_qos_mismatch(const char *service) {
     gmmdet_subscriber *s = NULL;
     gmmdet_qos_default(&q);
     q.buffer = 64;
-    EXPECT(gmmdet_subscriber_open(service, &q, &s), GMMDET_ERR_TRANSPORT, "qos");
+    EXPECT(gmmdet_subscriber_open(service, &q, &s), GMMDET_ERR_TRANSPORT, "buffer");
     CHECK(s == NULL);
 }
 
