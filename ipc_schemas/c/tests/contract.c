@@ -448,6 +448,41 @@ static void check_closed_handles(const char *service) {
     EXPECT(gmmdet_subscriber_close(NULL), GMMDET_ERR_NULL, "subscriber");
 }
 
+/* A live handle of one kind passed as another, and memory that is no handle at all: refused
+ * by kind (each handle is a heap object whose first word says what it is). */
+static void check_wrong_kinds(const char *service, const char *model) {
+    gmmdet_publisher *p = NULL;
+    gmmdet_subscriber *s = NULL;
+    gmmdet_scorer *sc = NULL;
+    gmmdet_loan loan;
+    gmmdet_verdict_view v;
+    gmmdet_model_info info;
+    uint32_t n;
+    uint64_t not_a_handle[16];
+    memset(not_a_handle, 0, sizeof not_a_handle);
+    EXPECT_OK(gmmdet_publisher_open(service, 8, DIM, GMMDET_HEAD_SOFTMAX, NULL, &p));
+    EXPECT_OK(gmmdet_subscriber_open(service, NULL, &s));
+    EXPECT_OK(gmmdet_scorer_open(model, &sc));
+    if (!p || !s || !sc)
+        return;
+    EXPECT(gmmdet_publisher_loan((gmmdet_publisher *)(void *)s, 1, &loan), GMMDET_ERR_HANDLE,
+           "publisher");
+    EXPECT(gmmdet_publisher_scorers((gmmdet_publisher *)(void *)sc, &n), GMMDET_ERR_HANDLE,
+           "publisher");
+    EXPECT(gmmdet_subscriber_wait((gmmdet_subscriber *)(void *)p, 0, &v), GMMDET_ERR_HANDLE,
+           "subscriber");
+    EXPECT(gmmdet_scorer_info((gmmdet_scorer *)(void *)p, &info), GMMDET_ERR_HANDLE, "scorer");
+    EXPECT(gmmdet_scorer_info((gmmdet_scorer *)(void *)not_a_handle, &info), GMMDET_ERR_HANDLE,
+           "scorer");
+    EXPECT(gmmdet_subscriber_scorers((gmmdet_subscriber *)(void *)((char *)not_a_handle + 1), &n),
+           GMMDET_ERR_HANDLE, "subscriber");
+    EXPECT(gmmdet_publisher_close((gmmdet_publisher **)(void *)&s), GMMDET_ERR_HANDLE, "publisher");
+    CHECK(s != NULL);
+    EXPECT_OK(gmmdet_publisher_close(&p));
+    EXPECT_OK(gmmdet_subscriber_close(&s));
+    EXPECT_OK(gmmdet_scorer_close(&sc));
+}
+
 /* ---- Threads -------------------------------------------------------------------------- */
 
 struct ports {
@@ -928,6 +963,7 @@ static int run_checks(const char *model, const char *service, const char *versio
     check_signals(idle);
     check_ports_on_idle_service(idle);
     check_ports_with_scorer(service);
+    check_wrong_kinds(idle, model);
     check_scorer(model);
     printf("contract: %d checks, %d failed\n", checks, failures);
     return failures == 0 ? 0 : 1;
