@@ -362,7 +362,7 @@ fn measure(
     for (wait, spin) in [("spin", true), ("event", false)] {
         let hs = round_trips(o, &path, &pool, &f, spin);
         let rust_p50 = q(&hs[0], 0.5);
-        for (client, h) in CLIENTS.iter().zip(&hs).filter(|(_, h)| h.len() > 0) {
+        for (client, h) in CLIENTS.iter().zip(&hs).filter(|(_, h)| !h.is_empty()) {
             let (p50, p99, p999, max) =
                 (q(h, 0.5), q(h, 0.99), q(h, 0.999), h.max() as f64 / 1000.0);
             *md += &format!("| {name} | {wait} | {client} | {p50:.1} | {p99:.1} | {p999:.1} | {max:.1} | {:+.1} |\n", p50 - rust_p50);

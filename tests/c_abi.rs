@@ -470,7 +470,7 @@ fn scores_match(name: &str, model_path: &Path, model: &Model) {
         .as_array()
         .unwrap()
         .iter()
-        .filter(|v| v == &&false)
+        .filter(|v| v.as_bool() == Some(false))
         .count();
     assert_eq!(invalid, 7, "{name}: the bad rows are there and invalid");
     let mut with_pc = None;
