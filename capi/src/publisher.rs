@@ -39,6 +39,9 @@ impl gmmdet_loan {
 }
 
 /// An open publisher. Only the owning thread reaches `state`.
+// repr(C): the magic at offset 0 in every kind of handle, so that checking a handle of another
+// kind passed here reads only that handle's first word, never past its end.
+#[repr(C)]
 #[allow(non_camel_case_types)]
 pub struct gmmdet_publisher {
     magic: AtomicU64,

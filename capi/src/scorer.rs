@@ -28,6 +28,9 @@ pub struct gmmdet_model_info {
 }
 
 /// An open scorer: any thread may use it, one at a time (`in_use`, never a lock).
+// repr(C): the magic at offset 0 in every kind of handle, so that checking a handle of another
+// kind passed here reads only that handle's first word, never past its end.
+#[repr(C)]
 #[allow(non_camel_case_types)]
 pub struct gmmdet_scorer {
     magic: AtomicU64,

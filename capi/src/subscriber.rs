@@ -53,6 +53,9 @@ pub struct gmmdet_loss_counters {
 }
 
 /// An open subscriber. Only the owning thread reaches `state`.
+// repr(C): the magic at offset 0 in every kind of handle, so that checking a handle of another
+// kind passed here reads only that handle's first word, never past its end.
+#[repr(C)]
 #[allow(non_camel_case_types)]
 pub struct gmmdet_subscriber {
     magic: AtomicU64,
