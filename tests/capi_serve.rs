@@ -340,3 +340,154 @@ fn the_copying_publish_and_a_wrong_dimension() {
     drop(c);
     serve.stop();
 }
+
+#[test]
+fn two_views_at_most_and_tokens_name_one_view_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("capi-views");
+    let serve = ServeProcess::start(&model_path, &service, &[]);
+    let c = Clients::open(&service, 3, D as u32);
+    let other = Clients::open(&service, 4, D as u32);
+    let x = rows(2, 0, &[]);
+    let labels = labels(&x, D);
+    for f in 0..3 {
+        c.send(f, &x, &labels, D);
+    }
+    let (mut v1, mut v2, mut v3, mut foreign) =
+        (empty_view(), empty_view(), empty_view(), empty_view());
+    // SAFETY: live subscribers on this thread; views are writable structs.
+    unsafe {
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v1));
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v2));
+        assert_eq!(((*v1.header).frame_id, (*v2.header).frame_id), (0, 1));
+        let s = gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v3);
+        assert_eq!(s, GMMDET_ERR_LIMIT);
+        assert!(
+            last_error().contains("2 views are held"),
+            "{}",
+            last_error()
+        );
+        // A copy of a view is released once; the other subscriber's view is refused and kept.
+        let mut copy = gmmdet_verdict_view { ..v1 };
+        ok(gmmdet_subscriber_release(c.subscriber, &mut v1));
+        assert!(v1.header.is_null() && v1.token == 0);
+        assert_eq!(
+            gmmdet_subscriber_release(c.subscriber, &mut copy),
+            GMMDET_ERR_HANDLE
+        );
+        assert!(last_error().contains("not a view held by this subscriber"));
+        ok(gmmdet_subscriber_wait(
+            other.subscriber,
+            10 * SECOND,
+            &mut foreign,
+        ));
+        let token = foreign.token;
+        assert_eq!(
+            gmmdet_subscriber_release(c.subscriber, &mut foreign),
+            GMMDET_ERR_HANDLE
+        );
+        assert_eq!(foreign.token, token, "left for its owner");
+        ok(gmmdet_subscriber_release(other.subscriber, &mut foreign));
+        // The frame that waited is still there once a view is free.
+        ok(gmmdet_subscriber_wait(c.subscriber, 10 * SECOND, &mut v3));
+        assert_eq!((*v3.header).frame_id, 2);
+        ok(gmmdet_subscriber_release(c.subscriber, &mut v3));
+        // Closing with a view held gives it back.
+        assert!(!v2.header.is_null());
+    }
+    drop(other);
+    drop(c);
+    serve.stop();
+}
+
+/// gmmdet_publisher_scorers' promise: once a scorer is subscribed to the logits, its verdict
+/// publisher is up, so the very next frame is answered. The clients open first; serve starts
+/// while the publisher waits for it.
+#[test]
+fn a_scorer_seen_on_the_logits_answers_the_next_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model_path, _) = model_with_threshold(dir.path());
+    let service = unique_service("capi-ready");
+    let name = CString::new(service.as_str()).unwrap();
+    let (mut p, mut s) = (null_mut(), null_mut());
+    // SAFETY: a valid name and writable out pointers.
+    unsafe {
+        ok(gmmdet_subscriber_open(
+            name.as_ptr(),
+            std::ptr::null(),
+            &mut s,
+        ));
+        ok(gmmdet_publisher_open(
+            name.as_ptr(),
+            9,
+            D as u32,
+            HEAD_SOFTMAX,
+            std::ptr::null(),
+            &mut p,
+        ));
+        let mut n = 7;
+        ok(gmmdet_publisher_scorers(p, &mut n));
+        assert_eq!(n, 0, "no scorer yet");
+    }
+    let starter = {
+        let (m, s) = (model_path.clone(), service.clone());
+        std::thread::spawn(move || ServeProcess::start(&m, &s, &[]))
+    };
+    // SAFETY: live handles on this thread.
+    unsafe { ok(gmmdet_publisher_wait_for_scorer(p, 30 * SECOND)) };
+    // SAFETY: as above. The longest timeout a C caller can pass ends at once when met.
+    unsafe { ok(gmmdet_publisher_wait_for_scorer(p, u64::MAX)) };
+    let x = rows(3, 5, &[]);
+    let metas = [DetectionMeta::default(); 3];
+    let mut view = empty_view();
+    // SAFETY: 3 metas and 3 x D logits; a writable view.
+    unsafe {
+        ok(gmmdet_publisher_publish(
+            p,
+            0,
+            0,
+            3,
+            metas.as_ptr(),
+            x.as_ptr(),
+            x.len(),
+            null_mut(),
+        ));
+        ok(gmmdet_subscriber_wait(s, 10 * SECOND, &mut view));
+        assert_eq!(((*view.header).frame_id, view.num_detections), (0, 3));
+        ok(gmmdet_subscriber_release(s, &mut view));
+        // The longest timeout, bounded by a watchdog that fails the run instead of hanging it.
+        ok(gmmdet_publisher_publish(
+            p,
+            1,
+            0,
+            3,
+            metas.as_ptr(),
+            x.as_ptr(),
+            x.len(),
+            null_mut(),
+        ));
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let watchdog = {
+            let done = std::sync::Arc::clone(&done);
+            std::thread::spawn(move || {
+                let t = std::time::Instant::now();
+                while !done.load(std::sync::atomic::Ordering::SeqCst) {
+                    if t.elapsed() > std::time::Duration::from_secs(60) {
+                        eprintln!("gmmdet_subscriber_wait(UINT64_MAX) hung");
+                        std::process::abort();
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+            })
+        };
+        ok(gmmdet_subscriber_wait(s, u64::MAX, &mut view));
+        done.store(true, std::sync::atomic::Ordering::SeqCst);
+        watchdog.join().unwrap();
+        assert_eq!((*view.header).frame_id, 1);
+        ok(gmmdet_subscriber_release(s, &mut view));
+        ok(gmmdet_publisher_close(&mut p));
+        ok(gmmdet_subscriber_close(&mut s));
+    }
+    starter.join().unwrap().stop();
+}
