@@ -12,6 +12,7 @@
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
+#include <limits>
 #include <string>
 #include <thread>
 #include <type_traits>
@@ -127,6 +128,14 @@ void publisher_checks(const std::string &service) {
         p.publish(1, 0, metas, gmmdet::Span<const float>(logits.data(), 13));
     });
     p.publish(1, 0, metas, logits);
+    {
+        gmmdet::Publisher other(service, 2, 7, gmmdet::Head::softmax);
+        gmmdet::Loan foreign = other.loan(1);
+        expect_error(GMMDET_ERR_HANDLE, "send", [&] { p.send(std::move(foreign), 5, 0); });
+        gmmdet::Loan x = other.loan(1), y = other.loan(1);
+        expect(static_cast<bool>(x) && static_cast<bool>(y),
+               "a loan refused by another publisher went back to its own");
+    }
     gmmdet_status other = GMMDET_OK;
     std::thread([&] {
         try {
@@ -139,6 +148,7 @@ void publisher_checks(const std::string &service) {
     gmmdet::Publisher q(std::move(p));
     expect(q.scorers() == 0, "a moved publisher works");
     expect_error(GMMDET_ERR_NULL, "gmmdet_publisher_scorers", [&] { (void)p.scorers(); });
+    expect_error(GMMDET_ERR_NULL, "send", [&] { p.send(q.loan(1), 9, 0); });
     q.close();
     expect_error(GMMDET_ERR_NULL, "gmmdet_publisher_loan", [&] { q.loan(1); });
 }
@@ -162,7 +172,9 @@ void interruption_check(gmmdet::Subscriber &s) {
     });
     bool interrupted = false;
     try {
-        (void)s.wait(5s);
+        // hours::max() saturates (no overflow into a negative or tiny timeout): only the
+        // signal can end this wait.
+        (void)s.wait(std::chrono::hours::max());
     } catch (const gmmdet::Interrupted &) {
         interrupted = true;
     }
@@ -175,6 +187,11 @@ void subscriber_checks(const std::string &service) {
     gmmdet::Subscriber s(service);
     expect(!s.wait(0ns).has_value() && !s.wait(10ms).has_value(), "nothing arrives");
     expect_error(GMMDET_ERR_ARGUMENT, "wait", [&] { (void)s.wait(-1ms); });
+    expect_error(GMMDET_ERR_ARGUMENT, "wait", [&] {
+        (void)s.wait(std::chrono::duration<double>(std::numeric_limits<double>::quiet_NaN()));
+    });
+    expect(!s.wait(std::chrono::duration<double, std::milli>(2.5)).has_value(),
+           "a fractional timeout");
     const gmmdet::LossCounters c = s.counters();
     expect(c.lost_frames == 0 && c.lost_batches == 0 && s.scorers() == 0, "nothing counted");
     interruption_check(s);
