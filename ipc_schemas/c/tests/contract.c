@@ -285,8 +285,12 @@ static void check_loan_tokens(gmmdet_publisher *p, gmmdet_publisher *other) {
     copy = a;
     EXPECT_OK(gmmdet_publisher_send(p, &a, 10, 0, NULL));
     CHECK(memcmp(&a, &zero, sizeof a) == 0);
+    /* A token that names no loan of this publisher leaves *loan as it was: there is no loan to
+     * consume, and it may be another publisher's, still live. */
+    foreign_copy = copy;
     EXPECT(gmmdet_publisher_send(p, &copy, 11, 0, NULL), GMMDET_ERR_HANDLE, "loan");
-    CHECK(memcmp(&copy, &zero, sizeof copy) == 0);
+    CHECK(memcmp(&copy, &foreign_copy, sizeof copy) == 0);
+    EXPECT(gmmdet_publisher_discard(p, &copy), GMMDET_ERR_HANDLE, "loan");
     EXPECT(gmmdet_publisher_send(p, &a, 11, 0, NULL), GMMDET_ERR_HANDLE, "loan");
     copy = b;
     EXPECT_OK(gmmdet_publisher_discard(p, &b));
@@ -298,9 +302,10 @@ static void check_loan_tokens(gmmdet_publisher *p, gmmdet_publisher *other) {
     EXPECT_OK(gmmdet_publisher_loan(other, 1, &foreign));
     foreign_copy = foreign;
     EXPECT(gmmdet_publisher_send(p, &foreign, 12, 0, NULL), GMMDET_ERR_HANDLE, "loan");
-    foreign = foreign_copy;
+    CHECK(memcmp(&foreign, &foreign_copy, sizeof foreign) == 0);
     EXPECT(gmmdet_publisher_discard(p, &foreign), GMMDET_ERR_HANDLE, "loan");
-    EXPECT_OK(gmmdet_publisher_discard(other, &foreign_copy));
+    EXPECT_OK(gmmdet_publisher_send(other, &foreign, 12, 0, NULL));
+    CHECK(memcmp(&foreign, &zero, sizeof foreign) == 0);
     /* A made-up token, with pointers that look plausible. */
     EXPECT_OK(gmmdet_publisher_loan(p, 1, &a));
     copy = a;
