@@ -112,7 +112,9 @@ fn run(wrapper: &[&str], exe: &Path, args: &[&str]) -> Output {
     let mut c = Command::new(cmd);
     c.args(rest);
     if !wrapper.is_empty() {
-        c.arg(exe);
+        // The wrapper is valgrind, which runs one thread at a time: contract.c then skips only
+        // its check that two threads' calls overlapped.
+        c.arg(exe).env("CONTRACT_THREADS_SERIALISED", "1");
     }
     c.args(args)
         .env("LD_LIBRARY_PATH", libdir())

@@ -219,6 +219,7 @@ fn abi_rust_lines() -> BTreeSet<String> {
         gmmdet_abi_version()
     ));
     l.insert(format!("max_detections {MAX_DETECTIONS}"));
+    l.insert(format!("max_logit_dim {}", gmmdet_c::MAX_LOGIT_DIM));
     l
 }
 
@@ -250,6 +251,7 @@ int main(void) {
     printf("status_type %zu\n", sizeof(gmmdet_status));
     printf("abi %u %u %u\n", GMMDET_ABI_VERSION_MAJOR, GMMDET_ABI_VERSION_MINOR, GMMDET_ABI_VERSION);
     printf("max_detections %u\n", GMMDET_MAX_DETECTIONS);
+    printf("max_logit_dim %u\n", GMMDET_MAX_LOGIT_DIM);
     return 0;
 }
 "#;

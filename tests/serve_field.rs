@@ -325,7 +325,13 @@ struct Tally {
 #[test]
 fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
     let service = unique_service("balance");
-    let mut serve = ServeProcess::start(&model(), &service, &[]);
+    // Deep queues: a batch dropped from a full queue is counted by the next frame of its
+    // detector, except the last frames before detector 2's restart (SCHEMA.md: a gap just
+    // before a restart to a lower id is one no subscriber can count). On a loaded machine a
+    // 16-deep queue overflowed at that moment now and then; what this test measures is the
+    // scorer's downtime, counted by detector 1's gaps.
+    let deep = ["--buffer", "256"];
+    let mut serve = ServeProcess::start(&model(), &service, &deep);
     let stop = Arc::new(AtomicBool::new(false));
     let tallies: Vec<Arc<Tally>> = (0..3).map(|_| Arc::default()).collect();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -335,7 +341,11 @@ fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
             let (t, stop, service, ready) =
                 (t.clone(), stop.clone(), service.clone(), ready_tx.clone());
             std::thread::spawn(move || {
-                let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+                let qos = Qos {
+                    buffer: 256,
+                    ..Qos::default()
+                };
+                let mut sub = VerdictSubscriber::new(&service, qos).unwrap();
                 ready.send(()).unwrap();
                 while !stop.load(Ordering::Relaxed) {
                     if sub.wait(Duration::from_millis(20)).unwrap().is_some() {
@@ -367,7 +377,7 @@ fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
         signal(&serve.child, Signal::KILL);
         serve.child.wait().unwrap();
         std::thread::sleep(Duration::from_millis(100)); // frames published to no scorer
-        serve = ServeProcess::start(&model(), &service, &[]);
+        serve = ServeProcess::start(&model(), &service, &deep);
         if round == 0 {
             let before = received();
             assert!(wait_until(20.0, || received() > before + 500));

@@ -8,11 +8,12 @@ use gmmdet::model::Head;
 
 use crate::status::Error;
 
-/// The largest logit dimension a publisher may state: above any detector's class count (LVIS's
-/// 1203 classes and background fit three times over), and low enough that the largest frame
-/// (GMMDET_MAX_DETECTIONS rows) stays near a gibibyte of shared memory. A larger one would let a
-/// loan map a sample bigger than /dev/shm can back, and writing it would end the host with SIGBUS.
-pub const MAX_LOGIT_DIM: u32 = 1 << 12;
+/// The largest logit dimension a publisher may state (`GMMDET_MAX_LOGIT_DIM`): the scorer
+/// kernel's own limit, so nothing is published that no model could score. It also keeps the
+/// largest frame (GMMDET_MAX_DETECTIONS rows) near a gibibyte of shared memory: a larger one
+/// could loan a sample bigger than /dev/shm can back, and writing it would end the host with
+/// SIGBUS.
+pub const MAX_LOGIT_DIM: u32 = gmmdet::kernel::MAX_DIM as u32;
 
 /// A required output: non-NULL and aligned.
 ///

@@ -53,6 +53,10 @@ extern "C" {
 #define GMMDET_ABI_COMPATIBLE(lib) \
     (((lib) >> 16) == GMMDET_ABI_VERSION_MAJOR && ((lib) & 0xffffu) + 1u > GMMDET_ABI_VERSION_MINOR)
 
+/* Largest logit dimension a publisher or scorer takes: the scorer kernel's limit (it also
+ * bounds the shared memory of the largest frame). */
+#define GMMDET_MAX_LOGIT_DIM 4096u
+
 typedef int32_t gmmdet_status;
 
 #define GMMDET_OK 0
@@ -119,8 +123,8 @@ typedef struct gmmdet_loan {
 } gmmdet_loan;
 
 /* Opens (or creates) NAME/logits for detector `detector_id`, whose logits have `logit_dim`
- * values per detection from `head` (GMMDET_HEAD_SOFTMAX or GMMDET_HEAD_SIGMOID). `qos` may be
- * NULL for the defaults. */
+ * values per detection (1..=GMMDET_MAX_LOGIT_DIM) from `head` (GMMDET_HEAD_SOFTMAX or
+ * GMMDET_HEAD_SIGMOID). `qos` may be NULL for the defaults. */
 gmmdet_status gmmdet_publisher_open(const char *service, uint64_t detector_id, uint32_t logit_dim,
                                     uint32_t head, const gmmdet_qos *qos,
                                     gmmdet_publisher **out);
@@ -131,13 +135,15 @@ gmmdet_status gmmdet_publisher_loan(gmmdet_publisher *publisher, uint32_t num_de
                                     gmmdet_loan *out);
 
 /* Sends a loan with its header (schema version, head, ids, publish time) and notifies the
- * scorer. `subscribers`, if not NULL, receives how many subscribers the batch reached. The loan
- * is consumed whatever the outcome, and *loan is zeroed. */
+ * scorer. `subscribers`, if not NULL, receives how many subscribers the batch reached. A loan of
+ * this publisher is consumed whatever the outcome, and *loan is zeroed. A token that names none
+ * of this publisher's loans (stale, copied, or another publisher's, still live there) is
+ * GMMDET_ERR_HANDLE and leaves *loan as it was; so does a NULL or wrong-thread publisher. */
 gmmdet_status gmmdet_publisher_send(gmmdet_publisher *publisher, gmmdet_loan *loan,
                                     uint64_t frame_id, uint64_t capture_ns,
                                     uint32_t *subscribers);
 
-/* Returns an unsent loan; *loan is zeroed. */
+/* Returns an unsent loan; *loan is zeroed (tokens as in gmmdet_publisher_send). */
 gmmdet_status gmmdet_publisher_discard(gmmdet_publisher *publisher, gmmdet_loan *loan);
 
 /* Copies a frame from caller buffers (one copy, into shared memory), then sends it: `metas`

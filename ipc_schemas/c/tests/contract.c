@@ -837,11 +837,20 @@ static int stopped(struct shared_scorer *sh, int set) {
     return stop;
 }
 
-/* Scores the largest frame until either thread finds the scorer busy (at most 40 times). */
+static double seconds_now(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+/* Scores the largest frame until either thread finds the scorer busy, for at most 20 s: on two
+ * cores the calls overlap within a few; bounded by time, not by a count, so a loaded machine
+ * only takes longer. */
 static void *score_concurrently(struct shared_scorer *sh, int me) {
-    int i;
+    double end;
     pthread_barrier_wait(&sh->start);
-    for (i = 0; i < 40 && !stopped(sh, 0); i++) {
+    end = seconds_now() + 20.0;
+    while (!stopped(sh, 0) && seconds_now() < end) {
         gmmdet_status st = gmmdet_scorer_score(sh->scorer, sh->big->logits, BIG, DIM, NULL,
                                                sh->big->records[me], BIG, NULL, 0);
         if (st == GMMDET_OK) {
@@ -883,7 +892,10 @@ static void check_scorer_threads(gmmdet_scorer *s, const struct big_frame *big) 
     pthread_mutex_destroy(&sh.lock);
     CHECK(sh.other[0] == 0 && sh.other[1] == 0);
     CHECK(sh.ok[0] + sh.ok[1] > 0);
-    CHECK(sh.busy[0] + sh.busy[1] > 0);
+    /* valgrind runs one thread at a time, so there the calls need not overlap: it checks the
+     * memory of two threads sharing a scorer, the plain run checks that one is refused. */
+    if (getenv("CONTRACT_THREADS_SERIALISED") == NULL)
+        CHECK(sh.busy[0] + sh.busy[1] > 0);
     for (i = 0; i < 2; i++)
         if (sh.busy[i])
             expect_true(__LINE__, "a busy scorer's message names the thread rule",
