@@ -33,16 +33,19 @@ pub(crate) unsafe fn live<'a, T: Handle>(p: *const T, arg: &'static str) -> Resu
             T::KIND
         )));
     }
-    // SAFETY: non-NULL and aligned; the caller promises it is readable. Only the magic, an
-    // atomic, is read before the handle is trusted.
-    let h = unsafe { &*p };
-    if h.magic().load(Ordering::Acquire) != T::MAGIC {
+    // SAFETY: non-NULL and aligned (a T's alignment is at least an AtomicU64's, which every
+    // handle holds); the caller promises its first word is readable. Every handle is repr(C)
+    // with its magic at offset 0, so only that word is read, as an atomic, before `p` is
+    // trusted to point at a whole T (it may point at a smaller handle of another kind).
+    let magic = unsafe { &*p.cast::<AtomicU64>() }.load(Ordering::Acquire);
+    if magic != T::MAGIC {
         return Err(Error::Handle(format!(
             "{arg} ({p:p}) is not a live {} handle (closed, or another kind)",
             T::KIND
         )));
     }
-    Ok(h)
+    // SAFETY: its magic says `p` is a live T made by `into_raw`.
+    Ok(unsafe { &*p })
 }
 
 /// Boxes a new handle for the caller.

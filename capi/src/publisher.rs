@@ -203,9 +203,11 @@ pub unsafe extern "C" fn gmmdet_publisher_send(
         let st = unsafe { live(publisher) }?;
         // SAFETY: as this function's contract.
         let loan = unsafe { args::out(loan, "loan") }?;
+        // The loan first: once it names one of this publisher's loans, it is consumed whatever
+        // fails next (gmmdet.h).
+        let frame = take_loan(st, loan)?;
         // SAFETY: as this function's contract.
         let subscribers = unsafe { args::out_opt(subscribers, "subscribers") }?;
-        let frame = take_loan(st, loan)?;
         let heard = st.port.send(frame, frame_id, capture_ns)?;
         if let Some(s) = subscribers {
             *s = u32::try_from(heard).unwrap_or(u32::MAX);

@@ -40,6 +40,12 @@ pub struct gmmdet_scorer {
     scorer: UnsafeCell<Scorer>,
 }
 
+// The header lets a scorer move between threads, so what it holds must be Send.
+const _: () = {
+    const fn send<T: Send>() {}
+    send::<Scorer>();
+};
+
 impl Handle for gmmdet_scorer {
     const MAGIC: u64 = u64::from_le_bytes(*b"gmmdSCR1");
     const KIND: &'static str = "scorer";

@@ -369,6 +369,16 @@ fn loans_tokens_and_the_two_loan_limit() {
         // One slot is free again: a loan and the copying publish both work.
         ok(gmmdet_publisher_loan(a, 3, &mut l3));
         ok(gmmdet_publisher_discard(a, &mut l3));
+        // A send that fails after naming one of the publisher's loans still consumes it.
+        ok(gmmdet_publisher_loan(a, 3, &mut l3));
+        let mut word = [0u32; 2];
+        let misaligned = (word.as_mut_ptr() as *mut u8).add(1) as *mut u32;
+        expect(
+            gmmdet_publisher_send(a, &mut l3, 4, 0, misaligned),
+            GMMDET_ERR_ARGUMENT,
+            &["subscribers", "misaligned"],
+        );
+        assert_eq!(l3.token, 0, "the loan was consumed and zeroed");
         ok(gmmdet_publisher_send(a, &mut l2, 3, 0, null_mut()));
         // Closing with a loan outstanding gives it back.
         ok(gmmdet_publisher_loan(a, 1, &mut l3));

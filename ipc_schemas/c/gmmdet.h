@@ -16,10 +16,13 @@
  * Threads. iceoryx2 ports may not move between threads: a publisher or subscriber is bound to
  * the thread that opened it, and every call from another thread returns GMMDET_ERR_THREAD. A
  * scorer may move between threads but not be used by two at once (GMMDET_ERR_THREAD); give
- * each thread its own. gmmdet_last_error() is per thread.
+ * each thread its own. gmmdet_last_error() is per thread. A close must not run at the same
+ * time as any other call on the same handle (from any thread): the thread checks read the
+ * handle, which the close frees.
  *
  * Signals. The library installs no signal handler: SIGINT, SIGTERM and the rest stay the host's.
- * A wait cut short by a signal returns GMMDET_INTERRUPTED, so the host can look at its own flags.
+ * A gmmdet_subscriber_wait cut short by a signal returns GMMDET_INTERRUPTED, so the host can look
+ * at its own flags (gmmdet_publisher_wait_for_scorer sleeps on through signals).
  *
  * Closing. gmmdet_*_close(&handle) frees the handle and sets it to NULL, so a closed handle
  * passed again is GMMDET_ERR_NULL; closing NULL is GMMDET_OK. Do not keep copies of a handle
@@ -66,11 +69,13 @@ typedef int32_t gmmdet_status;
 #define GMMDET_INTERRUPTED 2
 /* A required pointer is NULL (a closed handle is NULL). */
 #define GMMDET_ERR_NULL (-1)
-/* A value is out of range: a head, a logit dimension, a detection count, a service name. */
+/* A value is out of range: a head, a logit dimension (or one that is not the model's), a
+ * detection count, a service name, a QoS value; or a misaligned or overlapping buffer. */
 #define GMMDET_ERR_ARGUMENT (-2)
 /* A buffer's length does not match what the call needs. */
 #define GMMDET_ERR_SIZE (-3)
-/* Not a live handle of this kind, or a loan or view that is not (or no longer) this handle's. */
+/* Not a live handle of this kind (closed, another kind, misaligned), or a loan or view that is
+ * not (or no longer) this handle's. */
 #define GMMDET_ERR_HANDLE (-4)
 /* A publisher or subscriber used from another thread than its own; a scorer used by two. */
 #define GMMDET_ERR_THREAD (-5)
@@ -148,7 +153,8 @@ gmmdet_status gmmdet_publisher_discard(gmmdet_publisher *publisher, gmmdet_loan 
 
 /* Copies a frame from caller buffers (one copy, into shared memory), then sends it: `metas`
  * holds num_detections records and `logits` holds `logits_len` floats, which must be
- * num_detections x logit_dim. Either pointer may be NULL when num_detections is 0. */
+ * num_detections x logit_dim. Either pointer may be NULL when num_detections is 0. It loans a
+ * sample itself, so it is GMMDET_ERR_LIMIT while two loans are outstanding. */
 gmmdet_status gmmdet_publisher_publish(gmmdet_publisher *publisher, uint64_t frame_id,
                                        uint64_t capture_ns, uint32_t num_detections,
                                        const gmmdet_detection_meta *metas, const float *logits,
@@ -201,7 +207,9 @@ gmmdet_status gmmdet_subscriber_open(const char *service, const gmmdet_qos *qos,
 gmmdet_status gmmdet_subscriber_wait(gmmdet_subscriber *subscriber, uint64_t timeout_ns,
                                      gmmdet_verdict_view *out);
 
-/* Gives a view's sample back; *view is zeroed. */
+/* Gives a view's sample back; *view is zeroed. A token that names none of this subscriber's
+ * views (released, copied, or another subscriber's) is GMMDET_ERR_HANDLE and leaves *view as it
+ * was. */
 gmmdet_status gmmdet_subscriber_release(gmmdet_subscriber *subscriber, gmmdet_verdict_view *view);
 
 gmmdet_status gmmdet_subscriber_counters(const gmmdet_subscriber *subscriber,

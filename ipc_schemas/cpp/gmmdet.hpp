@@ -17,20 +17,25 @@
 // GMMDET_INTERRUPTED (a signal the host handles arrived during Subscriber::wait) throws
 // gmmdet::Interrupted, which is deliberately not an Error, so a `catch (const gmmdet::Error&)`
 // does not swallow it; catch it to look at your signal flags and wait again.
-// Destructors never throw: a failed discard, release or close there is ignored (the handle
-// is gone either way).
+// Destructors never throw: a failed discard, release or close there is ignored. A close
+// refused with GMMDET_ERR_THREAD (a Publisher or Subscriber destroyed on another thread than
+// its own, a Scorer destroyed while another thread scores) leaves the handle open: it leaks.
+// Destroy each on its own thread.
 //
 // Lifetimes and threads (as gmmdet.h states them): a Publisher or Subscriber belongs to the
 // thread that opened it, and so do its Loans and Batches; a Loan or Batch must not outlive
-// the handle it came from (like an iterator and its container). A Scorer may move between
-// threads but must not be used by two at once. The views a Loan or Batch hands out are valid
-// while it is alive and not sent or released.
+// the handle it came from (like an iterator and its container): closing, destroying or
+// move-assigning over a Publisher or Subscriber while one of its Loans or Batches is alive is
+// undefined behaviour, since that Loan's or Batch's destructor then reaches a freed handle.
+// A Scorer may move between threads but must not be used by two at once. The views a Loan or
+// Batch hands out are valid while it is alive and not sent or released.
 //
 // Versions: every handle's constructor checks that the library loaded at run time serves
 // this header (GMMDET_ABI_COMPATIBLE) and throws Error otherwise.
 //
-// Hot paths (loan, write, send, wait, release, score) allocate nothing; only the
-// constructors and errors allocate.
+// Hot paths (loan, write, send, wait, release, score) allocate nothing of their own (iceoryx2
+// 0.10 itself allocates once per loan, tests/capi_no_alloc.rs); constructors and thrown
+// exceptions (an error, or Interrupted on a signal) allocate.
 #ifndef GMMDET_HPP
 #define GMMDET_HPP
 

@@ -197,15 +197,6 @@ impl Server {
             .notifier_builder()
             .create()
             .map_err(iox("creating the verdict notifier"))?;
-        // The logit subscriber comes last, after the verdict publisher and its notifier: a
-        // detector that sees a subscriber on NAME/logits (`DetectorPublisher::scorers`, the C
-        // ABI's gmmdet_publisher_scorers) may rely on verdicts being published for what it
-        // sends from then on.
-        let subscriber = logits
-            .subscriber_builder()
-            .buffer_size(opts.qos.buffer)
-            .create()
-            .map_err(iox("creating the logit subscriber"))?;
         let listener = match opts.wait {
             WaitMode::Event => Some(
                 logit_events
@@ -215,6 +206,15 @@ impl Server {
             ),
             WaitMode::Spin => None,
         };
+        // The logit subscriber comes last, after the verdict publisher, its notifier and the
+        // logit listener: a detector that sees a subscriber on NAME/logits
+        // (`DetectorPublisher::scorers`, the C ABI's gmmdet_publisher_scorers) may rely on
+        // verdicts being published, without delay, for what it sends from then on.
+        let subscriber = logits
+            .subscriber_builder()
+            .buffer_size(opts.qos.buffer)
+            .create()
+            .map_err(iox("creating the logit subscriber"))?;
         let mut batches =
             BatchScorer::new(model, opts.per_class).map_err(|e| IpcError::Frame(e.to_string()))?;
         if let Some(min) = opts.second_core_from {
