@@ -259,31 +259,42 @@ fn client_run(
     }
 }
 
-/// Every client, `rounds` times in turn, against one `serve` in the given wait mode.
+/// Every client's round trips and its p50 per round: `rounds` turns against one `serve` in
+/// the given wait mode. Rust and C++ swap places every round, so a drift of the machine within a
+/// round does not favour one of them; a round's C++ - Rust p50 is a paired difference.
 fn round_trips(
     o: &Options,
     model: &Path,
     pool: &Path,
     f: &Frames,
     spin: bool,
-) -> Vec<Histogram<u64>> {
+) -> (Vec<Histogram<u64>>, Vec<Vec<f64>>) {
     let service = format!("gmmdet-cbench-{}-{}", std::process::id(), monotonic_ns());
     let extra: &[&str] = if spin { &["--wait", "spin"] } else { &[] };
     let serve = start_serve(model, &service, extra);
     let mut hs: Vec<Histogram<u64>> = CLIENTS.iter().map(|_| hist()).collect();
+    let mut p50s = Vec::with_capacity(o.rounds);
     for round in 0..o.rounds {
-        for (c, h) in CLIENTS.iter().zip(&mut hs) {
+        let order: [usize; 3] = if round % 2 == 0 { [0, 1, 2] } else { [1, 0, 2] };
+        let mut p50 = vec![f64::NAN; CLIENTS.len()];
+        for c in order {
             eprintln!(
-                "round trip, {} wait, round {round}: {c}",
-                if spin { "spin" } else { "event" }
+                "round trip, {} wait, round {round}: {}",
+                if spin { "spin" } else { "event" },
+                CLIENTS[c]
             );
-            for ns in client_run(o, c, &service, pool, f, spin).unwrap_or_default() {
-                h.saturating_record(ns);
+            let ns = client_run(o, CLIENTS[c], &service, pool, f, spin).unwrap_or_default();
+            if !ns.is_empty() {
+                p50[c] = median_us(ns.iter().copied());
+            }
+            for v in ns {
+                hs[c].saturating_record(v);
             }
         }
+        p50s.push(p50);
     }
     stop(serve);
-    hs
+    (hs, p50s)
 }
 
 fn median_us(ns: impl IntoIterator<Item = u64>) -> f64 {
@@ -360,13 +371,23 @@ fn measure(
     write_pool(&pool, &f);
     let mut rows = Vec::new();
     for (wait, spin) in [("spin", true), ("event", false)] {
-        let hs = round_trips(o, &path, &pool, &f, spin);
+        let (hs, p50s) = round_trips(o, &path, &pool, &f, spin);
         let rust_p50 = q(&hs[0], 0.5);
-        for (client, h) in CLIENTS.iter().zip(&hs).filter(|(_, h)| !h.is_empty()) {
+        for (c, (client, h)) in CLIENTS.iter().zip(&hs).enumerate() {
+            if h.is_empty() {
+                continue;
+            }
             let (p50, p99, p999, max) =
                 (q(h, 0.5), q(h, 0.99), q(h, 0.999), h.max() as f64 / 1000.0);
-            *md += &format!("| {name} | {wait} | {client} | {p50:.1} | {p99:.1} | {p999:.1} | {max:.1} | {:+.1} |\n", p50 - rust_p50);
-            rows.push(json!({"model": name, "wait": wait, "client": client, "p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": max, "p50_minus_rust_us": p50 - rust_p50, "frames": h.len()}));
+            let paired: Vec<f64> = p50s.iter().map(|r| r[c] - r[0]).collect();
+            let (lo, hi) = paired
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| {
+                    (lo.min(*d), hi.max(*d))
+                });
+            let paired_median = median(paired.clone());
+            *md += &format!("| {name} | {wait} | {client} | {p50:.1} | {p99:.1} | {p999:.1} | {max:.1} | {:+.1} | {paired_median:+.1} ({lo:+.1} .. {hi:+.1}) |\n", p50 - rust_p50);
+            rows.push(json!({"model": name, "wait": wait, "client": client, "p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": max, "p50_minus_rust_us": p50 - rust_p50, "paired_round_p50_minus_rust_us": paired, "paired_median_us": paired_median, "frames": h.len()}));
         }
     }
     let k = kernels(o, &model, &path, &pool, &f);
@@ -404,7 +425,7 @@ fn main() {
     let o = options();
     let dir = tempfile::tempdir().expect("temp dir");
     let mut md = format!(
-        "{} frames of {BATCH} detections per client and wait mode ({} rounds of {} after {WARMUP} warm-up frames each; clients take turns against one `gmmdet serve`); kernel: {} calls per round after {KERNEL_WARMUP}, {} rounds alternating.\n\n| model | wait | client | p50 us | p99 us | p99.9 us | max us | p50 - Rust p50 us |\n|---|---|---|---|---|---|---|---|\n",
+        "{} frames of {BATCH} detections per client and wait mode ({} rounds of {} after {WARMUP} warm-up frames each; clients take turns against one `gmmdet serve`, Rust and C++ swapping places every round); kernel: {} calls per round after {KERNEL_WARMUP}, {} rounds alternating.\n\n| model | wait | client | p50 us | p99 us | p99.9 us | max us | p50 - Rust p50 us | per round: p50 - Rust p50, median (range) us |\n|---|---|---|---|---|---|---|---|---|\n",
         o.frames * o.rounds as u64, o.rounds, o.frames, o.calls, o.rounds.max(1) * 2
     );
     let results: Vec<serde_json::Value> = [("VOC-sized k=5", 15), ("COCO-sized k=5", 50)]

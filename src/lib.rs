@@ -5,6 +5,7 @@ pub mod fit;
 pub mod gmm;
 pub mod ipc;
 pub mod kernel;
+pub mod metrics;
 pub mod model;
 pub mod output;
 pub mod scorer;

@@ -10,6 +10,9 @@ fn main() -> ExitCode {
     cli::init_logging(args.verbose);
     match cli::run(args) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<cli::ExitWith>().is_some() => {
+            ExitCode::from(e.downcast_ref::<cli::ExitWith>().map_or(1, |x| x.0))
+        }
         Err(e) => {
             // One line: the cause chain joined by ": ".
             eprintln!("error: {e:#}");

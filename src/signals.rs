@@ -7,9 +7,9 @@
 //! sticky flags, chained in front of iceoryx2's handler, and a loop that wakes up asks
 //! [`Signals::stop_requested`] instead of treating every wake-up as a stop.
 //!
-//! SIGHUP is reserved for reloading the model; a service that calls [`Signals::catch_hangup`]
-//! logs and ignores it until reloading exists, so a closed terminal or a supervisor's reload
-//! does not end it. Library clients leave SIGHUP to the application.
+//! SIGHUP reloads the model: `gmmdet serve` calls [`Signals::catch_hangup`], and its control
+//! thread takes the flag and re-reads the model file, so a closed terminal or a supervisor's
+//! reload never ends it. Library clients leave SIGHUP to the application.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};

@@ -724,34 +724,11 @@ fn valgrind(exe: &Path) -> Command {
 
 /// `gmmdet serve --per-class`, with GMMDET_ISA when given (ServeProcess::start without it).
 fn serve_with_isa(model: &Path, service: &str, isa: Option<String>) -> ServeProcess {
-    use std::io::BufRead;
-    let Some(isa) = isa else {
-        return ServeProcess::start(model, service, &["--per-class"]);
-    };
-    let stderr_path = std::env::temp_dir().join(format!("{service}.stderr"));
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["serve", "--per-class", "--service", service, "--model"])
-        .arg(model)
-        .env("GMMDET_ISA", isa)
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&stderr_path).unwrap())
-        .spawn()
-        .unwrap();
-    let out = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
+    match isa {
+        Some(isa) => {
+            ServeProcess::start_with_env(model, service, &["--per-class"], &[("GMMDET_ISA", &isa)])
         }
-    });
-    let first = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("serve printed nothing");
-    assert!(first.starts_with("ready:"), "{first}");
-    ServeProcess {
-        child,
-        stdout: rx,
-        stderr_path,
+        None => ServeProcess::start(model, service, &["--per-class"]),
     }
 }
 

@@ -40,6 +40,7 @@ fn in_process(
 ) -> (Server, VerdictSubscriber, DetectorPublisher) {
     let opts = ServeOptions {
         service: service.to_string(),
+        model_path: sklearn_fixtures().join("sk_k5.safetensors"),
         wait: WaitMode::Spin,
         per_class,
         qos: Qos::default(),

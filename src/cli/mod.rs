@@ -9,6 +9,7 @@ macro_rules! out {
 
 mod associate;
 mod calibrate;
+mod control;
 mod dataset;
 mod demo;
 mod detector;
@@ -58,6 +59,10 @@ enum Command {
     Eval(eval::Args),
     /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
     Serve(serve::Args),
+    /// Whether a scorer serves a service: pid, model, uptime, totals, latency (exit 3: none).
+    Status(control::StatusArgs),
+    /// Switch a running scorer to a new model (or re-read its own) between two batches.
+    Reload(control::ReloadArgs),
     /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
     Demo(demo::Args),
     /// Publish synthetic detector frames (for tests, benchmarks, and trying `serve`).
@@ -75,10 +80,18 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Status(a) => control::status(a),
+        Command::Reload(a) => control::reload(a),
         Command::Demo(a) => demo::run(a),
         Command::SyntheticDetector(a) => detector::run(a),
     }
 }
+
+/// A command's own exit code, with its message already printed (`status`: 3 when no scorer
+/// answers).
+#[derive(Debug, thiserror::Error)]
+#[error("exit code {0}")]
+pub struct ExitWith(pub u8);
 
 pub fn init_logging(verbose: u8) {
     let default = match verbose {

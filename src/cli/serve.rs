@@ -6,6 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use gmmdet::ipc::schema::MAX_DETECTIONS;
 use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
+use gmmdet::metrics::MetricsServer;
 use gmmdet::signals::Signals;
 use gmmdet::Model;
 
@@ -79,6 +80,11 @@ pub struct Args {
     /// of refusing to start).
     #[arg(long)]
     pub standby: bool,
+    /// Serve Prometheus metrics on http://ADDR:PORT/metrics (off by default; a port of 0 picks
+    /// a free one, printed in the ready line). Listen on 127.0.0.1 unless a scraper elsewhere
+    /// needs it.
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub metrics: Option<String>,
     #[command(flatten)]
     pub qos: QosArgs,
 }
@@ -95,6 +101,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let opts = ServeOptions {
         service: a.service.clone(),
+        model_path: std::path::absolute(&a.model).unwrap_or_else(|_| a.model.clone()),
         wait: match a.wait {
             WaitArg::Event => WaitMode::Event,
             WaitArg::Spin => WaitMode::Spin,
@@ -113,9 +120,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         server
     };
     let mut server = server;
+    let metrics = a
+        .metrics
+        .as_deref()
+        .map(|addr| MetricsServer::start(addr, server.live(), &a.service))
+        .transpose()?;
+    let metrics_line = metrics.as_ref().map_or(String::new(), |m| {
+        format!(", metrics on http://{}/metrics", m.addr())
+    });
     // Tests and scripts wait for this line.
     say(&format!(
-        "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?})",
+        "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?}){metrics_line}",
         a.model.display(),
         model.dim(),
         model.num_classes(),

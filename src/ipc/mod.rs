@@ -2,13 +2,16 @@
 //!
 //! For a service NAME there are two publish-subscribe services, `NAME/logits` and
 //! `NAME/verdicts`, each paired with an event service of the same name that publishers notify
-//! after sending, so readers can sleep in a WaitSet instead of polling.
+//! after sending, so readers can sleep in a WaitSet instead of polling. A third,
+//! request-response service `NAME/control` answers status and reload requests ([`control`]).
 
 pub mod batch;
 mod clients;
+pub mod control;
 pub mod detectors;
 pub mod domain;
 mod exclusive;
+pub mod live;
 pub mod qos;
 pub mod schema;
 mod serve;
@@ -17,10 +20,12 @@ pub use batch::{BatchCounts, BatchPlan, BatchScorer};
 pub use clients::{
     DetectorPublisher, Frame, LoanedFrame, Received, SignalPolicy, VerdictBatch, VerdictSubscriber,
 };
+pub use control::{ReloadReply, Status};
 pub use domain::Domain;
 pub use exclusive::ScorerLock;
+pub use live::{LiveStats, ModelRecipe, ReloadError, ServeTotals};
 pub use qos::Qos;
-pub use serve::{ServeOptions, ServeTotals, Server, WaitMode};
+pub use serve::{ServeOptions, Server, WaitMode};
 
 use iceoryx2::prelude::*;
 
@@ -49,6 +54,10 @@ pub enum IpcError {
     Domain(String),
     #[error("quality of service: {0}")]
     Qos(String),
+    #[error("control service: {0}")]
+    Control(String),
+    #[error("no scorer has opened the control service")]
+    ControlMissing,
     #[error(transparent)]
     Signals(#[from] crate::signals::SignalError),
 }

@@ -6,7 +6,8 @@
 //! and every verdict carries a sequence number so the subscriber counts what it lost.
 
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 
 use super::schema::{LogitBatchHeader, VerdictBatchHeader, Word};
 use super::{iox_with, service_name, IpcError};
@@ -77,6 +78,12 @@ pub(crate) type LogitService =
 pub(crate) type VerdictService =
     publish_subscribe::PortFactory<ipc::Service, [Word], VerdictBatchHeader>;
 pub(crate) type EventService = event::PortFactory<ipc::Service>;
+pub(crate) type ControlService = request_response::PortFactory<ipc::Service, [u8], (), [u8], ()>;
+
+/// Control clients (`gmmdet status`, `gmmdet reload`, monitors) at once, and servers: a scorer,
+/// and one that replaces it before the old one's port is gone.
+const CONTROL_CLIENTS: usize = 16;
+const CONTROL_SERVERS: usize = 2;
 
 impl Qos {
     pub(crate) fn logits(
@@ -108,6 +115,52 @@ impl Qos {
             self,
         )
     }
+}
+
+impl Qos {
+    /// `NAME/control`: created only by the scorer (`create`), opened by its clients, which get
+    /// [`IpcError::ControlMissing`] while no scorer has created it.
+    pub(crate) fn control(
+        &self,
+        node: &Node<ipc::Service>,
+        base: &str,
+        create: bool,
+    ) -> Result<ControlService, IpcError> {
+        self.check()?;
+        let name = service_name(base, "control")?;
+        let builder = node
+            .service_builder(&name)
+            .request_response::<[u8], [u8]>()
+            .max_clients(CONTROL_CLIENTS)
+            .max_servers(CONTROL_SERVERS)
+            .max_active_requests_per_client(2)
+            .max_response_buffer_size(2)
+            .max_nodes(self.max_nodes);
+        if create {
+            builder
+                .open_or_create()
+                .map_err(iox_with(|| format!("opening {name}")))
+        } else {
+            builder.open().map_err(|e| {
+                if missing(&e) {
+                    IpcError::ControlMissing
+                } else {
+                    IpcError::Iceoryx {
+                        what: format!("opening {name}"),
+                        cause: format!("{e:?}"),
+                    }
+                }
+            })
+        }
+    }
+}
+
+/// Whether an open failed only because no scorer has created the service (yet).
+fn missing(e: &RequestResponseOpenError) -> bool {
+    matches!(
+        e,
+        RequestResponseOpenError::DoesNotExist | RequestResponseOpenError::Interrupt
+    )
 }
 
 /// One leg: the publish-subscribe service with user header `H`, and its event service.

@@ -1,8 +1,9 @@
 //! `gmmdet serve`: receive logit batches, score them into loaned verdict samples, publish.
 
+use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use hdrhistogram::Histogram;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -12,9 +13,13 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use super::batch::{BatchCounts, BatchPlan, BatchScorer};
+use super::batch::{BatchCounts, BatchPlan};
+use super::control::{self, ControlContext, ControlThread};
 use super::detectors::DetectorTable;
 use super::exclusive::ScorerLock;
+use super::live::{
+    swap_channel, LiveStats, LoadedModel, ModelRecipe, ServeTotals, SwapReceiver, Switched,
+};
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
@@ -34,6 +39,8 @@ pub enum WaitMode {
 pub struct ServeOptions {
     /// Base service name; the legs are `NAME/logits` and `NAME/verdicts`.
     pub service: String,
+    /// The model file being served: what status reports and SIGHUP re-reads.
+    pub model_path: PathBuf,
     pub wait: WaitMode,
     /// Append every class's log-likelihood to each verdict batch.
     pub per_class: bool,
@@ -45,90 +52,6 @@ pub struct ServeOptions {
     pub second_core_from: Option<usize>,
 }
 
-/// What the scorer did, printed on exit and in the periodic report.
-#[derive(Debug, Clone)]
-pub struct ServeTotals {
-    pub batches: u64,
-    pub detections: u64,
-    pub rejected: u64,
-    pub invalid: u64,
-    /// Batches whose dimension or head did not match the model.
-    pub mismatched_batches: u64,
-    /// Batches with an impossible header or unknown schema version.
-    pub malformed_batches: u64,
-    /// Logit batches that never arrived: gaps in a detector's frame ids.
-    pub input_gaps: u64,
-    /// Times a detector's frame ids went backwards or repeated (a restarted detector).
-    pub detector_restarts: u64,
-    /// Detectors forgotten to make room in the fixed detector table.
-    pub detectors_evicted: u64,
-    /// Bad-batch warnings not logged (over the per-period budget).
-    pub warnings_suppressed: u64,
-    /// Verdict batches no subscriber was connected for.
-    pub unheard: u64,
-    pub transport_errors: u64,
-    /// Receive-to-publish time of each batch, nanoseconds.
-    pub latency_ns: Histogram<u64>,
-}
-
-impl ServeTotals {
-    fn new() -> Self {
-        Self {
-            batches: 0,
-            detections: 0,
-            rejected: 0,
-            invalid: 0,
-            mismatched_batches: 0,
-            malformed_batches: 0,
-            input_gaps: 0,
-            detector_restarts: 0,
-            detectors_evicted: 0,
-            warnings_suppressed: 0,
-            unheard: 0,
-            transport_errors: 0,
-            latency_ns: Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds"),
-        }
-    }
-
-    /// Adds one answered batch.
-    fn count(&mut self, plan: &BatchPlan, counts: BatchCounts, latency_ns: u64) {
-        self.batches += 1;
-        self.detections += plan.detections as u64;
-        self.rejected += counts.rejected as u64;
-        self.invalid += counts.invalid as u64;
-        if plan.malformed() {
-            self.malformed_batches += 1;
-        } else if !plan.scored() {
-            self.mismatched_batches += 1;
-        }
-        self.latency_ns.saturating_record(latency_ns.max(1));
-    }
-
-    /// One line: counts and latency percentiles in microseconds.
-    pub fn summary(&self) -> String {
-        let q = |p: f64| self.latency_ns.value_at_quantile(p) as f64 / 1000.0;
-        format!(
-            "batches {} detections {} rejected {} invalid {} mismatched {} malformed {} input gaps {} detector restarts {} evicted {} unheard {} transport errors {} warnings suppressed {} | scoring p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us",
-            self.batches,
-            self.detections,
-            self.rejected,
-            self.invalid,
-            self.mismatched_batches,
-            self.malformed_batches,
-            self.input_gaps,
-            self.detector_restarts,
-            self.detectors_evicted,
-            self.unheard,
-            self.transport_errors,
-            self.warnings_suppressed,
-            q(0.5),
-            q(0.99),
-            q(0.999),
-            self.latency_ns.max() as f64 / 1000.0
-        )
-    }
-}
-
 /// A running scorer: its ports, model and counters.
 pub struct Server {
     _node: Node<ipc::Service>,
@@ -138,9 +61,13 @@ pub struct Server {
     listener: Option<Listener<ipc::Service>>,
     publisher: Publisher<ipc::Service, [Word], VerdictBatchHeader>,
     notifier: Notifier<ipc::Service>,
-    batches: BatchScorer,
+    /// The model scoring every batch; replaced only between two batches.
+    loaded: Box<LoadedModel>,
+    swap: SwapReceiver,
+    live: Arc<LiveStats>,
+    /// Answers status and reload; stopped when the server drops.
+    _control: ControlThread,
     signals: &'static Signals,
-    model_id: u64,
     scorer_id: u64,
     sequence: u64,
     opts: ServeOptions,
@@ -150,6 +77,7 @@ pub struct Server {
     /// flood the log); the rest are counted.
     warnings_left: u32,
     last_report: Instant,
+    last_quantiles: Instant,
 }
 
 /// A loaned verdict batch.
@@ -160,6 +88,9 @@ const WARNINGS_PER_PERIOD: u32 = 8;
 /// Longest sleep between looks at the signal flags (a signal that lands just before the
 /// WaitSet sleeps is seen within this).
 const SIGNAL_POLL: Duration = Duration::from_millis(100);
+/// How often the exact latency quantiles are published for status (they cost a walk of the
+/// histogram, so not after every batch).
+const QUANTILES_EVERY: Duration = Duration::from_secs(1);
 
 impl Server {
     /// Opens (or creates) both legs for the scorer holding `lock`; `model_id` names the model
@@ -215,11 +146,27 @@ impl Server {
             .buffer_size(opts.qos.buffer)
             .create()
             .map_err(iox("creating the logit subscriber"))?;
-        let mut batches =
-            BatchScorer::new(model, opts.per_class).map_err(|e| IpcError::Frame(e.to_string()))?;
-        if let Some(min) = opts.second_core_from {
-            batches = batches.with_second_core(min);
-        }
+        let recipe = ModelRecipe::of(model, opts.per_class, opts.second_core_from);
+        let loaded = recipe
+            .pack(model, model_id, &opts.model_path)
+            .map_err(|e| IpcError::Frame(e.to_string()))?;
+        let live = Arc::new(LiveStats::new(model_id));
+        let (swap_tx, swap) = swap_channel();
+        let control = control::start(ControlContext {
+            service: opts.service.clone(),
+            qos: opts.qos,
+            recipe,
+            model_path: opts.model_path.clone(),
+            model_id,
+            wait: match opts.wait {
+                WaitMode::Event => "event",
+                WaitMode::Spin => "spin",
+            },
+            per_class: opts.per_class,
+            live: Arc::clone(&live),
+            swap: swap_tx,
+            signals,
+        })?;
         Ok(Self {
             _node: node,
             _lock: lock,
@@ -228,9 +175,11 @@ impl Server {
             listener,
             publisher,
             notifier,
-            batches,
+            loaded: Box::new(loaded),
+            swap,
+            live,
+            _control: control,
             signals,
-            model_id,
             scorer_id: monotonic_ns() ^ ((std::process::id() as u64) << 40),
             sequence: 0,
             opts,
@@ -238,6 +187,7 @@ impl Server {
             detectors: DetectorTable::new(),
             warnings_left: WARNINGS_PER_PERIOD,
             last_report: Instant::now(),
+            last_quantiles: Instant::now(),
         })
     }
 
@@ -245,12 +195,18 @@ impl Server {
     /// floor under every scored one (the round-trip bench). Only with the `hooks` feature.
     #[cfg(feature = "hooks")]
     pub fn transport_only(mut self) -> Self {
-        self.batches = self.batches.transport_only();
+        let batches = self.loaded.batches.clone().transport_only();
+        self.loaded.batches = batches;
         self
     }
 
     pub fn totals(&self) -> &ServeTotals {
         &self.totals
+    }
+
+    /// The counters and latencies other threads read (the metrics server).
+    pub fn live(&self) -> Arc<LiveStats> {
+        Arc::clone(&self.live)
     }
 
     /// Serves until SIGINT or SIGTERM; the batch in hand is always finished. Any other signal
@@ -301,7 +257,7 @@ impl Server {
             if idle.is_multiple_of(4096) {
                 self.between_batches();
             }
-            self.batches.scorer().keep_warm();
+            self.loaded.batches.scorer().keep_warm();
             std::hint::spin_loop();
         }
     }
@@ -335,10 +291,12 @@ impl Server {
         sample: Sample<ipc::Service, [Word], LogitBatchHeader>,
     ) -> Result<(), IpcError> {
         let receive_ns = monotonic_ns();
+        self.maybe_switch();
         let h = *sample.user_header();
         let plan = self.check(&h, sample.payload().len());
         let mut out = self.loan(&plan)?;
         let counts = self
+            .loaded
             .batches
             .fill(&plan, sample.payload(), out.payload_mut());
         drop(sample); // release the logit batch before publishing
@@ -346,14 +304,31 @@ impl Server {
         let publish_ns = monotonic_ns();
         out.user_header_mut().publish_ns = publish_ns;
         self.sequence += 1;
-        self.totals
-            .count(&plan, counts, publish_ns.saturating_sub(receive_ns));
+        let latency_ns = publish_ns.saturating_sub(receive_ns);
+        self.totals.count(&plan, counts, latency_ns);
+        self.live.store_batch(&self.totals, latency_ns);
         self.send(out)
+    }
+
+    /// Takes a reloaded model if one is offered: between two batches, so each batch is scored
+    /// by one model and its verdicts name that model. The retired one goes back to the control
+    /// thread to be freed there.
+    fn maybe_switch(&mut self) {
+        let Some(new) = self.swap.take() else {
+            return;
+        };
+        let retired = std::mem::replace(&mut self.loaded, new);
+        self.totals.reloads += 1;
+        self.live.store_model(self.loaded.model_id);
+        self.swap.retire(Switched {
+            retired,
+            first_sequence: self.sequence,
+        });
     }
 
     /// Plans the batch against the model and notes its detector's frame ids.
     fn check(&mut self, h: &LogitBatchHeader, payload_words: usize) -> BatchPlan {
-        let plan = self.batches.plan(h, payload_words);
+        let plan = self.loaded.batches.plan(h, payload_words);
         self.note_detector(h, plan.flags, payload_words);
         plan
     }
@@ -384,7 +359,7 @@ impl Server {
         counts: BatchCounts,
         receive_ns: u64,
     ) -> VerdictBatchHeader {
-        let no_threshold = if self.batches.scorer().has_threshold() {
+        let no_threshold = if self.loaded.batches.scorer().has_threshold() {
             0
         } else {
             BATCH_NO_THRESHOLD
@@ -394,7 +369,7 @@ impl Server {
             batch_flags: plan.flags | no_threshold,
             detector_id: h.detector_id,
             frame_id: h.frame_id,
-            model_id: self.model_id,
+            model_id: self.loaded.model_id,
             scorer_id: self.scorer_id,
             sequence: self.sequence,
             capture_ns: h.capture_ns,
@@ -432,16 +407,19 @@ impl Server {
             logit_dim = h.logit_dim,
             num_detections = h.num_detections,
             payload_words = words,
-            model_dim = self.batches.dim(),
-            model_head = self.batches.head(),
+            model_dim = self.loaded.batches.dim(),
+            model_head = self.loaded.batches.head(),
             "unusable logit batch (flags {flags:#x}); its detections are flagged, logged once per detector"
         );
     }
 
-    /// Periodic work outside the hot path: the report line and SIGHUP.
+    /// Periodic work outside the hot path: a reloaded model while idle, the quantiles for
+    /// status, the report line. (SIGHUP is the control thread's.)
     fn between_batches(&mut self) {
-        if self.signals.take_hangup() {
-            tracing::warn!("SIGHUP: model reload is not supported by this version; ignored");
+        self.maybe_switch();
+        if self.last_quantiles.elapsed() >= QUANTILES_EVERY {
+            self.last_quantiles = Instant::now();
+            self.live.store_quantiles(&self.totals);
         }
         self.maybe_report();
     }

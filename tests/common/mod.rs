@@ -90,6 +90,8 @@ pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
 /// A `gmmdet serve` child process.
 pub struct ServeProcess {
     pub child: std::process::Child,
+    /// The `ready:` line.
+    pub ready: String,
     pub stdout: std::sync::mpsc::Receiver<String>,
     pub stderr_path: PathBuf,
 }
@@ -108,6 +110,16 @@ pub fn unique_service(tag: &str) -> String {
 impl ServeProcess {
     /// Starts `gmmdet serve` and waits for its `ready` line.
     pub fn start(model: &std::path::Path, service: &str, extra: &[&str]) -> Self {
+        Self::start_with_env(model, service, extra, &[])
+    }
+
+    /// [`ServeProcess::start`] with more environment variables.
+    pub fn start_with_env(
+        model: &std::path::Path,
+        service: &str,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         use std::io::BufRead;
         let stderr_path = std::env::temp_dir().join(format!("{service}.stderr"));
         let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_gmmdet"))
@@ -120,6 +132,7 @@ impl ServeProcess {
             ])
             .args(extra)
             .env("RUST_LOG", "gmmdet=info")
+            .envs(env.iter().copied())
             .stdout(std::process::Stdio::piped())
             .stderr(std::fs::File::create(&stderr_path).unwrap())
             .spawn()
@@ -137,6 +150,7 @@ impl ServeProcess {
         assert!(first.starts_with("ready:"), "{first}");
         Self {
             child,
+            ready: first,
             stdout: rx,
             stderr_path,
         }

@@ -1,0 +1,467 @@
+//! The control service `NAME/control`: `gmmdet status` and `gmmdet reload` ask the scorer, the
+//! scorer answers from a thread of its own, off the hot loop.
+//!
+//! It is an iceoryx2 request-response service whose requests and responses are UTF-8 JSON in
+//! `[u8]` slices (SCHEMA.md, "The control service"): `{"op":"status"}` is answered by a
+//! [`Status`], `{"op":"reload","model":PATH|null}` by a [`ReloadReply`]. The scorer creates it;
+//! clients only open it, so a client never leaves a service behind.
+//!
+//! A reload is loaded, verified and packed on this thread ([`ModelRecipe::load`]) and handed to
+//! the hot loop, which switches between two batches (`live::SwapSender`); the retired model is
+//! freed here. SIGHUP reloads the model from the path being served.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::server::Server as RrServer;
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::live::{LiveStats, ModelRecipe, SwapError, SwapSender};
+use super::qos::{ControlService, LogitService, VerdictService};
+use super::{iox, IpcError, Qos};
+use crate::signals::Signals;
+
+/// A control request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Request {
+    Status,
+    /// `model`: the file to switch to; `None` re-reads the file being served.
+    Reload {
+        model: Option<PathBuf>,
+    },
+}
+
+/// The scorer's answer to a status request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    pub up: bool,
+    pub service: String,
+    pub pid: u32,
+    pub model_path: PathBuf,
+    /// FNV-1a of the model file, 16 lowercase hex digits (SCHEMA.md).
+    pub model_id: String,
+    pub uptime_s: f64,
+    pub wait: String,
+    pub per_class: bool,
+    /// Detectors publishing on NAME/logits now.
+    pub detectors: usize,
+    /// Verdict subscribers on NAME/verdicts now.
+    pub subscribers: usize,
+    pub totals: BTreeMap<String, u64>,
+    /// Receive-to-publish time: p50, p99, p999 and max, microseconds, over the whole run.
+    pub latency_us: BTreeMap<String, f64>,
+    pub version: String,
+}
+
+/// The scorer's answer to a reload request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReloadReply {
+    pub ok: bool,
+    /// The file asked for.
+    pub model_path: PathBuf,
+    /// The model now serving: the new one, or on refusal the old one.
+    pub model_id: String,
+    pub previous_model_id: String,
+    /// Sequence number of the first verdict batch scored by the new model.
+    pub first_sequence: Option<u64>,
+    /// Why the model was refused.
+    pub error: Option<String>,
+    /// Request received to switch done (or refusal), milliseconds.
+    pub took_ms: f64,
+}
+
+/// A model id as SCHEMA.md writes it.
+pub fn model_id_hex(id: u64) -> String {
+    format!("{id:016x}")
+}
+
+/// Both ends of `NAME/control`: JSON bytes each way, no user headers.
+type ControlServer = RrServer<ipc::Service, [u8], (), [u8], ()>;
+type ControlClient = Client<ipc::Service, [u8], (), [u8], ()>;
+
+/// How often the control thread looks for requests and SIGHUP.
+const CONTROL_POLL: Duration = Duration::from_millis(5);
+/// Longest wait for the hot loop to take a new model. It looks before every batch and at least
+/// every 100 ms when idle, so only a stuck scorer takes this long.
+const SWITCH_TIMEOUT: Duration = Duration::from_secs(5);
+/// Largest request a client sends and first response size the server reserves (bytes; larger
+/// responses grow the segment).
+const INITIAL_SLICE: usize = 4096;
+
+/// What the control thread needs from the scorer that starts it.
+pub(crate) struct ControlContext {
+    pub service: String,
+    pub qos: Qos,
+    pub recipe: ModelRecipe,
+    pub model_path: PathBuf,
+    pub model_id: u64,
+    /// `event` or `spin`.
+    pub wait: &'static str,
+    pub per_class: bool,
+    pub live: Arc<LiveStats>,
+    pub swap: SwapSender,
+    pub signals: &'static Signals,
+}
+
+/// The running control thread; dropping it stops and joins it.
+pub(crate) struct ControlThread {
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Drop for ControlThread {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Starts the control thread; returns once its service is open, or with why it could not be.
+pub(crate) fn start(ctx: ControlContext) -> Result<ControlThread, IpcError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
+    let flag = Arc::clone(&stop);
+    let handle = std::thread::Builder::new()
+        .name("gmmdet-control".into())
+        .spawn(move || match Controller::open(ctx, flag) {
+            Ok(c) => {
+                let _ = ready_tx.send(Ok(()));
+                c.run();
+            }
+            Err(e) => {
+                let _ = ready_tx.send(Err(e));
+            }
+        })
+        .map_err(|e| IpcError::Control(format!("starting the control thread: {e}")))?;
+    let opened = ready_rx
+        .recv()
+        .map_err(|_| IpcError::Control("the control thread died while starting".into()))?;
+    let thread = ControlThread {
+        stop,
+        handle: Some(handle),
+    };
+    opened.map(|()| thread)
+}
+
+/// The control thread's state: its own node and ports (iceoryx2 ports stay on their thread).
+struct Controller {
+    ctx: ControlContext,
+    stop: Arc<AtomicBool>,
+    /// A model offered whose switch timed out: it serves once the hot loop takes it.
+    late: Option<(PathBuf, u64)>,
+    server: ControlServer,
+    logits: LogitService,
+    verdicts: VerdictService,
+    _control: ControlService,
+    _node: Node<ipc::Service>,
+}
+
+impl Controller {
+    fn open(ctx: ControlContext, stop: Arc<AtomicBool>) -> Result<Self, IpcError> {
+        let node = super::node("gmmdet-control")?;
+        let control = ctx.qos.control(&node, &ctx.service, true)?;
+        let server = control
+            .server_builder()
+            .initial_max_slice_len(INITIAL_SLICE)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(iox("creating the control server"))?;
+        let (logits, _) = ctx.qos.logits(&node, &ctx.service)?;
+        let (verdicts, _) = ctx.qos.verdicts(&node, &ctx.service)?;
+        Ok(Self {
+            ctx,
+            stop,
+            late: None,
+            server,
+            logits,
+            verdicts,
+            _control: control,
+            _node: node,
+        })
+    }
+
+    fn run(mut self) {
+        while !self.stop.load(Ordering::Relaxed) {
+            self.note_late_switch();
+            if self.ctx.signals.take_hangup() {
+                self.reload(None, "SIGHUP");
+            }
+            self.answer_pending();
+            std::thread::sleep(CONTROL_POLL);
+        }
+    }
+
+    /// Answers every queued request; a failure is logged and never ends the thread.
+    fn answer_pending(&mut self) {
+        loop {
+            let request = match self.server.receive() {
+                Ok(Some(r)) => r,
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!("control service: receiving a request: {e:?}");
+                    return;
+                }
+            };
+            let reply = self.answer(request.payload());
+            let sent = request
+                .loan_slice_uninit(reply.len())
+                .map_err(|e| format!("{e:?}"))
+                .and_then(|r| {
+                    r.write_from_slice(&reply)
+                        .send()
+                        .map_err(|e| format!("{e:?}"))
+                });
+            if let Err(e) = sent {
+                tracing::warn!("control service: answering a request: {e}");
+            }
+        }
+    }
+
+    fn answer(&mut self, bytes: &[u8]) -> Vec<u8> {
+        let reply = match serde_json::from_slice::<Request>(bytes) {
+            Ok(Request::Status) => serde_json::to_value(self.status()),
+            Ok(Request::Reload { model }) => serde_json::to_value(self.reload(model, "request")),
+            Err(e) => Ok(serde_json::json!({
+                "ok": false,
+                "error": format!("not a control request: {e}"),
+            })),
+        };
+        let reply =
+            reply.unwrap_or_else(|e| serde_json::json!({"ok": false, "error": e.to_string()}));
+        serde_json::to_vec(&reply).unwrap_or_default()
+    }
+
+    fn status(&self) -> Status {
+        let s = self.ctx.live.snapshot();
+        Status {
+            up: true,
+            service: self.ctx.service.clone(),
+            pid: std::process::id(),
+            model_path: self.ctx.model_path.clone(),
+            model_id: model_id_hex(s.model_id),
+            uptime_s: s.uptime_s,
+            wait: self.ctx.wait.into(),
+            per_class: self.ctx.per_class,
+            detectors: self.logits.dynamic_config().number_of_publishers(),
+            subscribers: self.verdicts.dynamic_config().number_of_subscribers(),
+            totals: s.totals.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+            latency_us: s
+                .latency_us
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+
+    /// A switch that timed out has happened since: what serves is the model offered then.
+    fn note_late_switch(&mut self) {
+        if let Some(done) = self.ctx.swap.late_switch() {
+            if let Some((path, id)) = self.late.take() {
+                tracing::info!(
+                    "reloaded late: {} (model {}) from verdict batch {} on",
+                    path.display(),
+                    model_id_hex(id),
+                    done.first_sequence
+                );
+                self.ctx.model_path = path;
+                self.ctx.model_id = id;
+            }
+        }
+    }
+
+    /// Loads, verifies and hands over a model; on any failure the old one keeps serving.
+    fn reload(&mut self, model: Option<PathBuf>, why: &str) -> ReloadReply {
+        let t0 = Instant::now();
+        self.note_late_switch();
+        let path = model
+            .map(|p| std::path::absolute(&p).unwrap_or(p))
+            .unwrap_or_else(|| self.ctx.model_path.clone());
+        let previous = self.ctx.model_id;
+        let mut offered = previous;
+        let switched = match self.ctx.recipe.load(&path) {
+            Ok(m) => {
+                offered = m.model_id;
+                self.ctx
+                    .swap
+                    .switch(Box::new(m), SWITCH_TIMEOUT)
+                    .map(|s| (offered, s))
+            }
+            Err(e) => Err(SwapError::Refused(e.to_string())),
+        };
+        let took_ms = t0.elapsed().as_secs_f64() * 1000.0;
+        match switched {
+            Ok((id, s)) => {
+                drop(s.retired); // freed here, not on the hot loop
+                self.ctx.model_path = path.clone();
+                self.ctx.model_id = id;
+                tracing::info!(
+                    "reloaded ({why}): {} (model {}), from verdict batch {} on; was model {}",
+                    path.display(),
+                    model_id_hex(id),
+                    s.first_sequence,
+                    model_id_hex(previous)
+                );
+                ReloadReply {
+                    ok: true,
+                    model_path: path,
+                    model_id: model_id_hex(id),
+                    previous_model_id: model_id_hex(previous),
+                    first_sequence: Some(s.first_sequence),
+                    error: None,
+                    took_ms,
+                }
+            }
+            Err(e) => {
+                if e == SwapError::Timeout {
+                    self.late = Some((path.clone(), offered));
+                }
+                let e = swap_message(e);
+                self.ctx.live.count_refused_reload();
+                tracing::warn!(
+                    "reload refused ({why}): {e}; still serving {} (model {})",
+                    self.ctx.model_path.display(),
+                    model_id_hex(previous)
+                );
+                ReloadReply {
+                    ok: false,
+                    model_path: path,
+                    model_id: model_id_hex(previous),
+                    previous_model_id: model_id_hex(previous),
+                    first_sequence: None,
+                    error: Some(e),
+                    took_ms,
+                }
+            }
+        }
+    }
+}
+
+fn swap_message(e: SwapError) -> String {
+    match e {
+        SwapError::Refused(why) => why,
+        SwapError::Stopped => "the scorer is stopping".into(),
+        SwapError::Busy => "an earlier reload has not been taken yet".into(),
+        SwapError::Timeout => format!(
+            "the scorer did not switch within {} s (it will, at its next batch)",
+            SWITCH_TIMEOUT.as_secs()
+        ),
+    }
+}
+
+/// Sends `request` to the service's scorer and waits for its answer's bytes. `Ok(None)`: no
+/// scorer answered within `timeout`.
+pub fn ask(
+    service: &str,
+    qos: &Qos,
+    request: &Request,
+    timeout: Duration,
+) -> Result<Option<Vec<u8>>, IpcError> {
+    let bytes = serde_json::to_vec(request).map_err(|e| IpcError::Control(e.to_string()))?;
+    ask_raw(service, qos, &bytes, timeout)
+}
+
+/// [`ask`] with the request's bytes as they are (any client's, or a hostile one's). A request
+/// that reached no scorer is sent again until one does, so a client started just before its
+/// scorer still gets an answer; one that reached a scorer is never repeated (a reload happens
+/// once).
+pub fn ask_raw(
+    service: &str,
+    qos: &Qos,
+    bytes: &[u8],
+    timeout: Duration,
+) -> Result<Option<Vec<u8>>, IpcError> {
+    let deadline = Instant::now() + timeout;
+    let node = super::node("gmmdet-ctl")?;
+    let Some(client) = open_client(&node, service, qos, deadline)? else {
+        return Ok(None);
+    };
+    while Instant::now() < deadline {
+        let pending = client
+            .loan_slice_uninit(bytes.len())
+            .map_err(iox("loaning a control request"))?
+            .write_from_slice(bytes)
+            .send()
+            .map_err(iox("sending a control request"))?;
+        let heard = pending.number_of_server_connections() > 0;
+        while Instant::now() < deadline {
+            if let Some(r) = pending
+                .receive()
+                .map_err(iox("receiving a control reply"))?
+            {
+                return Ok(Some(r.payload().to_vec()));
+            }
+            if !heard || !pending.is_connected() {
+                break; // no scorer got it (or it went away): send again, to whichever comes
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(None)
+}
+
+/// The service's client, once the scorer has created the service (`None` if not in time).
+fn open_client(
+    node: &Node<ipc::Service>,
+    service: &str,
+    qos: &Qos,
+    deadline: Instant,
+) -> Result<Option<ControlClient>, IpcError> {
+    loop {
+        match qos.control(node, service, false) {
+            Ok(s) => {
+                let client = s
+                    .client_builder()
+                    .initial_max_slice_len(INITIAL_SLICE)
+                    .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                    .create()
+                    .map_err(iox("creating the control client"))?;
+                return Ok(Some(client));
+            }
+            Err(IpcError::ControlMissing) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(20))
+            }
+            Err(IpcError::ControlMissing) => return Ok(None),
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Asks for the scorer's status; `None` when none answered within `timeout`.
+pub fn status(service: &str, qos: &Qos, timeout: Duration) -> Result<Option<Status>, IpcError> {
+    ask(service, qos, &Request::Status, timeout)?
+        .map(|b| parse(&b))
+        .transpose()
+}
+
+/// Asks the scorer to reload (`model`, or the file it serves); `None` when none answered.
+pub fn reload(
+    service: &str,
+    qos: &Qos,
+    model: Option<&Path>,
+    timeout: Duration,
+) -> Result<Option<ReloadReply>, IpcError> {
+    let model = model.map(|p| std::path::absolute(p).unwrap_or_else(|_| p.to_owned()));
+    ask(service, qos, &Request::Reload { model }, timeout)?
+        .map(|b| parse(&b))
+        .transpose()
+}
+
+fn parse<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, IpcError> {
+    serde_json::from_slice(bytes).map_err(|e| {
+        IpcError::Control(format!(
+            "the scorer's reply is not what this version expects ({e}): {}",
+            String::from_utf8_lossy(bytes)
+        ))
+    })
+}

@@ -1,0 +1,218 @@
+//! `serve --metrics ADDR:PORT`: the scorer's counters in the Prometheus text exposition format
+//! (version 0.0.4) on `GET /metrics`.
+//!
+//! The server is a thread of its own (tiny_http) that reads the hot loop's atomics
+//! ([`LiveStats`]) at each scrape and encodes them with prometheus-client; the hot loop never
+//! waits for it, and nothing listens unless `--metrics` is given.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric, NoLabelSet};
+use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::metrics::MetricType;
+use prometheus_client::registry::Registry;
+
+use crate::ipc::control::model_id_hex;
+use crate::ipc::live::{LiveStats, LATENCY_BOUNDS_NS};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsError {
+    #[error("--metrics {addr}: {cause}")]
+    Bind { addr: String, cause: String },
+    #[error("starting the metrics thread: {0}")]
+    Thread(String),
+}
+
+/// How often the server looks at its stop flag while no scrape comes.
+const STOP_POLL: Duration = Duration::from_millis(100);
+
+/// Help text of each counter, by its name in `ServeTotals::FIELD_NAMES` (and `reloads_refused`).
+fn help(name: &str) -> &'static str {
+    match name {
+        "batches" => "Logit batches answered with a verdict batch.",
+        "detections" => "Detections in the answered batches.",
+        "rejected" => "Detections rejected as open-set errors.",
+        "invalid" => "Detections with non-finite logits (flagged, not scored).",
+        "mismatched_batches" => "Batches whose logit dimension or head did not match the model.",
+        "malformed_batches" => "Batches with an impossible header or another schema version.",
+        "input_gaps" => {
+            "Logit batches dropped before the scorer saw them (gaps in detectors' frame ids)."
+        }
+        "detector_restarts" => "Times a detector's frame ids went backwards or repeated.",
+        "detectors_evicted" => "Detectors forgotten to make room in the detector table.",
+        "warnings_suppressed" => "Bad-batch warnings not logged (over the per-period budget).",
+        "unheard" => "Verdict batches dropped because no subscriber was connected.",
+        "transport_errors" => "Batches the transport failed to receive, loan or send.",
+        "reloads" => "Models switched to since start.",
+        "reloads_refused" => "Reloads refused (unloadable file, other D or head).",
+        _ => "",
+    }
+}
+
+/// What a scrape encodes: a fresh reading of the scorer's atomics.
+#[derive(Debug)]
+struct Scrape {
+    live: Arc<LiveStats>,
+    service: String,
+}
+
+impl Collector for Scrape {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let s = self.live.snapshot();
+        for (name, value) in &s.totals {
+            let c = ConstCounter::new(*value);
+            let full = format!("gmmdet_{name}");
+            let m = encoder.encode_descriptor(&full, help(name), None, c.metric_type())?;
+            c.encode(m)?;
+        }
+        // prometheus-client takes each bucket's own count and accumulates them itself.
+        let bounds = LATENCY_BOUNDS_NS
+            .iter()
+            .map(|&ns| ns as f64 * 1e-9)
+            .chain([f64::INFINITY]);
+        let buckets: Vec<(f64, u64)> = bounds.zip(s.bucket_counts.iter().copied()).collect();
+        let mut m = encoder.encode_descriptor(
+            "gmmdet_scoring_latency_seconds",
+            "Receive-to-publish time of each logit batch in the scorer.",
+            None,
+            MetricType::Histogram,
+        )?;
+        m.encode_histogram::<NoLabelSet>(
+            s.latency_sum_ns as f64 * 1e-9,
+            s.latency_count,
+            &buckets,
+            None,
+        )?;
+        let up = ConstGauge::new(s.uptime_s);
+        let m = encoder.encode_descriptor(
+            "gmmdet_uptime_seconds",
+            "Seconds since the scorer started.",
+            None,
+            up.metric_type(),
+        )?;
+        up.encode(m)?;
+        let mut m = encoder.encode_descriptor(
+            "gmmdet_model",
+            "The model being served (model_id: FNV-1a of its file, as in SCHEMA.md).",
+            None,
+            MetricType::Info,
+        )?;
+        m.encode_info(&[
+            ("service", self.service.clone()),
+            ("model_id", model_id_hex(s.model_id)),
+        ])
+    }
+}
+
+/// The text a scrape returns.
+pub fn exposition(live: &Arc<LiveStats>, service: &str) -> String {
+    let mut registry = Registry::default();
+    registry.register_collector(Box::new(Scrape {
+        live: Arc::clone(live),
+        service: service.to_string(),
+    }));
+    let mut text = String::new();
+    // Writing into a String cannot fail.
+    let _ = prometheus_client::encoding::prometheus_text::encode(&mut text, &registry);
+    text
+}
+
+/// The running metrics server; dropping it stops it.
+pub struct MetricsServer {
+    addr: SocketAddr,
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl MetricsServer {
+    /// Listens on `addr` (for example `127.0.0.1:9464`; port 0 picks a free one) and serves
+    /// `/metrics` from `live`.
+    pub fn start(addr: &str, live: Arc<LiveStats>, service: &str) -> Result<Self, MetricsError> {
+        let bind = |cause: String| MetricsError::Bind {
+            addr: addr.to_string(),
+            cause,
+        };
+        let server = tiny_http::Server::http(addr).map_err(|e| bind(e.to_string()))?;
+        let bound = server
+            .server_addr()
+            .to_ip()
+            .ok_or_else(|| bind("not an IP address".into()))?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
+        let service = service.to_string();
+        let handle = std::thread::Builder::new()
+            .name("gmmdet-metrics".into())
+            .spawn(move || serve(&server, &live, &service, &flag))
+            .map_err(|e| MetricsError::Thread(e.to_string()))?;
+        Ok(Self {
+            addr: bound,
+            stop,
+            handle: Some(handle),
+        })
+    }
+
+    /// The address it listens on (the port chosen when 0 was asked for).
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+}
+
+impl Drop for MetricsServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn serve(server: &tiny_http::Server, live: &Arc<LiveStats>, service: &str, stop: &AtomicBool) {
+    let content_type = tiny_http::Header::from_bytes(
+        "Content-Type",
+        prometheus_client::encoding::prometheus_text::CONTENT_TYPE,
+    )
+    .ok();
+    while !stop.load(Ordering::Relaxed) {
+        match server.recv_timeout(STOP_POLL) {
+            Ok(Some(request)) => answer(request, live, service, content_type.as_ref()),
+            Ok(None) => {}
+            Err(e) => {
+                tracing::warn!("metrics server: {e}");
+                std::thread::sleep(STOP_POLL);
+            }
+        }
+    }
+}
+
+/// `GET /metrics` gets the exposition; anything else a 404 or 405 naming what is served.
+fn answer(
+    request: tiny_http::Request,
+    live: &Arc<LiveStats>,
+    service: &str,
+    content_type: Option<&tiny_http::Header>,
+) {
+    let path = request.url().split('?').next().unwrap_or("");
+    let response = match (request.method(), path) {
+        (tiny_http::Method::Get | tiny_http::Method::Head, "/metrics") => {
+            let r = tiny_http::Response::from_string(exposition(live, service));
+            match content_type {
+                Some(h) => r.with_header(h.clone()),
+                None => r,
+            }
+        }
+        (tiny_http::Method::Get | tiny_http::Method::Head, _) => {
+            tiny_http::Response::from_string("not found: gmmdet serves /metrics\n")
+                .with_status_code(404)
+        }
+        _ => tiny_http::Response::from_string("method not allowed: GET /metrics\n")
+            .with_status_code(405),
+    };
+    // A client that hung up is its own problem, not the scorer's.
+    let _ = request.respond(response);
+}

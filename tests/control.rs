@@ -1,0 +1,417 @@
+//! The control service against a real `gmmdet serve`: `gmmdet status` (its JSON, its exit codes)
+//! and `gmmdet reload` (20 switches under a detector at full rate: no batch without a verdict,
+//! model_id changing exactly at each switch, every score equal to `gmmdet score` with the model
+//! its batch names; refusals that leave the old model serving; SIGHUP).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::{unique_service, wait_until, ServeProcess};
+use gmmdet::ipc::schema::fnv1a;
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet::model::{ClassInfo, Head, ModelMeta};
+use gmmdet::synthetic::{random_model, FrameArrays, World};
+use gmmdet::Model;
+use serde_json::Value;
+
+const CLASSES: usize = 6; // D = 7, softmax
+
+fn gmmdet(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(args)
+        .output()
+        .expect("running gmmdet")
+}
+
+fn json_line(o: &std::process::Output) -> Value {
+    let text = String::from_utf8_lossy(&o.stdout);
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{e}: {text:?}"))
+}
+
+fn save(model: &Model, dir: &Path, name: &str) -> PathBuf {
+    let p = dir.join(name);
+    model.save(&p).unwrap();
+    p
+}
+
+fn id_of(path: &Path) -> String {
+    format!("{:016x}", fnv1a(&std::fs::read(path).unwrap()))
+}
+
+fn status(service: &str, timeout: &str) -> std::process::Output {
+    gmmdet(&[
+        "status",
+        "--service",
+        service,
+        "--json",
+        "--timeout",
+        timeout,
+    ])
+}
+
+fn reload(service: &str, model: Option<&Path>) -> std::process::Output {
+    let mut args = vec!["reload", "--service", service, "--json"];
+    if let Some(m) = model {
+        args.extend(["--model", m.to_str().unwrap()]);
+    }
+    gmmdet(&args)
+}
+
+/// The same GMMs under a sigmoid head of the same D (one class more, without a GMM).
+fn sigmoid_twin(m: &Model) -> Model {
+    let mut meta: ModelMeta = m.meta().clone();
+    meta.head = Head::Sigmoid;
+    meta.num_classes = meta.dim;
+    let mut gmms = m.gmms().to_vec();
+    gmms.push(None);
+    meta.classes.push(ClassInfo {
+        has_gmm: false,
+        ..meta.classes[0].clone()
+    });
+    Model::new(meta, gmms).unwrap()
+}
+
+#[test]
+fn status_answers_with_the_scorer_and_exits_3_without_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let service = unique_service("status");
+
+    // Nobody serves it: exit code 3 after the timeout, `up` false.
+    let t0 = Instant::now();
+    let o = status(&service, "0.3");
+    assert_eq!(o.status.code(), Some(3), "{o:?}");
+    assert!(t0.elapsed() >= Duration::from_millis(300));
+    assert_eq!(json_line(&o)["up"], false);
+
+    let serve = ServeProcess::start(&model, &service, &[]);
+    let det = DetectorPublisher::new(&service, 4, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(det.wait_for_scorer(Duration::from_secs(10)));
+    let mut world = World::new(CLASSES, 3);
+    for f in 0..25u64 {
+        let a = FrameArrays::new(&world.frame(4));
+        det.publish(&a.frame(f, monotonic_ns())).unwrap();
+        while sub.wait(Duration::from_secs(5)).unwrap().is_none() {}
+    }
+    // The quantiles are published once a second.
+    let mut s = Value::Null;
+    assert!(wait_until(5.0, || {
+        let o = status(&service, "2");
+        s = json_line(&o);
+        o.status.success() && s["latency_us"]["p50"].as_f64().unwrap_or(0.0) > 0.0
+    }));
+    assert_eq!(s["up"], true);
+    assert_eq!(s["pid"], serve.child.id());
+    assert_eq!(s["service"], service.as_str());
+    assert_eq!(
+        Path::new(s["model_path"].as_str().unwrap()),
+        std::path::absolute(&model).unwrap()
+    );
+    let id = s["model_id"].as_str().unwrap();
+    assert_eq!(id, id_of(&model));
+    assert!(
+        id.len() == 16
+            && id
+                .chars()
+                .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase())
+    );
+    let totals = &s["totals"];
+    assert_eq!(totals["batches"], 25);
+    assert_eq!(totals["detections"], 100);
+    assert_eq!(totals["reloads"], 0);
+    assert_eq!(s["detectors"], 1);
+    assert_eq!(s["subscribers"], 1);
+    assert!(s["uptime_s"].as_f64().unwrap() > 0.0);
+    let lat = &s["latency_us"];
+    assert!(
+        lat["p50"].as_f64() <= lat["p99"].as_f64() && lat["p99"].as_f64() <= lat["max"].as_f64()
+    );
+
+    // The readable form says the same.
+    let o = gmmdet(&["status", "--service", &service]);
+    assert!(o.status.success());
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains(&format!("pid {}", serve.child.id())) && text.contains(id),
+        "{text}"
+    );
+
+    drop((det, sub));
+    serve.stop();
+    let o = status(&service, "0.3");
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "a stopped scorer does not answer: {o:?}"
+    );
+}
+
+/// What the detector thread saw: every verdict batch's sequence, model id and scores, and the
+/// logits of its frame.
+struct Seen {
+    sequence: Vec<u64>,
+    model_id: Vec<u64>,
+    max_ll: Vec<Vec<f32>>,
+    logits: Vec<Vec<f32>>,
+    frames_sent: u64,
+}
+
+/// Publishes frames as fast as the scorer answers them (at most `WINDOW` unanswered) until
+/// `stop` is set; each frame's logits are kept, to be scored offline.
+fn detector_at_full_rate(
+    service: String,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Seen {
+    // Below the verdict queue (16 by default), so no verdict is dropped while the detector
+    // is ahead.
+    const WINDOW: u64 = 8;
+    let det = DetectorPublisher::new(&service, 9, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(det.wait_for_scorer(Duration::from_secs(10)));
+    let mut world = World::new(CLASSES, 11);
+    let mut sent: BTreeMap<u64, Vec<f32>> = BTreeMap::new();
+    let mut seen = Seen {
+        sequence: vec![],
+        model_id: vec![],
+        max_ll: vec![],
+        logits: vec![],
+        frames_sent: 0,
+    };
+    let mut next = 0u64;
+    let mut answered = 0u64;
+    loop {
+        let stopping = stop.load(std::sync::atomic::Ordering::Relaxed);
+        if !stopping && next - answered < WINDOW {
+            let a = FrameArrays::new(&world.frame(3));
+            det.publish(&a.frame(next, monotonic_ns())).unwrap();
+            sent.insert(next, a.logits);
+            next += 1;
+            continue;
+        }
+        if stopping && answered == next {
+            break;
+        }
+        let b = sub
+            .wait(Duration::from_secs(10))
+            .unwrap()
+            .expect("a verdict within 10 s");
+        let h = *b.header();
+        assert_eq!(h.frame_id, answered, "verdicts in frame order");
+        seen.sequence.push(h.sequence);
+        seen.model_id.push(h.model_id);
+        seen.max_ll
+            .push(b.verdicts().iter().map(|v| v.max_log_likelihood).collect());
+        seen.logits.push(sent.remove(&h.frame_id).unwrap());
+        answered += 1;
+    }
+    assert_eq!(sub.lost(), 0);
+    seen.frames_sent = next;
+    seen
+}
+
+/// `gmmdet score` on `logits` (rows of D = 7) with `model`: max log-likelihood per row.
+fn offline_scores(dir: &Path, model: &Path, logits: &[f32], tag: &str) -> Vec<f64> {
+    let rows: Vec<Vec<f64>> = logits
+        .chunks(7)
+        .map(|r| r.iter().map(|&v| v as f64).collect())
+        .collect();
+    let input = dir.join(format!("{tag}.in.json"));
+    std::fs::write(&input, serde_json::json!({ "logits": rows }).to_string()).unwrap();
+    let out = dir.join(format!("{tag}.out.json"));
+    common::gmmdet_ok(&[
+        "score",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    common::f64s(&v["max_log_likelihood"])
+}
+
+#[test]
+fn twenty_reloads_at_full_rate_lose_no_batch_and_switch_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let b = save(&random_model(CLASSES, 3, 2), dir.path(), "b.safetensors");
+    let (ida, idb) = (id_of(&a), id_of(&b));
+    assert_ne!(ida, idb);
+    let service = unique_service("reload");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let detector = {
+        let (service, stop) = (service.clone(), stop.clone());
+        std::thread::spawn(move || detector_at_full_rate(service, stop))
+    };
+    // Reloads while the detector runs: B, A, B, ... each answered with where it switched.
+    std::thread::sleep(Duration::from_millis(200));
+    let mut switches = Vec::new();
+    for i in 0..20 {
+        let (path, want) = if i % 2 == 0 { (&b, &idb) } else { (&a, &ida) };
+        let o = reload(&service, Some(path));
+        assert!(o.status.success(), "{o:?}");
+        let r = json_line(&o);
+        assert_eq!(r["ok"], true);
+        assert_eq!(r["model_id"], want.as_str());
+        switches.push((r["first_sequence"].as_u64().unwrap(), want.clone()));
+        std::thread::sleep(Duration::from_millis(30));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let seen = detector.join().unwrap();
+
+    // Every logit batch got its verdict batch, in sequence, none lost.
+    assert_eq!(seen.sequence.len() as u64, seen.frames_sent);
+    assert!(seen.frames_sent > 200, "only {} frames", seen.frames_sent);
+    let s0 = seen.sequence[0];
+    for (i, &s) in seen.sequence.iter().enumerate() {
+        assert_eq!(s, s0 + i as u64, "consecutive sequence numbers");
+    }
+    // The model changes exactly at the sequence numbers the reloads reported, to the model
+    // each named, and nowhere else.
+    let mut expected = ida.clone();
+    let mut at = switches.iter().peekable();
+    for (&s, &m) in seen.sequence.iter().zip(&seen.model_id) {
+        while let Some((first, id)) = at.peek() {
+            if *first <= s {
+                expected = id.clone();
+                at.next();
+            } else {
+                break;
+            }
+        }
+        assert_eq!(format!("{m:016x}"), expected, "verdict batch {s}");
+    }
+    assert!(at.next().is_none(), "every switch happened during the run");
+    // Each batch's scores equal `gmmdet score` with the model its verdicts name.
+    for (path, id) in [(&a, &ida), (&b, &idb)] {
+        let picked: Vec<usize> = (0..seen.model_id.len())
+            .filter(|&i| format!("{:016x}", seen.model_id[i]) == *id)
+            .collect();
+        assert!(!picked.is_empty());
+        let logits: Vec<f32> = picked
+            .iter()
+            .flat_map(|&i| seen.logits[i].clone())
+            .collect();
+        let served: Vec<f32> = picked
+            .iter()
+            .flat_map(|&i| seen.max_ll[i].clone())
+            .collect();
+        let offline = offline_scores(dir.path(), path, &logits, id);
+        assert_eq!(offline.len(), served.len());
+        for (i, (&o, &s)) in offline.iter().zip(&served).enumerate() {
+            let o = o as f32;
+            assert!(
+                (o - s).abs() <= 1e-6 * s.abs().max(1.0),
+                "{id} row {i}: {o} vs {s}"
+            );
+        }
+    }
+    let o = status(&service, "2");
+    assert_eq!(json_line(&o)["totals"]["reloads"], 20);
+    let totals = serve.stop();
+    assert!(totals.contains("reloads 20 "), "{totals}");
+}
+
+#[test]
+fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let served = random_model(CLASSES, 3, 1);
+    let a = save(&served, dir.path(), "a.safetensors");
+    let ida = id_of(&a);
+    let wider = save(
+        &random_model(CLASSES + 1, 3, 1),
+        dir.path(),
+        "wider.safetensors",
+    );
+    let sigmoid = save(&sigmoid_twin(&served), dir.path(), "sigmoid.safetensors");
+    let corrupt = dir.path().join("corrupt.safetensors");
+    std::fs::write(&corrupt, b"not a model").unwrap();
+    let missing = dir.path().join("missing.safetensors");
+    let service = unique_service("refuse");
+    let serve = ServeProcess::start(&a, &service, &[]);
+
+    for (path, says) in [
+        (&wider, "D = 8"),
+        (&sigmoid, "head"),
+        (&corrupt, "corrupt"),
+        (&missing, "missing"),
+    ] {
+        let o = reload(&service, Some(path));
+        assert_eq!(o.status.code(), Some(1), "{path:?}: {o:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("reload refused") && err.contains(says),
+            "{err}"
+        );
+        let r = json_line(&o);
+        assert_eq!(r["ok"], false);
+        assert_eq!(r["model_id"], ida.as_str(), "the old model serves on");
+    }
+    let s = json_line(&status(&service, "2"));
+    assert_eq!(s["model_id"], ida.as_str());
+    assert_eq!(s["totals"]["reloads_refused"], 4);
+    assert_eq!(s["totals"]["reloads"], 0);
+    assert!(wait_until(5.0, || serve
+        .stderr()
+        .matches("reload refused")
+        .count()
+        == 4));
+
+    // The file is replaced on disk; SIGHUP makes the scorer read it again.
+    let b = random_model(CLASSES, 3, 2);
+    b.save(&a).unwrap();
+    let idb = id_of(&a);
+    rustix::process::kill_process(serve.pid(), rustix::process::Signal::HUP).unwrap();
+    assert!(wait_until(5.0, || json_line(&status(&service, "2"))
+        ["model_id"]
+        == idb.as_str()));
+    let det = DetectorPublisher::new(&service, 2, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(det.wait_for_scorer(Duration::from_secs(10)));
+    assert!(common::round_trip(&det, &mut sub, 0));
+    drop((det, sub));
+    // A reload without --model also re-reads the served file.
+    let o = reload(&service, None);
+    assert!(o.status.success(), "{o:?}");
+    assert_eq!(json_line(&o)["model_id"], idb.as_str());
+    let totals = serve.stop();
+    assert!(totals.contains("reloads 2 "), "{totals}");
+}
+
+#[test]
+fn a_garbage_control_request_gets_an_error_not_a_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let service = unique_service("garbage");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    for bytes in [
+        &b"{\"op\":\"launch\"}"[..],
+        b"\xff\xfe not json",
+        b"",
+        b"{\"op\":\"reload\",\"model\":17}",
+    ] {
+        let reply =
+            gmmdet::ipc::control::ask_raw(&service, &Qos::default(), bytes, Duration::from_secs(5))
+                .unwrap()
+                .expect("an answer");
+        let v: Value = serde_json::from_slice(&reply).unwrap();
+        assert_eq!(v["ok"], false, "{v}");
+        assert!(
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("not a control request"),
+            "{v}"
+        );
+    }
+    assert_eq!(json_line(&status(&service, "2"))["up"], true);
+    serve.stop();
+}
