@@ -3,6 +3,7 @@ pub mod dataset;
 pub mod eval;
 pub mod fit;
 pub mod gmm;
+pub mod harvest;
 pub mod ipc;
 pub mod kernel;
 pub mod metrics;

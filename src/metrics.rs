@@ -51,6 +51,14 @@ fn help(name: &str) -> &'static str {
         "transport_errors" => "Batches the transport failed to receive, loan or send.",
         "reloads" => "Models switched to since start.",
         "reloads_refused" => "Reloads refused (unloadable file, other D or head).",
+        "recorded" => "Detections handed to the harvest writer (--record).",
+        "records_dropped" => "Detections not recorded because the harvest queue was full.",
+        "records_written" => "Harvested detections written to segment files.",
+        "records_lost_writing" => {
+            "Harvested detections lost because a segment could not be written."
+        }
+        "segments_written" => "Harvest segment files written.",
+        "segments_rotated_out" => "Harvest segments deleted to stay under --record-max-mb.",
         _ => "",
     }
 }

@@ -12,6 +12,8 @@ mod common;
 use std::time::Duration;
 
 use common::{sklearn_fixtures, unique_service};
+use gmmdet::harvest::HarvestOptions;
+use gmmdet::ipc::control;
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
 use gmmdet::ipc::schema::{LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
 use gmmdet::ipc::{
@@ -38,6 +40,16 @@ fn in_process(
     service: &str,
     per_class: bool,
 ) -> (Server, VerdictSubscriber, DetectorPublisher) {
+    in_process_recording(model, service, per_class, None)
+}
+
+/// [`in_process`], recording as `record` says.
+fn in_process_recording(
+    model: &Model,
+    service: &str,
+    per_class: bool,
+    record: Option<HarvestOptions>,
+) -> (Server, VerdictSubscriber, DetectorPublisher) {
     let opts = ServeOptions {
         service: service.to_string(),
         model_path: sklearn_fixtures().join("sk_k5.safetensors"),
@@ -46,6 +58,7 @@ fn in_process(
         qos: Qos::default(),
         report_every: Duration::from_secs(3600),
         second_core_from: None,
+        record,
     };
     let lock = ScorerLock::acquire(service).unwrap();
     let server = Server::new(model, 1, opts, lock).unwrap();
@@ -94,6 +107,68 @@ fn processing_a_batch_allocates_nothing() {
         assert_eq!(counted, 36);
         assert_eq!(server.totals().batches, 40);
     }
+}
+
+/// The same with every detection recorded (`--record-all`) and, halfway, a reload: neither the
+/// recording nor the switch to the new model allocates on the hot thread.
+#[test]
+fn recording_and_a_model_switch_allocate_nothing() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let path = sklearn_fixtures().join("sk_k5.safetensors");
+    let model = Model::load(&path).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let service = unique_service("noalloc-rec");
+    let record = HarvestOptions {
+        dir: dir.path().to_owned(),
+        all: true,
+        max_bytes: 1 << 30,
+    };
+    let (mut server, mut sub, det) = in_process_recording(&model, &service, false, Some(record));
+    let n = 50;
+    let frame = FrameArrays {
+        boxes: vec![[0.0, 0.0, 1.0, 1.0]; n],
+        scores: vec![0.9; n],
+        labels: vec![1; n],
+        logits: (0..n * 7).map(|i| (i % 11) as f32 - 5.0).collect(),
+    };
+    let mut reload = None;
+    let mut switched_at = None;
+    for frame_id in 0..60u64 {
+        if frame_id == 20 {
+            let (service, path) = (service.clone(), path.clone());
+            reload = Some(std::thread::spawn(move || {
+                control::reload(
+                    &service,
+                    &Qos::default(),
+                    Some(&path),
+                    Duration::from_secs(30),
+                )
+            }));
+        }
+        det.publish(&frame.frame(frame_id, monotonic_ns())).unwrap();
+        // After the reload was asked, wait until the control thread has offered the model.
+        if frame_id == 30 {
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        let before = common::alloc::allocations_here();
+        assert_eq!(server.process_pending(), 1);
+        let allocated = common::alloc::allocations_here() - before;
+        if frame_id >= 4 {
+            assert_eq!(
+                allocated, TRANSPORT_ALLOCATIONS_PER_BATCH,
+                "frame {frame_id}"
+            );
+        }
+        if switched_at.is_none() && server.totals().reloads == 1 {
+            switched_at = Some(frame_id);
+        }
+        assert_eq!(sub.receive().unwrap().expect("verdict").verdicts().len(), n);
+    }
+    let reply = reload.unwrap().join().unwrap().unwrap().expect("an answer");
+    assert!(reply.ok, "{reply:?}");
+    assert!(switched_at.is_some_and(|f| f >= 20), "{switched_at:?}");
+    assert_eq!(server.totals().recorded, 60 * n as u64);
+    assert_eq!(server.totals().records_dropped, 0);
 }
 
 /// Detector ids are the detectors' word: 100k distinct ones (good batches and bad, frame ids

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use gmmdet::harvest::HarvestOptions;
 use gmmdet::ipc::schema::MAX_DETECTIONS;
 use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
 use gmmdet::metrics::MetricsServer;
@@ -85,6 +86,17 @@ pub struct Args {
     /// needs it.
     #[arg(long, value_name = "ADDR:PORT")]
     pub metrics: Option<String>,
+    /// Record rejected detections (their logits, box, score, class, verdict, detector, frame,
+    /// capture time) into .npz segments in DIR, off the hot path (a full queue drops, counted).
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+    /// Most megabytes of segments DIR may hold (1 to 1048576); the oldest are deleted first.
+    #[arg(long, value_name = "N", default_value_t = 1024, requires = "record",
+          value_parser = count(1, 1 << 20))]
+    pub record_max_mb: usize,
+    /// Record every detection of scored batches, not only the rejected ones.
+    #[arg(long, requires = "record")]
+    pub record_all: bool,
     #[command(flatten)]
     pub qos: QosArgs,
 }
@@ -110,6 +122,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         qos: a.qos.qos(),
         report_every: Duration::from_secs_f64(a.report_every),
         second_core_from: a.second_core_from,
+        record: a.record.as_ref().map(|dir| HarvestOptions {
+            dir: dir.clone(),
+            all: a.record_all,
+            max_bytes: a.record_max_mb as u64 * (1 << 20),
+        }),
     };
     let server =
         Server::new(&model, model_id, opts, lock).context("starting the scorer service")?;
@@ -139,6 +156,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     ));
     let totals = server.run()?;
     say(&format!("stopped: {}", totals.summary()));
+    let harvest = server.harvest_counts();
+    drop(metrics);
+    drop(server); // the harvest writer drains its queue and closes its last segment
+    if let (Some(c), Some(dir)) = (harvest, &a.record) {
+        let n = |v: &std::sync::atomic::AtomicU64| v.load(std::sync::atomic::Ordering::Relaxed);
+        say(&format!(
+            "harvest: {} records in {} segments in {} ({} lost writing, {} segments rotated out)",
+            n(&c.written),
+            n(&c.segments),
+            dir.display(),
+            n(&c.lost_writing),
+            n(&c.rotated_out)
+        ));
+    }
     Ok(())
 }
 

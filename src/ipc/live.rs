@@ -9,11 +9,13 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError, TrySendError};
+use std::sync::Arc;
 use std::time::Instant;
 
 use hdrhistogram::Histogram;
 
 use super::batch::{BatchCounts, BatchPlan, BatchScorer};
+use crate::harvest::WriterCounts;
 use crate::kernel::KernelError;
 use crate::model::{Head, Model, ModelError};
 
@@ -41,6 +43,10 @@ pub struct ServeTotals {
     pub transport_errors: u64,
     /// Models switched to since start (`gmmdet reload`, SIGHUP).
     pub reloads: u64,
+    /// Detections handed to the harvest writer (`--record`).
+    pub recorded: u64,
+    /// Detections not recorded because the harvest queue was full.
+    pub records_dropped: u64,
     /// Receive-to-publish time of each batch, nanoseconds.
     pub latency_ns: Histogram<u64>,
 }
@@ -61,6 +67,8 @@ impl ServeTotals {
             unheard: 0,
             transport_errors: 0,
             reloads: 0,
+            recorded: 0,
+            records_dropped: 0,
             latency_ns: Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds"),
         }
     }
@@ -80,7 +88,7 @@ impl ServeTotals {
     }
 
     /// Counters in [`ServeTotals::fields`].
-    pub const FIELDS: usize = 13;
+    pub const FIELDS: usize = 15;
     /// The counters' names: the keys of `gmmdet status --json`'s `totals` and, with `gmmdet_`
     /// before and `_total` after, the Prometheus counters.
     pub const FIELD_NAMES: [&'static str; Self::FIELDS] = [
@@ -97,6 +105,8 @@ impl ServeTotals {
         "unheard",
         "transport_errors",
         "reloads",
+        "recorded",
+        "records_dropped",
     ];
 
     /// Every counter with its name, in [`ServeTotals::FIELD_NAMES`]'s order.
@@ -115,6 +125,8 @@ impl ServeTotals {
             self.unheard,
             self.transport_errors,
             self.reloads,
+            self.recorded,
+            self.records_dropped,
         ];
         std::array::from_fn(|i| (Self::FIELD_NAMES[i], v[i]))
     }
@@ -123,7 +135,7 @@ impl ServeTotals {
     pub fn summary(&self) -> String {
         let q = |p: f64| self.latency_ns.value_at_quantile(p) as f64 / 1000.0;
         format!(
-            "batches {} detections {} rejected {} invalid {} mismatched {} malformed {} input gaps {} detector restarts {} evicted {} unheard {} transport errors {} warnings suppressed {} reloads {} | scoring p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us",
+            "batches {} detections {} rejected {} invalid {} mismatched {} malformed {} input gaps {} detector restarts {} evicted {} unheard {} transport errors {} warnings suppressed {} reloads {} recorded {} records dropped {} | scoring p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us",
             self.batches,
             self.detections,
             self.rejected,
@@ -137,6 +149,8 @@ impl ServeTotals {
             self.transport_errors,
             self.warnings_suppressed,
             self.reloads,
+            self.recorded,
+            self.records_dropped,
             q(0.5),
             q(0.99),
             q(0.999),
@@ -175,6 +189,8 @@ pub struct LiveStats {
     model_id: AtomicU64,
     totals: [AtomicU64; ServeTotals::FIELDS],
     reloads_refused: AtomicU64,
+    /// The harvest writer's counts, when recording.
+    harvest: std::sync::OnceLock<Arc<WriterCounts>>,
     /// Batches per latency bucket (not cumulative); the last counts those above every bound.
     buckets: [AtomicU64; LATENCY_BOUNDS_NS.len() + 1],
     latency_sum_ns: AtomicU64,
@@ -187,7 +203,9 @@ pub struct LiveStats {
 pub struct Snapshot {
     pub uptime_s: f64,
     pub model_id: u64,
-    /// [`ServeTotals::fields`]'s names with their values, then `reloads_refused`.
+    /// [`ServeTotals::fields`]'s names with their values, then `reloads_refused` and the
+    /// harvest writer's `records_written`, `records_lost_writing`, `segments_written` and
+    /// `segments_rotated_out` (0 when not recording).
     pub totals: Vec<(&'static str, u64)>,
     /// Batches per latency bucket: at most each bound of [`LATENCY_BOUNDS_NS`] and above the
     /// one before, then above the last bound (not cumulative).
@@ -206,6 +224,7 @@ impl LiveStats {
             model_id: AtomicU64::new(model_id),
             totals: std::array::from_fn(|_| AtomicU64::new(0)),
             reloads_refused: AtomicU64::new(0),
+            harvest: std::sync::OnceLock::new(),
             buckets: std::array::from_fn(|_| AtomicU64::new(0)),
             latency_sum_ns: AtomicU64::new(0),
             quantiles_ns: std::array::from_fn(|_| AtomicU64::new(0)),
@@ -238,6 +257,11 @@ impl LiveStats {
         self.model_id.store(model_id, Ordering::Relaxed);
     }
 
+    /// Reports the harvest writer's counts from now on.
+    pub(crate) fn attach_harvest(&self, counts: Arc<WriterCounts>) {
+        let _ = self.harvest.set(counts);
+    }
+
     pub(crate) fn count_refused_reload(&self) {
         self.reloads_refused.fetch_add(1, Ordering::Relaxed);
     }
@@ -250,6 +274,12 @@ impl LiveStats {
             .map(|(&name, v)| (name, load(v)))
             .collect();
         totals.push(("reloads_refused", load(&self.reloads_refused)));
+        let h = self.harvest.get();
+        let harvest = |f: fn(&WriterCounts) -> &AtomicU64| h.map_or(0, |c| load(f(c)));
+        totals.push(("records_written", harvest(|c| &c.written)));
+        totals.push(("records_lost_writing", harvest(|c| &c.lost_writing)));
+        totals.push(("segments_written", harvest(|c| &c.segments)));
+        totals.push(("segments_rotated_out", harvest(|c| &c.rotated_out)));
         let bucket_counts: Vec<u64> = self.buckets.iter().map(load).collect();
         let latency_count = bucket_counts.iter().sum();
         let names = QUANTILES.iter().map(|(n, _)| *n).chain(["max"]);

@@ -23,8 +23,10 @@ use super::live::{
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
+use crate::harvest::{self, HarvestOptions, Recorder, Row, Writer};
 use crate::model::Model;
 use crate::signals::Signals;
+use crate::verdict::Verdict;
 
 /// How the scorer waits for logit batches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,6 +52,8 @@ pub struct ServeOptions {
     /// Frames of at least this many detections are scored on two cores
     /// ([`Scorer::with_second_core`]); `None`, the default, keeps to one.
     pub second_core_from: Option<usize>,
+    /// Record rejected (or all) detections to a directory (`--record`).
+    pub record: Option<HarvestOptions>,
 }
 
 /// A running scorer: its ports, model and counters.
@@ -67,6 +71,10 @@ pub struct Server {
     live: Arc<LiveStats>,
     /// Answers status and reload; stopped when the server drops.
     _control: ControlThread,
+    /// Harvesting: the hot loop's end, then the writer (dropped in this order, so the writer
+    /// drains what the recorder queued).
+    recorder: Option<Recorder>,
+    _writer: Option<Writer>,
     signals: &'static Signals,
     scorer_id: u64,
     sequence: u64,
@@ -152,6 +160,15 @@ impl Server {
             .map_err(|e| IpcError::Frame(e.to_string()))?;
         let live = Arc::new(LiveStats::new(model_id));
         let (swap_tx, swap) = swap_channel();
+        let (recorder, writer) = match &opts.record {
+            Some(o) => {
+                let (r, w) = harvest::start(o.clone(), model.dim())
+                    .map_err(|e| IpcError::Frame(e.to_string()))?;
+                live.attach_harvest(w.counts());
+                (Some(r), Some(w))
+            }
+            None => (None, None),
+        };
         let control = control::start(ControlContext {
             service: opts.service.clone(),
             qos: opts.qos,
@@ -179,6 +196,8 @@ impl Server {
             swap,
             live,
             _control: control,
+            recorder,
+            _writer: writer,
             signals,
             scorer_id: monotonic_ns() ^ ((std::process::id() as u64) << 40),
             sequence: 0,
@@ -202,6 +221,11 @@ impl Server {
 
     pub fn totals(&self) -> &ServeTotals {
         &self.totals
+    }
+
+    /// The harvest writer's counts, when recording (final once the server is dropped).
+    pub fn harvest_counts(&self) -> Option<Arc<harvest::WriterCounts>> {
+        self._writer.as_ref().map(Writer::counts)
     }
 
     /// The counters and latencies other threads read (the metrics server).
@@ -299,6 +323,9 @@ impl Server {
             .loaded
             .batches
             .fill(&plan, sample.payload(), out.payload_mut());
+        if plan.scored() {
+            self.record(&h, sample.payload(), out.payload());
+        }
         drop(sample); // release the logit batch before publishing
         *out.user_header_mut() = self.verdict_header(&h, &plan, counts, receive_ns);
         let publish_ns = monotonic_ns();
@@ -308,6 +335,39 @@ impl Server {
         self.totals.count(&plan, counts, latency_ns);
         self.live.store_batch(&self.totals, latency_ns);
         self.send(out)
+    }
+
+    /// Queues the batch's rejected (or all) detections for the harvest writer; a full queue
+    /// drops them, counted. Only for scored batches, whose payload holds `n x (META + D)` words.
+    fn record(&mut self, h: &LogitBatchHeader, payload: &[Word], verdicts: &[Word]) {
+        let Some(rec) = self.recorder.as_mut() else {
+            return;
+        };
+        let (n, d) = (h.num_detections as usize, h.logit_dim as usize);
+        let metas: &[DetectionMeta] = bytemuck::cast_slice(&payload[..n * META_WORDS]);
+        let logits: &[f32] = bytemuck::cast_slice(&payload[n * META_WORDS..n * (META_WORDS + d)]);
+        let verdicts: &[Verdict] = bytemuck::cast_slice(&verdicts[..n * VERDICT_WORDS]);
+        for ((m, v), x) in metas.iter().zip(verdicts).zip(logits.chunks_exact(d)) {
+            if !rec.wants(v.accept()) {
+                continue;
+            }
+            let row = Row {
+                detector_id: h.detector_id,
+                frame_id: h.frame_id,
+                capture_ns: h.capture_ns,
+                bbox: [m.x1, m.y1, m.x2, m.y2],
+                score: m.score,
+                label: m.label,
+                verdict: *v,
+                model_id: self.loaded.model_id,
+                logits: x,
+            };
+            if rec.record(&row) {
+                self.totals.recorded += 1;
+            } else {
+                self.totals.records_dropped += 1;
+            }
+        }
     }
 
     /// Takes a reloaded model if one is offered: between two batches, so each batch is scored

@@ -1,0 +1,294 @@
+//! A harvest segment: the records of one file, as columns, written as an `.npz` archive of
+//! uncompressed `.npy` members that numpy and the offline tools (`gmmdet score --input`,
+//! `Detections::load`) read:
+//!
+//! | key | dtype | shape | what |
+//! |---|---|---|---|
+//! | `logits` | `<f4` | (n, D) | the detector's logits |
+//! | `labels` | `<u4` | (n,) | its predicted class |
+//! | `scores` | `<f4` | (n,) | its confidence |
+//! | `boxes` | `<f4` | (n, 4) | x1, y1, x2, y2 |
+//! | `detector_id`, `frame_id`, `capture_ns`, `model_id` | `<u8` | (n,) | where it came from |
+//! | `max_log_likelihood` | `<f4` | (n,) | the verdict (NaN when not scored) |
+//! | `best_class`, `flags` | `<u4` | (n,) | the verdict (SCHEMA.md's flags) |
+//!
+//! Rotation keeps the directory's segments under a byte cap, deleting the oldest first.
+
+use std::io::{Cursor, Write};
+use std::path::{Path, PathBuf};
+
+use zip::write::FileOptions;
+use zip::{CompressionMethod, ZipWriter};
+
+use super::ring::Record;
+use crate::output::OutputFile;
+
+/// One segment's records, column by column.
+#[derive(Debug)]
+pub struct Segment {
+    dim: usize,
+    logits: Vec<f32>,
+    labels: Vec<u32>,
+    scores: Vec<f32>,
+    boxes: Vec<f32>,
+    detector_id: Vec<u64>,
+    frame_id: Vec<u64>,
+    capture_ns: Vec<u64>,
+    model_id: Vec<u64>,
+    max_ll: Vec<f32>,
+    best_class: Vec<u32>,
+    flags: Vec<u32>,
+}
+
+impl Segment {
+    pub fn new(dim: usize) -> Self {
+        Self {
+            dim,
+            logits: vec![],
+            labels: vec![],
+            scores: vec![],
+            boxes: vec![],
+            detector_id: vec![],
+            frame_id: vec![],
+            capture_ns: vec![],
+            model_id: vec![],
+            max_ll: vec![],
+            best_class: vec![],
+            flags: vec![],
+        }
+    }
+
+    pub fn push(&mut self, r: &Record) {
+        self.logits.extend_from_slice(&r.logits);
+        self.labels.push(r.label);
+        self.scores.push(r.score);
+        self.boxes.extend_from_slice(&r.bbox);
+        self.detector_id.push(r.detector_id);
+        self.frame_id.push(r.frame_id);
+        self.capture_ns.push(r.capture_ns);
+        self.model_id.push(r.model_id);
+        self.max_ll.push(r.verdict.max_log_likelihood);
+        self.best_class.push(r.verdict.best_class);
+        self.flags.push(r.verdict.flags);
+    }
+
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+
+    /// Bytes of the members' data (the archive adds a few hundred).
+    pub fn bytes(&self) -> u64 {
+        (self.len() * (4 * (self.dim + 4 + 5) + 8 * 4)) as u64
+    }
+
+    pub fn clear(&mut self) {
+        *self = Self::new(self.dim);
+    }
+
+    /// The `.npz` archive's bytes.
+    pub fn to_npz(&self) -> std::io::Result<Vec<u8>> {
+        let n = self.len();
+        let mut zip = ZipWriter::new(Cursor::new(Vec::new()));
+        let opts = FileOptions::default().compression_method(CompressionMethod::Stored);
+        let mut member = |key: &str, descr: &str, shape: &[usize], data: Vec<u8>| {
+            zip.start_file(format!("{key}.npy"), opts)?;
+            zip.write_all(&npy_header(descr, shape))?;
+            zip.write_all(&data)
+        };
+        member("logits", "<f4", &[n, self.dim], le_f32(&self.logits))?;
+        member("labels", "<u4", &[n], le_u32(&self.labels))?;
+        member("scores", "<f4", &[n], le_f32(&self.scores))?;
+        member("boxes", "<f4", &[n, 4], le_f32(&self.boxes))?;
+        member("detector_id", "<u8", &[n], le_u64(&self.detector_id))?;
+        member("frame_id", "<u8", &[n], le_u64(&self.frame_id))?;
+        member("capture_ns", "<u8", &[n], le_u64(&self.capture_ns))?;
+        member("model_id", "<u8", &[n], le_u64(&self.model_id))?;
+        member("max_log_likelihood", "<f4", &[n], le_f32(&self.max_ll))?;
+        member("best_class", "<u4", &[n], le_u32(&self.best_class))?;
+        member("flags", "<u4", &[n], le_u32(&self.flags))?;
+        Ok(zip.finish()?.into_inner())
+    }
+}
+
+fn le_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+fn le_u32(v: &[u32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+fn le_u64(v: &[u64]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// An npy 1.0 header: magic, version, length, and the dict padded so data starts 64-aligned.
+fn npy_header(descr: &str, shape: &[usize]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape = match dims.len() {
+        1 => format!("({},)", dims[0]),
+        _ => format!("({})", dims.join(", ")),
+    };
+    let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    let unpadded = 10 + dict.len() + 1;
+    dict.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
+    dict.push('\n');
+    let mut h = b"\x93NUMPY\x01\x00".to_vec();
+    h.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+    h.extend_from_slice(dict.as_bytes());
+    h
+}
+
+/// The directory's segments, named so that name order is age order, kept under a byte cap.
+#[derive(Debug)]
+pub struct Rotation {
+    dir: PathBuf,
+    max_bytes: u64,
+    /// Start of this scorer's names: its start time (unix ms, zero-padded) and pid.
+    stem: String,
+    next: u64,
+}
+
+impl Rotation {
+    pub fn new(dir: &Path, max_bytes: u64) -> Self {
+        let ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis());
+        Self {
+            dir: dir.to_owned(),
+            max_bytes,
+            stem: format!("harvest-{ms:013}-{}", std::process::id()),
+            next: 0,
+        }
+    }
+
+    /// Writes the segment as the next file (temporary file, then rename) and deletes the oldest
+    /// segments while all of them exceed the cap (never the one just written); returns how many
+    /// were deleted.
+    pub fn write(&mut self, seg: &Segment) -> Result<u64, String> {
+        let path = self.dir.join(format!("{}-{:06}.npz", self.stem, self.next));
+        self.next += 1;
+        let bytes = seg.to_npz().map_err(|e| e.to_string())?;
+        let out = OutputFile::check(&path, &[]).map_err(|e| e.to_string())?;
+        out.write_bytes(&bytes).map_err(|e| e.to_string())?;
+        Ok(self.enforce_cap(&path))
+    }
+
+    fn enforce_cap(&self, newest: &Path) -> u64 {
+        let mut files = segments(&self.dir);
+        let mut total: u64 = files.iter().map(|(_, len)| len).sum();
+        let mut deleted = 0;
+        files.sort();
+        for (path, len) in files {
+            if total <= self.max_bytes {
+                break;
+            }
+            if path == newest {
+                continue;
+            }
+            if std::fs::remove_file(&path).is_ok() {
+                total -= len;
+                deleted += 1;
+            }
+        }
+        deleted
+    }
+}
+
+/// Every finished segment in `dir` (any scorer's) with its size.
+pub fn segments(dir: &Path) -> Vec<(PathBuf, u64)> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return vec![];
+    };
+    entries
+        .map_while(Result::ok)
+        .filter(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.starts_with("harvest-") && name.ends_with(".npz")
+        })
+        .filter_map(|e| Some((e.path(), e.metadata().ok()?.len())))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::Detections;
+    use crate::verdict::Verdict;
+
+    fn record(i: u64, dim: usize) -> Record {
+        Record {
+            detector_id: 3,
+            frame_id: i,
+            capture_ns: 1000 + i,
+            bbox: [0.0, 1.0, 2.0, 3.0],
+            score: 0.5,
+            label: (i % 3) as u32,
+            verdict: Verdict {
+                max_log_likelihood: -(i as f32),
+                best_class: 1,
+                predicted_class: (i % 3) as u32,
+                flags: 0,
+            },
+            model_id: 42,
+            logits: (0..dim).map(|j| (i * 10 + j as u64) as f32).collect(),
+        }
+    }
+
+    #[test]
+    fn a_segment_reads_back_with_the_offline_reader() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut seg = Segment::new(3);
+        for i in 0..5 {
+            seg.push(&record(i, 3));
+        }
+        let mut rot = Rotation::new(dir.path(), 1 << 30);
+        assert_eq!(rot.write(&seg).unwrap(), 0);
+        let files = segments(dir.path());
+        assert_eq!(files.len(), 1);
+        let d = Detections::load(&files[0].0).unwrap();
+        assert_eq!(d.dim, 3);
+        assert_eq!(
+            d.logits,
+            (0..5)
+                .flat_map(|i| (0..3).map(move |j| (i * 10 + j) as f64))
+                .collect::<Vec<_>>()
+        );
+        assert_eq!(d.labels.unwrap(), vec![0, 1, 2, 0, 1]);
+        assert_eq!(d.scores.unwrap(), vec![0.5; 5]);
+    }
+
+    #[test]
+    fn npy_headers_align_the_data_to_64_bytes() {
+        for shape in [&[0usize][..], &[7], &[123456, 81], &[1, 4]] {
+            let h = npy_header("<f4", shape);
+            assert_eq!(h.len() % 64, 0, "{shape:?}");
+            assert_eq!(*h.last().unwrap(), b'\n');
+        }
+    }
+
+    #[test]
+    fn rotation_deletes_the_oldest_but_never_the_newest() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut seg = Segment::new(16);
+        for i in 0..100 {
+            seg.push(&record(i, 16));
+        }
+        let one = seg.to_npz().unwrap().len() as u64;
+        let mut rot = Rotation::new(dir.path(), one * 3);
+        let deleted: u64 = (0..5).map(|_| rot.write(&seg).unwrap()).sum();
+        assert_eq!(deleted, 2);
+        let mut names: Vec<PathBuf> = segments(dir.path()).into_iter().map(|f| f.0).collect();
+        names.sort();
+        assert_eq!(names.len(), 3);
+        assert!(names[2].to_string_lossy().ends_with("-000004.npz"));
+        assert!(names[0].to_string_lossy().ends_with("-000002.npz"));
+        // A cap below one segment keeps the newest alone.
+        let mut tiny = Rotation::new(dir.path(), 1);
+        tiny.write(&seg).unwrap();
+        assert_eq!(segments(dir.path()).len(), 1);
+    }
+}

@@ -1,0 +1,339 @@
+//! `serve --record` against a real scorer: the rejected (or all) detections land in `.npz`
+//! segments that numpy and `gmmdet score` read back equal to the verdicts; SIGTERM leaves no torn
+//! file; a small full tmpfs loses no verdict and counts every record it could not keep.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use common::{unique_service, wait_until, ServeProcess};
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
+use gmmdet::synthetic::{random_model, FrameArrays, World};
+use serde_json::Value;
+
+const D: usize = 7;
+
+fn python() -> PathBuf {
+    let p = std::env::var("GMMDET_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    assert!(
+        p.exists(),
+        "no Python at {} (scripts/setup makes .venv)",
+        p.display()
+    );
+    p
+}
+
+/// A D = 7 model whose threshold rejects about half of the synthetic world's detections.
+fn model_rejecting_half(dir: &Path) -> PathBuf {
+    let mut m = random_model(6, 3, 1);
+    let mut world = World::new(6, 9);
+    let mut ll: Vec<f64> = world
+        .frame(400)
+        .iter()
+        .map(|d| {
+            let x: Vec<f64> = d.logits.iter().map(|&v| v as f64).collect();
+            m.max_log_likelihood(&x).0
+        })
+        .collect();
+    ll.sort_by(f64::total_cmp);
+    m.set_threshold(Some(ll[ll.len() / 2])).unwrap();
+    let p = dir.join("m.safetensors");
+    m.save(&p).unwrap();
+    p
+}
+
+/// What the test's own subscriber saw for one detection.
+#[derive(Debug, Clone)]
+struct Seen {
+    frame_id: u64,
+    logits: Vec<f32>,
+    max_ll: f32,
+    best_class: u32,
+    accept: bool,
+    label: u32,
+    score: f32,
+}
+
+/// Publishes `frames` frames of `n` detections, each paced on its verdict; returns every
+/// detection as the verdicts gave it.
+fn publish_paced(service: &str, frames: u64, n: usize) -> Vec<Seen> {
+    let det = DetectorPublisher::new(service, 6, Head::Softmax, D as u32, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(service, Qos::default()).unwrap();
+    assert!(det.wait_for_scorer(Duration::from_secs(10)));
+    let mut world = World::new(6, 4);
+    let mut seen = Vec::new();
+    for f in 0..frames {
+        let a = FrameArrays::new(&world.frame(n));
+        det.publish(&a.frame(f, monotonic_ns())).unwrap();
+        let b = loop {
+            if let Some(b) = sub.wait(Duration::from_secs(5)).unwrap() {
+                break b;
+            }
+        };
+        assert_eq!(b.header().frame_id, f);
+        for (i, v) in b.verdicts().iter().enumerate() {
+            seen.push(Seen {
+                frame_id: f,
+                logits: a.logits[i * D..(i + 1) * D].to_vec(),
+                max_ll: v.max_log_likelihood,
+                best_class: v.best_class,
+                accept: v.accept(),
+                label: a.labels[i],
+                score: a.scores[i],
+            });
+        }
+    }
+    assert_eq!(sub.lost(), 0);
+    seen
+}
+
+/// Every segment in `dir`, concatenated in name order, as numpy reads it.
+fn read_segments(dir: &Path) -> Value {
+    const PROGRAM: &str = r#"
+import json, pathlib, sys
+import numpy as np
+files = sorted(pathlib.Path(sys.argv[1]).glob("harvest-*.npz"))
+keys = ["logits", "labels", "scores", "boxes", "detector_id", "frame_id", "capture_ns",
+        "model_id", "max_log_likelihood", "best_class", "flags"]
+out = {k: [] for k in keys}
+dtypes = {}
+for f in files:
+    with np.load(f) as z:
+        assert sorted(z.files) == sorted(keys), z.files
+        for k in keys:
+            dtypes[k] = str(z[k].dtype)
+            out[k].extend(z[k].tolist())
+out["dtypes"] = dtypes
+out["files"] = len(files)
+print(json.dumps(out))
+"#;
+    let o = Command::new(python())
+        .args(["-c", PROGRAM])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "numpy: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn status_totals(service: &str) -> Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(["status", "--service", service, "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{o:?}");
+    serde_json::from_slice::<Value>(&o.stdout).unwrap()["totals"].clone()
+}
+
+/// Only finished segments in the directory: no temporary file left behind.
+fn assert_only_segments(dir: &Path) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().to_string();
+        assert!(
+            name.starts_with("harvest-") && name.ends_with(".npz"),
+            "stray file {name}"
+        );
+    }
+}
+
+#[test]
+fn rejected_detections_are_recorded_and_read_back_by_the_offline_tools() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("harvest");
+    let service = unique_service("harvest");
+    let serve = ServeProcess::start(&model, &service, &["--record", rec.to_str().unwrap()]);
+    let seen = publish_paced(&service, 60, 8);
+    let rejected: Vec<&Seen> = seen.iter().filter(|s| !s.accept).collect();
+    assert!(!rejected.is_empty() && rejected.len() < seen.len());
+    let t = status_totals(&service);
+    assert_eq!(t["recorded"], rejected.len());
+    assert_eq!(t["records_dropped"], 0);
+    let totals = serve.stop();
+    assert!(
+        totals.contains(&format!("recorded {} ", rejected.len())),
+        "{totals}"
+    );
+
+    assert_only_segments(&rec);
+    let got = read_segments(&rec);
+    assert_eq!(got["dtypes"]["logits"], "float32");
+    assert_eq!(got["dtypes"]["frame_id"], "uint64");
+    let n = rejected.len();
+    assert_eq!(got["frame_id"].as_array().unwrap().len(), n);
+    let model_id = format!(
+        "{}",
+        gmmdet::ipc::schema::fnv1a(&std::fs::read(&model).unwrap())
+    );
+    for (i, s) in rejected.iter().enumerate() {
+        assert_eq!(got["frame_id"][i], s.frame_id, "row {i}");
+        assert_eq!(got["detector_id"][i], 6);
+        assert_eq!(got["model_id"][i].to_string(), model_id);
+        assert_eq!(got["labels"][i], s.label);
+        assert_eq!(got["best_class"][i], s.best_class);
+        assert_eq!(
+            got["max_log_likelihood"][i].as_f64().unwrap() as f32,
+            s.max_ll
+        );
+        assert_eq!(got["scores"][i].as_f64().unwrap() as f32, s.score);
+        let logits: Vec<f32> = got["logits"][i]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(logits, s.logits);
+        assert_eq!(got["flags"][i].as_u64().unwrap() & 1, 0, "not accepted");
+    }
+    // `gmmdet score` reads a segment as it reads any .npz and gives the recorded scores.
+    let seg = gmmdet::harvest::segment::segments(&rec)[0].0.clone();
+    let out = dir.path().join("scored.json");
+    common::gmmdet_ok(&[
+        "score",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        seg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let offline = common::f64s(&v["max_log_likelihood"]);
+    for (i, o) in offline.iter().enumerate() {
+        let s = rejected[i].max_ll;
+        assert!(
+            ((*o as f32) - s).abs() <= 1e-6 * s.abs().max(1.0),
+            "row {i}: {o} vs {s}"
+        );
+    }
+}
+
+#[test]
+fn record_all_records_every_detection() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("all");
+    let service = unique_service("harvest-all");
+    let serve = ServeProcess::start(
+        &model,
+        &service,
+        &["--record", rec.to_str().unwrap(), "--record-all"],
+    );
+    let seen = publish_paced(&service, 20, 5);
+    let out = serve.stop();
+    assert!(out.contains("recorded 100 "), "{out}");
+    let got = read_segments(&rec);
+    let frames: Vec<u64> = got["frame_id"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(frames, seen.iter().map(|s| s.frame_id).collect::<Vec<_>>());
+}
+
+/// A tmpfs mounted for the test, unmounted however the test ends.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path, size: &str) -> Option<Self> {
+        std::fs::create_dir_all(dir).unwrap();
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then(|| Self(dir.to_owned()))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_small_tmpfs_loses_no_verdict_and_counts_every_record_it_cannot_keep() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("small");
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("SKIPPED: mounting a tmpfs needs root (CI runs as root)");
+        return;
+    }
+    let _fs = Tmpfs::mount(&rec, "1m").expect("mount a tmpfs (root)");
+    let service = unique_service("harvest-full");
+    let serve = ServeProcess::start(
+        &model,
+        &service,
+        &[
+            "--record",
+            rec.to_str().unwrap(),
+            "--record-all",
+            "--record-max-mb",
+            "2",
+        ],
+    );
+    // Frames of 40 detections as fast as the scorer answers: about 4 KB of records per frame,
+    // 2.4 MB in all, in segments of at most a quarter of the 2 MB cap: the 1 MiB file system
+    // takes the first and refuses the rest (the cap is never reached, so nothing rotates).
+    let seen = publish_paced(&service, 600, 40);
+    assert_eq!(seen.len(), 600 * 40, "every frame got its verdicts");
+    let sent = seen.len() as u64;
+    let mut t = Value::Null;
+    assert!(wait_until(10.0, || {
+        t = status_totals(&service);
+        let n = |k: &str| t[k].as_u64().unwrap();
+        n("records_written") + n("records_lost_writing") == n("recorded")
+    }));
+    let n = |k: &str| t[k].as_u64().unwrap();
+    assert_eq!(n("recorded") + n("records_dropped"), sent, "{t}");
+    assert!(
+        n("records_lost_writing") > 0,
+        "the file system filled up: {t}"
+    );
+    assert!(n("records_written") > 0, "{t}");
+    let out = serve.stop();
+    assert!(out.contains("batches 600 "), "{out}");
+    assert_only_segments(&rec);
+    read_segments(&rec); // every file there is a whole archive
+}
+
+#[test]
+fn bad_record_flags_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let m = model.to_str().unwrap();
+    let service = unique_service("harvest-flags");
+    for (args, code, says) in [
+        (vec!["--record-all"], 2, "--record"),
+        (
+            vec!["--record", "d", "--record-max-mb", "0"],
+            2,
+            "--record-max-mb",
+        ),
+        (vec!["--record", file.to_str().unwrap()], 1, "a-file"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+            .args(["serve", "--model", m, "--service", &service])
+            .args(&args)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {o:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
