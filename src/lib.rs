@@ -6,6 +6,7 @@ pub mod gmm;
 pub mod ipc;
 pub mod kernel;
 pub mod model;
+pub mod monitor;
 pub mod output;
 pub mod scorer;
 pub mod signals;

@@ -15,6 +15,7 @@ mod detector;
 mod eval;
 mod fit;
 mod inspect;
+mod monitor;
 mod rehash;
 mod score;
 mod serve;
@@ -58,6 +59,9 @@ enum Command {
     Eval(eval::Args),
     /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
     Serve(serve::Args),
+    /// Watch a service's verdicts live: per detector frames/s, reject rate, class disagreements,
+    /// capture-to-verdict latency, lost frames and restarts.
+    Monitor(monitor::Args),
     /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
     Demo(demo::Args),
     /// Publish synthetic detector frames (for tests, benchmarks, and trying `serve`).
@@ -75,6 +79,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Monitor(a) => monitor::run(a),
         Command::Demo(a) => demo::run(a),
         Command::SyntheticDetector(a) => detector::run(a),
     }
