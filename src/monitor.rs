@@ -177,6 +177,7 @@ impl Monitor {
             Ok(i) => (i, true),
             Err(_) if self.detectors.len() >= MAX_DETECTORS => {
                 self.untracked = self.untracked.saturating_add(1);
+                self.untracked_total = self.untracked_total.saturating_add(1);
                 return;
             }
             Err(i) => {
