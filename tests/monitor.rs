@@ -178,7 +178,8 @@ fn monitor_counts_two_detectors_with_a_gap_and_a_restart() {
 
     let status = exit_within(&mut monitor, 60);
     assert!(status.success(), "monitor exited with {status}");
-    let text: Vec<String> = std::iter::once(first).chain(lines.try_iter()).collect();
+    // Blocks until the reader thread has passed on every line (it ends at the pipe's EOF).
+    let text: Vec<String> = std::iter::once(first).chain(lines.iter()).collect();
     assert_eq!(text.len(), COUNT, "one line per interval: {text:?}");
     let lines: Vec<Value> = text
         .iter()
