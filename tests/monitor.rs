@@ -114,8 +114,9 @@ fn round_trip(
     panic!("no verdict for detector {detector_id} frame {frame_id}");
 }
 
-fn detector<'a>(line: &'a Value, key: &str, id: u64) -> Option<&'a Value> {
-    line[key]
+/// Detector `id` of a report's (or its totals') `detectors`.
+fn detector(report: &Value, id: u64) -> Option<&Value> {
+    report["detectors"]
         .as_array()
         .unwrap()
         .iter()
@@ -125,7 +126,7 @@ fn detector<'a>(line: &'a Value, key: &str, id: u64) -> Option<&'a Value> {
 fn sum(lines: &[Value], id: u64, field: &str) -> u64 {
     lines
         .iter()
-        .filter_map(|l| detector(l, "detectors", id))
+        .filter_map(|l| detector(l, id))
         .map(|d| d[field].as_u64().unwrap())
         .sum()
 }
@@ -187,8 +188,7 @@ fn monitor_counts_two_detectors_with_a_gap_and_a_restart() {
         .collect();
     let last = lines.last().unwrap();
     assert!(
-        detector(last, "detectors", 1).unwrap()["frames"] == 0
-            && detector(last, "detectors", 2).unwrap()["frames"] == 0,
+        detector(last, 1).unwrap()["frames"] == 0 && detector(last, 2).unwrap()["frames"] == 0,
         "publishing ended before the last interval: {last}"
     );
     let mut t = 0.0;
@@ -208,7 +208,7 @@ fn monitor_counts_two_detectors_with_a_gap_and_a_restart() {
             s.disagrees,
             "detector {id}"
         );
-        let total = detector(last, "totals", id).unwrap();
+        let total = detector(&last["totals"], id).unwrap();
         assert_eq!(total["frames"], s.frames);
         let rate = s.rejected as f64 / s.detections as f64;
         assert_eq!(total["reject_rate"].as_f64(), Some(rate), "detector {id}");
@@ -216,7 +216,7 @@ fn monitor_counts_two_detectors_with_a_gap_and_a_restart() {
         assert_eq!(total["class_disagrees_fraction"].as_f64(), Some(disagree));
         // Every interval's rate is its own detections' fraction.
         for l in &lines {
-            let d = detector(l, "detectors", id);
+            let d = detector(l, id);
             let Some(d) = d.filter(|d| d["frames"].as_u64() > Some(0)) else {
                 continue;
             };
@@ -237,8 +237,8 @@ fn monitor_counts_two_detectors_with_a_gap_and_a_restart() {
     let restarts: BTreeMap<u64, u64> = [1, 2].map(|id| (id, sum(&lines, id, "restarts"))).into();
     assert_eq!(lost, [(1, SKIPPED), (2, 0)].into());
     assert_eq!(restarts, [(1, 0), (2, 1)].into());
-    assert_eq!(detector(last, "totals", 1).unwrap()["lost"], SKIPPED);
-    assert_eq!(detector(last, "totals", 2).unwrap()["restarts"], 1);
+    assert_eq!(detector(&last["totals"], 1).unwrap()["lost"], SKIPPED);
+    assert_eq!(detector(&last["totals"], 2).unwrap()["restarts"], 1);
     // One scorer throughout, nothing lost on the verdict leg.
     for l in &lines {
         assert_eq!(l["scorer_restarts"], 0, "{l}");
@@ -270,21 +270,22 @@ fn sigterm_and_sigint_stop_monitor_with_exit_0() {
 
 #[test]
 fn bad_flags_are_clear_errors() {
-    for (flag, value, says) in [
-        ("--interval", "0", "not in [0.01, 86400]"),
-        ("--interval", "nan", "not a finite number"),
-        ("--interval", "inf", "not a finite number"),
-        ("--interval", "-1", "--interval"),
-        ("--interval", "x", "not a number"),
-        ("--count", "0", "not in 1..=1000000000"),
-        ("--count", "-3", "--count"),
-        ("--buffer", "0", "not in 1..=256"),
+    for (arg, says) in [
+        ("--interval=0", "0 is not in [0.01, 86400]"),
+        ("--interval=nan", "nan is not a finite number"),
+        ("--interval=inf", "inf is not a finite number"),
+        ("--interval=-1", "-1 is not in [0.01, 86400]"),
+        ("--interval=x", "\"x\" is not a number"),
+        ("--count=0", "0 is not in 1..=1000000000"),
+        ("--count=-3", "invalid digit"),
+        ("--buffer=0", "0 is not in 1..=256"),
     ] {
-        let r = gmmdet(&["monitor", "--service", "never-opened", flag, value]);
-        assert_eq!(r.code, 2, "monitor {flag} {value}: {}", r.stderr);
+        let r = gmmdet(&["monitor", "--service", "never-opened", arg]);
+        let flag = arg.split('=').next().unwrap();
+        assert_eq!(r.code, 2, "monitor {arg}: {}", r.stderr);
         assert!(
             r.stderr.contains(flag) && r.stderr.contains(says),
-            "monitor {flag} {value}: {}",
+            "monitor {arg}: {}",
             r.stderr
         );
     }
