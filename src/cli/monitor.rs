@@ -15,13 +15,14 @@ use super::value::{count, finite_in};
 #[derive(clap::Args)]
 pub struct Args {
     /// Service name: verdicts are read from NAME/verdicts, as any subscriber reads them.
-    #[arg(long, default_value = "gmmdet")]
+    #[arg(long, value_name = "NAME", default_value = "gmmdet")]
     pub service: String,
     /// One JSON object per line per interval instead of a table.
     #[arg(long)]
     pub json: bool,
     /// Seconds per interval, 0.01 to 86400.
-    #[arg(long, default_value_t = 1.0, value_parser = finite_in(0.01, 86400.0))]
+    #[arg(long, value_name = "SECONDS", default_value_t = 1.0,
+          value_parser = finite_in(0.01, 86400.0))]
     pub interval: f64,
     /// Stop after N intervals, 1 to 10^9 (by default run until SIGINT or SIGTERM).
     #[arg(long, value_name = "N", value_parser = count(1, 1_000_000_000))]
