@@ -8,6 +8,7 @@ pub mod ipc;
 pub mod kernel;
 pub mod metrics;
 pub mod model;
+pub mod monitor;
 pub mod output;
 pub mod scorer;
 pub mod signals;

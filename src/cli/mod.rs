@@ -16,6 +16,7 @@ mod detector;
 mod eval;
 mod fit;
 mod inspect;
+mod monitor;
 mod rehash;
 mod score;
 mod serve;
@@ -63,6 +64,9 @@ enum Command {
     Status(control::StatusArgs),
     /// Switch a running scorer to a new model (or re-read its own) between two batches.
     Reload(control::ReloadArgs),
+    /// Watch a service's verdicts live: per detector frames/s, reject rate, class disagreements,
+    /// capture-to-verdict latency, lost frames and restarts.
+    Monitor(monitor::Args),
     /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
     Demo(demo::Args),
     /// Publish synthetic detector frames (for tests, benchmarks, and trying `serve`).
@@ -82,6 +86,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Status(a) => control::status(a),
         Command::Reload(a) => control::reload(a),
+        Command::Monitor(a) => monitor::run(a),
         Command::Demo(a) => demo::run(a),
         Command::SyntheticDetector(a) => detector::run(a),
     }
