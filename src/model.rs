@@ -126,6 +126,10 @@ pub enum ModelError {
     Invalid { file: PathBuf, message: String },
     #[error("{}: model format version {found} is not supported (this gmmdet reads {FORMAT_VERSION})", file.display())]
     Version { file: PathBuf, found: u32 },
+    #[error("{}: not a regular file (a model is read whole; a device, pipe or directory is refused)", file.display())]
+    NotAFile { file: PathBuf },
+    #[error("{}: {len} bytes, more than a model may hold ({MAX_MODEL_BYTES})", file.display())]
+    TooLarge { file: PathBuf, len: u64 },
     #[error(transparent)]
     Output(#[from] OutputError),
     #[error("{}: corrupt model: its content hashes to sha256 {computed}, but the file records {stored:?}", file.display())]
@@ -134,6 +138,37 @@ pub enum ModelError {
         stored: String,
         computed: String,
     },
+}
+
+/// Largest model file read: far above any model the kernel serves (D <= 4096), low enough that a
+/// wrong path cannot exhaust memory.
+pub const MAX_MODEL_BYTES: u64 = 8 << 30;
+
+/// Reads a model file whole: a regular file of at most [`MAX_MODEL_BYTES`], never more than its
+/// size said (so `/dev/zero`, a pipe or a file growing while read cannot exhaust memory; a
+/// running scorer reloads through this).
+fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
+    use std::io::Read;
+    let io = |source| ModelError::Io {
+        file: path.to_owned(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    if !meta.is_file() {
+        return Err(ModelError::NotAFile {
+            file: path.to_owned(),
+        });
+    }
+    if meta.len() > MAX_MODEL_BYTES {
+        return Err(ModelError::TooLarge {
+            file: path.to_owned(),
+            len: meta.len(),
+        });
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    file.take(meta.len()).read_to_end(&mut bytes).map_err(io)?;
+    Ok(bytes)
 }
 
 /// One tensor as the content hash sees it: name, dtype, shape, little-endian bytes.
@@ -362,20 +397,14 @@ impl Model {
 
     /// As [`Model::load`], saying whether the content hash was verified instead of warning.
     pub fn load_checked(path: &Path) -> Result<(Self, Integrity), ModelError> {
-        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
-            file: path.to_owned(),
-            source,
-        })?;
+        let bytes = read_model_file(path)?;
         Self::from_bytes_checked(&bytes, path)
     }
 
     /// [`Model::load`], with the model's id: FNV-1a 64 of the file's bytes
     /// ([`crate::ipc::schema::fnv1a`]), as `gmmdet serve` puts it in every verdict header.
     pub fn load_with_id(path: &Path) -> Result<(Self, u64), ModelError> {
-        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
-            file: path.to_owned(),
-            source,
-        })?;
+        let bytes = read_model_file(path)?;
         let model = Self::from_bytes(&bytes, path)?;
         Ok((model, crate::ipc::schema::fnv1a(&bytes)))
     }

@@ -162,10 +162,12 @@ struct Seen {
 }
 
 /// Publishes frames as fast as the scorer answers them (at most `WINDOW` unanswered) until
-/// `stop` is set; each frame's logits are kept, to be scored offline.
+/// `stop` is set; each frame's logits are kept, to be scored offline. `latest` is the sequence
+/// number of the last verdict batch received.
 fn detector_at_full_rate(
     service: String,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    latest: std::sync::Arc<std::sync::atomic::AtomicU64>,
 ) -> Seen {
     // Below the verdict queue (16 by default), so no verdict is dropped while the detector
     // is ahead.
@@ -203,6 +205,7 @@ fn detector_at_full_rate(
         let h = *b.header();
         assert_eq!(h.frame_id, answered, "verdicts in frame order");
         seen.sequence.push(h.sequence);
+        latest.store(h.sequence, std::sync::atomic::Ordering::Relaxed);
         seen.model_id.push(h.model_id);
         seen.max_ll
             .push(b.verdicts().iter().map(|v| v.max_log_likelihood).collect());
@@ -246,9 +249,10 @@ fn twenty_reloads_at_full_rate_lose_no_batch_and_switch_exactly() {
     let service = unique_service("reload");
     let serve = ServeProcess::start(&a, &service, &[]);
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let latest = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let detector = {
-        let (service, stop) = (service.clone(), stop.clone());
-        std::thread::spawn(move || detector_at_full_rate(service, stop))
+        let (service, stop, latest) = (service.clone(), stop.clone(), latest.clone());
+        std::thread::spawn(move || detector_at_full_rate(service, stop, latest))
     };
     // Reloads while the detector runs: B, A, B, ... each answered with where it switched.
     std::thread::sleep(Duration::from_millis(200));
@@ -263,7 +267,12 @@ fn twenty_reloads_at_full_rate_lose_no_batch_and_switch_exactly() {
         switches.push((r["first_sequence"].as_u64().unwrap(), want.clone()));
         std::thread::sleep(Duration::from_millis(30));
     }
-    std::thread::sleep(Duration::from_millis(200));
+    // Go on until the detector has a verdict from the last model (a loaded machine may have
+    // kept it from sending for a while).
+    let last = switches.last().unwrap().0;
+    assert!(wait_until(30.0, || latest
+        .load(std::sync::atomic::Ordering::Relaxed)
+        > last));
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let seen = detector.join().unwrap();
 
@@ -343,6 +352,9 @@ fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
         (&sigmoid, "head"),
         (&corrupt, "corrupt"),
         (&missing, "missing"),
+        // Read whole, these would never end or exhaust memory.
+        (&PathBuf::from("/dev/zero"), "not a regular file"),
+        (&dir.path().to_path_buf(), "not a regular file"),
     ] {
         let o = reload(&service, Some(path));
         assert_eq!(o.status.code(), Some(1), "{path:?}: {o:?}");
@@ -357,13 +369,13 @@ fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
     }
     let s = json_line(&status(&service, "2"));
     assert_eq!(s["model_id"], ida.as_str());
-    assert_eq!(s["totals"]["reloads_refused"], 4);
+    assert_eq!(s["totals"]["reloads_refused"], 6);
     assert_eq!(s["totals"]["reloads"], 0);
     assert!(wait_until(5.0, || serve
         .stderr()
         .matches("reload refused")
         .count()
-        == 4));
+        == 6));
 
     // The file is replaced on disk; SIGHUP makes the scorer read it again.
     let b = random_model(CLASSES, 3, 2);
