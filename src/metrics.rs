@@ -3,10 +3,12 @@
 //!
 //! The server is a thread of its own (tiny_http) that reads the hot loop's atomics
 //! ([`LiveStats`]) at each scrape and encodes them with prometheus-client; the hot loop never
-//! waits for it, and nothing listens unless `--metrics` is given.
+//! waits for it, and nothing listens unless `--metrics` is given. Each response is written by a
+//! short-lived thread, at most [`RESPONDERS`] at once, so a client that never reads its answer
+//! holds only its own responder, never the server or the scorer's exit.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -31,6 +33,10 @@ pub enum MetricsError {
 
 /// How often the server looks at its stop flag while no scrape comes.
 const STOP_POLL: Duration = Duration::from_millis(100);
+/// Responses being written at once; a request beyond them is dropped (its connection closed).
+pub const RESPONDERS: usize = 4;
+/// Longest a stopping scorer waits for the server thread.
+const EXIT_WAIT: Duration = Duration::from_secs(1);
 
 /// Help text of each counter, by its name in `ServeTotals::FIELD_NAMES` (and `reloads_refused`).
 fn help(name: &str) -> &'static str {
@@ -131,10 +137,11 @@ pub fn exposition(live: &Arc<LiveStats>, service: &str) -> String {
     text
 }
 
-/// The running metrics server; dropping it stops it.
+/// The running metrics server; dropping it stops it (waiting at most [`EXIT_WAIT`]).
 pub struct MetricsServer {
     addr: SocketAddr,
     stop: Arc<AtomicBool>,
+    done: std::sync::mpsc::Receiver<()>,
     handle: Option<JoinHandle<()>>,
 }
 
@@ -153,14 +160,19 @@ impl MetricsServer {
             .ok_or_else(|| bind("not an IP address".into()))?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
-        let service = service.to_string();
+        let (done_tx, done) = std::sync::mpsc::sync_channel(1);
+        let service: Arc<str> = service.into();
         let handle = std::thread::Builder::new()
             .name("gmmdet-metrics".into())
-            .spawn(move || serve(&server, &live, &service, &flag))
+            .spawn(move || {
+                serve(&server, &live, &service, &flag);
+                let _ = done_tx.send(());
+            })
             .map_err(|e| MetricsError::Thread(e.to_string()))?;
         Ok(Self {
             addr: bound,
             stop,
+            done,
             handle: Some(handle),
         })
     }
@@ -174,21 +186,19 @@ impl MetricsServer {
 impl Drop for MetricsServer {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
+        if self.done.recv_timeout(EXIT_WAIT).is_ok() {
+            if let Some(h) = self.handle.take() {
+                let _ = h.join();
+            }
         }
     }
 }
 
-fn serve(server: &tiny_http::Server, live: &Arc<LiveStats>, service: &str, stop: &AtomicBool) {
-    let content_type = tiny_http::Header::from_bytes(
-        "Content-Type",
-        prometheus_client::encoding::prometheus_text::CONTENT_TYPE,
-    )
-    .ok();
+fn serve(server: &tiny_http::Server, live: &Arc<LiveStats>, service: &Arc<str>, stop: &AtomicBool) {
+    let busy = Arc::new(AtomicUsize::new(0));
     while !stop.load(Ordering::Relaxed) {
         match server.recv_timeout(STOP_POLL) {
-            Ok(Some(request)) => answer(request, live, service, content_type.as_ref()),
+            Ok(Some(request)) => respond_in_thread(request, live, service, &busy),
             Ok(None) => {}
             Err(e) => {
                 tracing::warn!("metrics server: {e}");
@@ -198,20 +208,41 @@ fn serve(server: &tiny_http::Server, live: &Arc<LiveStats>, service: &str, stop:
     }
 }
 
-/// `GET /metrics` gets the exposition; anything else a 404 or 405 naming what is served.
-fn answer(
+/// Answers on a thread of its own unless [`RESPONDERS`] are busy (then the request is dropped).
+fn respond_in_thread(
     request: tiny_http::Request,
     live: &Arc<LiveStats>,
-    service: &str,
-    content_type: Option<&tiny_http::Header>,
+    service: &Arc<str>,
+    busy: &Arc<AtomicUsize>,
 ) {
+    if busy.fetch_add(1, Ordering::AcqRel) >= RESPONDERS {
+        busy.fetch_sub(1, Ordering::AcqRel);
+        return;
+    }
+    let (live, service, done) = (Arc::clone(live), Arc::clone(service), Arc::clone(busy));
+    let spawned = std::thread::Builder::new()
+        .name("gmmdet-metrics-answer".into())
+        .spawn(move || {
+            answer(request, &live, &service);
+            done.fetch_sub(1, Ordering::AcqRel);
+        });
+    if spawned.is_err() {
+        busy.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// `GET /metrics` gets the exposition; anything else a 404 or 405 naming what is served.
+fn answer(request: tiny_http::Request, live: &Arc<LiveStats>, service: &str) {
     let path = request.url().split('?').next().unwrap_or("");
     let response = match (request.method(), path) {
         (tiny_http::Method::Get | tiny_http::Method::Head, "/metrics") => {
             let r = tiny_http::Response::from_string(exposition(live, service));
-            match content_type {
-                Some(h) => r.with_header(h.clone()),
-                None => r,
+            match tiny_http::Header::from_bytes(
+                "Content-Type",
+                prometheus_client::encoding::prometheus_text::CONTENT_TYPE,
+            ) {
+                Ok(h) => r.with_header(h),
+                Err(()) => r,
             }
         }
         (tiny_http::Method::Get | tiny_http::Method::Head, _) => {

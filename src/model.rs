@@ -144,31 +144,96 @@ pub enum ModelError {
 /// wrong path cannot exhaust memory.
 pub const MAX_MODEL_BYTES: u64 = 8 << 30;
 
-/// Reads a model file whole: a regular file of at most [`MAX_MODEL_BYTES`], never more than its
-/// size said (so `/dev/zero`, a pipe or a file growing while read cannot exhaust memory; a
-/// running scorer reloads through this).
+/// Reads a model file whole: a regular file of at most [`MAX_MODEL_BYTES`] whose size is what its
+/// safetensors header says, and never more than that size (so `/dev/zero`, a pipe, a file
+/// growing while read, or a large file that is not a model cannot block, exhaust memory, or take
+/// long; a running scorer reloads through this).
 fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
     use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
     let io = |source| ModelError::Io {
         file: path.to_owned(),
         source,
     };
-    let file = std::fs::File::open(path).map_err(io)?;
-    let meta = file.metadata().map_err(io)?;
-    if !meta.is_file() {
-        return Err(ModelError::NotAFile {
-            file: path.to_owned(),
-        });
+    let not_a_file = || ModelError::NotAFile {
+        file: path.to_owned(),
+    };
+    // Checked before opening, since opening a FIFO for reading waits for a writer; and the
+    // open does not wait either (O_NONBLOCK), in case the path changed in between.
+    if !std::fs::metadata(path).map_err(io)?.is_file() {
+        return Err(not_a_file());
     }
-    if meta.len() > MAX_MODEL_BYTES {
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)
+        .map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    if !file.metadata().map_err(io)?.is_file() {
+        return Err(not_a_file());
+    }
+    if len > MAX_MODEL_BYTES {
         return Err(ModelError::TooLarge {
             file: path.to_owned(),
-            len: meta.len(),
+            len,
         });
     }
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    file.take(meta.len()).read_to_end(&mut bytes).map_err(io)?;
+    let mut bytes = Vec::new();
+    let header_len = read_safetensors_header(&mut file, len, &mut bytes).map_err(|message| {
+        ModelError::Container {
+            file: path.to_owned(),
+            message,
+        }
+    })?;
+    debug_assert_eq!(bytes.len() as u64, 8 + header_len);
+    bytes.reserve_exact((len - bytes.len() as u64) as usize);
+    file.take(len - bytes.len() as u64)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
     Ok(bytes)
+}
+
+/// Largest safetensors header read (JSON of tensor names, shapes and offsets).
+const MAX_HEADER_BYTES: u64 = 64 << 20;
+
+/// Reads the 8-byte header length and the JSON header into `bytes`, and checks that the file's
+/// `len` is exactly what the header's tensors need; returns the header's length.
+fn read_safetensors_header(
+    file: &mut std::fs::File,
+    len: u64,
+    bytes: &mut Vec<u8>,
+) -> Result<u64, String> {
+    use std::io::Read;
+    let mut n = [0u8; 8];
+    file.read_exact(&mut n)
+        .map_err(|e| format!("reading the header length: {e}"))?;
+    let header_len = u64::from_le_bytes(n);
+    if header_len == 0 || header_len > MAX_HEADER_BYTES || 8 + header_len > len {
+        return Err(format!(
+            "header length {header_len} does not fit a file of {len} bytes"
+        ));
+    }
+    bytes.extend_from_slice(&n);
+    bytes.resize(8 + header_len as usize, 0);
+    file.read_exact(&mut bytes[8..])
+        .map_err(|e| format!("reading the header: {e}"))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..]).map_err(|e| format!("the header is not JSON: {e}"))?;
+    let data_end = header
+        .as_object()
+        .ok_or("the header is not a JSON object")?
+        .iter()
+        .filter(|(k, _)| k.as_str() != "__metadata__")
+        .filter_map(|(_, t)| t["data_offsets"][1].as_u64())
+        .max()
+        .unwrap_or(0);
+    if 8 + header_len + data_end != len {
+        return Err(format!(
+            "its tensors end at byte {} but the file has {len}",
+            8 + header_len + data_end
+        ));
+    }
+    Ok(header_len)
 }
 
 /// One tensor as the content hash sees it: name, dtype, shape, little-endian bytes.

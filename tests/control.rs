@@ -344,6 +344,17 @@ fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
     let corrupt = dir.path().join("corrupt.safetensors");
     std::fs::write(&corrupt, b"not a model").unwrap();
     let missing = dir.path().join("missing.safetensors");
+    let fifo = dir.path().join("fifo.safetensors");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let not_a_model = dir.path().join("zeros.safetensors");
+    std::fs::File::create(&not_a_model)
+        .unwrap()
+        .set_len(1 << 30)
+        .unwrap(); // sparse, 1 GiB
     let service = unique_service("refuse");
     let serve = ServeProcess::start(&a, &service, &[]);
 
@@ -355,6 +366,10 @@ fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
         // Read whole, these would never end or exhaust memory.
         (&PathBuf::from("/dev/zero"), "not a regular file"),
         (&dir.path().to_path_buf(), "not a regular file"),
+        // Opening a FIFO would wait for a writer for ever.
+        (&fifo, "not a regular file"),
+        // Refused from its header, without reading the gigabyte.
+        (&not_a_model, "header length"),
     ] {
         let o = reload(&service, Some(path));
         assert_eq!(o.status.code(), Some(1), "{path:?}: {o:?}");
@@ -369,13 +384,13 @@ fn refused_reloads_keep_the_old_model_and_sighup_rereads_the_file() {
     }
     let s = json_line(&status(&service, "2"));
     assert_eq!(s["model_id"], ida.as_str());
-    assert_eq!(s["totals"]["reloads_refused"], 6);
+    assert_eq!(s["totals"]["reloads_refused"], 8);
     assert_eq!(s["totals"]["reloads"], 0);
     assert!(wait_until(5.0, || serve
         .stderr()
         .matches("reload refused")
         .count()
-        == 6));
+        == 8));
 
     // The file is replaced on disk; SIGHUP makes the scorer read it again.
     let b = random_model(CLASSES, 3, 2);

@@ -286,7 +286,7 @@ fn a_full_small_tmpfs_loses_no_verdict_and_counts_every_record_it_cannot_keep() 
     );
     // Frames of 40 detections as fast as the scorer answers: about 4 KB of records per frame,
     // 2.4 MB in all, in segments of at most a quarter of the 2 MB cap: the 1 MiB file system
-    // takes the first and refuses the rest (the cap is never reached, so nothing rotates).
+    // fills before the cap is reached, and each new segment takes the oldest one's room.
     let seen = publish_paced(&service, 600, 40);
     assert_eq!(seen.len(), 600 * 40, "every frame got its verdicts");
     let sent = seen.len() as u64;
@@ -298,15 +298,47 @@ fn a_full_small_tmpfs_loses_no_verdict_and_counts_every_record_it_cannot_keep() 
     }));
     let n = |k: &str| t[k].as_u64().unwrap();
     assert_eq!(n("recorded") + n("records_dropped"), sent, "{t}");
-    assert!(
-        n("records_lost_writing") > 0,
-        "the file system filled up: {t}"
-    );
+    // The file system filled up: the oldest segments made room for the newest.
+    assert!(n("segments_rotated_out") > 0, "{t}");
     assert!(n("records_written") > 0, "{t}");
     let out = serve.stop();
     assert!(out.contains("batches 600 "), "{out}");
     assert_only_segments(&rec);
     read_segments(&rec); // every file there is a whole archive
+}
+
+#[test]
+fn a_record_directory_removed_while_serving_is_made_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("gone");
+    let service = unique_service("harvest-gone");
+    let serve = ServeProcess::start(
+        &model,
+        &service,
+        &["--record", rec.to_str().unwrap(), "--record-all"],
+    );
+    publish_paced(&service, 5, 4);
+    assert!(wait_until(10.0, || status_totals(&service)
+        ["segments_written"]
+        == 1));
+    std::fs::remove_dir_all(&rec).unwrap();
+    let det = DetectorPublisher::new(&service, 7, Head::Softmax, D as u32, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(det.wait_for_scorer(Duration::from_secs(10)));
+    let a = FrameArrays::new(&World::new(6, 1).frame(4));
+    det.publish(&a.frame(0, monotonic_ns())).unwrap();
+    while sub.wait(Duration::from_secs(5)).unwrap().is_none() {}
+    drop((det, sub));
+    let out = serve.stop();
+    assert!(out.contains("recorded 24 "), "{out}");
+    let t = read_segments(&rec);
+    assert_eq!(
+        t["detector_id"].as_array().unwrap().len(),
+        4,
+        "the later frame's records"
+    );
+    assert_only_segments(&rec);
 }
 
 #[test]

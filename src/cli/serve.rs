@@ -106,11 +106,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // First: from here on SIGTERM means "finish and report", even while standing by.
     let signals = Signals::install()?;
     signals.catch_hangup()?;
-    let (model, model_id) = Model::load_with_id(&a.model)?;
-    let Some(lock) = take_service(&a.service, a.standby, signals)? else {
+    // Loaded before standing by, so a bad model fails at once; and again after a wait, so a
+    // standby serves the file as it is when it takes over, not as it was when it started.
+    let (mut model, mut model_id) = Model::load_with_id(&a.model)?;
+    let Some((lock, waited)) = take_service(&a.service, a.standby, signals)? else {
         say("stopped: before taking over the service");
         return Ok(());
     };
+    if waited {
+        (model, model_id) = Model::load_with_id(&a.model)?;
+    }
     let opts = ServeOptions {
         service: a.service.clone(),
         model_path: std::path::absolute(&a.model).unwrap_or_else(|_| a.model.clone()),
@@ -174,20 +179,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 }
 
 /// The service's scorer lock: at once, or with `standby` once the live scorer exits (`None`
-/// when SIGINT or SIGTERM came first).
+/// when SIGINT or SIGTERM came first), and whether it had to wait.
 fn take_service(
     service: &str,
     standby: bool,
     signals: &Signals,
-) -> anyhow::Result<Option<ScorerLock>> {
+) -> anyhow::Result<Option<(ScorerLock, bool)>> {
     match ScorerLock::acquire(service) {
-        Ok(lock) => Ok(Some(lock)),
+        Ok(lock) => Ok(Some((lock, false))),
         Err(IpcError::ScorerLive { pid, .. }) if standby => {
             let pid = pid.map_or("unknown".to_string(), |p| p.to_string());
             say(&format!(
                 "standby: {service} is served by pid {pid}; taking over when it exits"
             ));
-            Ok(ScorerLock::wait(service, signals)?)
+            Ok(ScorerLock::wait(service, signals)?.map(|lock| (lock, true)))
         }
         Err(e) => Err(e.into()),
     }

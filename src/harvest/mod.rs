@@ -7,7 +7,7 @@
 //! segments, each written to a temporary file and renamed into place
 //! (`harvest-<unix ms>-<pid>-<n>.npz`), so a reader never sees a torn file; a segment is closed
 //! when it is large or old enough, and when the scorer stops. The oldest segments are deleted
-//! when the directory's segments exceed the size cap. The files are `.npz` archives with the keys
+//! when the directory's segments exceed the size cap, or when the disk is full. The files are `.npz` archives with the keys
 //! the offline tools read (`logits`, `labels`, `scores`) and the record's context beside them
 //! ([`segment`]).
 
@@ -87,6 +87,7 @@ pub fn start(opts: HarvestOptions, dim: usize) -> Result<(Recorder, Writer), Har
         return Err(HarvestError::Cap(0));
     }
     prepare_dir(&opts.dir)?;
+    segment::remove_stale_temporaries(&opts.dir);
     let words = ring::words_per_record(dim);
     let (producer, consumer) = rtrb::RingBuffer::new(RING_RECORDS * words);
     let counts = Arc::new(WriterCounts::default());
@@ -174,6 +175,9 @@ fn write_segments(
         let done = ring.is_abandoned();
         let mut took = 0;
         while ring.pop_entire_slice(&mut words).is_ok() {
+            if seg.is_empty() {
+                opened = Instant::now(); // a segment's age counts from its first record
+            }
             seg.push(&ring::decode(&words, dim));
             took += 1;
             if seg.bytes() >= SEGMENT_BYTES.min(o.max_bytes / 4).max(1) {

@@ -21,7 +21,7 @@ use zip::write::FileOptions;
 use zip::{CompressionMethod, ZipWriter};
 
 use super::ring::Record;
-use crate::output::OutputFile;
+use crate::output::{OutputError, OutputFile};
 
 /// One segment's records, column by column.
 #[derive(Debug)]
@@ -168,12 +168,33 @@ impl Rotation {
     /// segments while all of them exceed the cap (never the one just written); returns how many
     /// were deleted.
     pub fn write(&mut self, seg: &Segment) -> Result<u64, String> {
-        let path = self.dir.join(format!("{}-{:06}.npz", self.stem, self.next));
+        // Twelve digits: name order stays age order for a segment every millisecond for 30 years.
+        let path = self
+            .dir
+            .join(format!("{}-{:012}.npz", self.stem, self.next));
         self.next += 1;
         let bytes = seg.to_npz().map_err(|e| e.to_string())?;
-        let out = OutputFile::check(&path, &[]).map_err(|e| e.to_string())?;
-        out.write_bytes(&bytes).map_err(|e| e.to_string())?;
-        Ok(self.enforce_cap(&path))
+        // A directory removed while serving is made again.
+        let _ = std::fs::create_dir_all(&self.dir);
+        let mut deleted = 0;
+        loop {
+            match OutputFile::check(&path, &[]).and_then(|out| out.write_bytes(&bytes)) {
+                Ok(()) => return Ok(deleted + self.enforce_cap(&path)),
+                // A full disk: the oldest segment makes room, as the cap would.
+                Err(e) if disk_full(&e) && self.delete_oldest(&path) => deleted += 1,
+                Err(e) => return Err(e.to_string()),
+            }
+        }
+    }
+
+    /// Deletes the oldest segment other than `keep`; false when there is none.
+    fn delete_oldest(&self, keep: &Path) -> bool {
+        let mut files = segments(&self.dir);
+        files.sort();
+        files
+            .iter()
+            .find(|(p, _)| p != keep)
+            .is_some_and(|(p, _)| std::fs::remove_file(p).is_ok())
     }
 
     fn enforce_cap(&self, newest: &Path) -> u64 {
@@ -194,6 +215,34 @@ impl Rotation {
             }
         }
         deleted
+    }
+}
+
+fn disk_full(e: &OutputError) -> bool {
+    matches!(e, OutputError::Io { source, .. }
+        if matches!(source.raw_os_error(), Some(libc::ENOSPC) | Some(libc::EDQUOT)))
+}
+
+/// Removes the temporary files of segments whose scorer is dead (killed while writing); a live
+/// scorer's are left alone.
+pub fn remove_stale_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.map_while(Result::ok) {
+        let name = e.file_name().to_string_lossy().to_string();
+        let Some(rest) = name.split_once("-harvest-").map(|(_, r)| r) else {
+            continue;
+        };
+        let pid = rest.split('-').nth(1).and_then(|p| p.parse::<i32>().ok());
+        let dead = pid.is_some_and(|p| {
+            rustix::process::Pid::from_raw(p).is_some_and(|pid| {
+                rustix::process::test_kill_process(pid) == Err(rustix::io::Errno::SRCH)
+            })
+        });
+        if name.starts_with('.') && dead {
+            let _ = std::fs::remove_file(e.path());
+        }
     }
 }
 
@@ -284,8 +333,8 @@ mod tests {
         let mut names: Vec<PathBuf> = segments(dir.path()).into_iter().map(|f| f.0).collect();
         names.sort();
         assert_eq!(names.len(), 3);
-        assert!(names[2].to_string_lossy().ends_with("-000004.npz"));
-        assert!(names[0].to_string_lossy().ends_with("-000002.npz"));
+        assert!(names[2].to_string_lossy().ends_with("-000000000004.npz"));
+        assert!(names[0].to_string_lossy().ends_with("-000000000002.npz"));
         // A cap below one segment keeps the newest alone.
         let mut tiny = Rotation::new(dir.path(), 1);
         tiny.write(&seg).unwrap();

@@ -110,17 +110,30 @@ pub(crate) struct ControlContext {
     pub signals: &'static Signals,
 }
 
-/// The running control thread; dropping it stops and joins it.
+/// The running control thread; dropping it stops it, waiting at most [`EXIT_WAIT`] (a reload
+/// of a large file in progress must not hold up the scorer's exit).
 pub(crate) struct ControlThread {
     stop: Arc<AtomicBool>,
+    done: std::sync::mpsc::Receiver<()>,
     handle: Option<JoinHandle<()>>,
 }
+
+/// Longest a stopping scorer waits for its control thread.
+const EXIT_WAIT: Duration = Duration::from_secs(1);
 
 impl Drop for ControlThread {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
+        match self.done.recv_timeout(EXIT_WAIT) {
+            Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                if let Some(h) = self.handle.take() {
+                    let _ = h.join();
+                }
+            }
+            // Busy (reading a model): left to end with the process.
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                tracing::warn!("control thread busy at exit; not waiting for it")
+            }
         }
     }
 }
@@ -129,17 +142,21 @@ impl Drop for ControlThread {
 pub(crate) fn start(ctx: ControlContext) -> Result<ControlThread, IpcError> {
     let stop = Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
+    let (done_tx, done) = std::sync::mpsc::sync_channel(1);
     let flag = Arc::clone(&stop);
     let handle = std::thread::Builder::new()
         .name("gmmdet-control".into())
-        .spawn(move || match Controller::open(ctx, flag) {
-            Ok(c) => {
-                let _ = ready_tx.send(Ok(()));
-                c.run();
+        .spawn(move || {
+            match Controller::open(ctx, flag) {
+                Ok(c) => {
+                    let _ = ready_tx.send(Ok(()));
+                    c.run();
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
             }
-            Err(e) => {
-                let _ = ready_tx.send(Err(e));
-            }
+            let _ = done_tx.send(());
         })
         .map_err(|e| IpcError::Control(format!("starting the control thread: {e}")))?;
     let opened = ready_rx
@@ -147,6 +164,7 @@ pub(crate) fn start(ctx: ControlContext) -> Result<ControlThread, IpcError> {
         .map_err(|_| IpcError::Control("the control thread died while starting".into()))?;
     let thread = ControlThread {
         stop,
+        done,
         handle: Some(handle),
     };
     opened.map(|()| thread)

@@ -59,7 +59,6 @@ pub struct ServeOptions {
 /// A running scorer: its ports, model and counters.
 pub struct Server {
     _node: Node<ipc::Service>,
-    _lock: ScorerLock,
     _services: (LogitService, EventService, VerdictService, EventService),
     subscriber: Subscriber<ipc::Service, [Word], LogitBatchHeader>,
     listener: Option<Listener<ipc::Service>>,
@@ -86,6 +85,9 @@ pub struct Server {
     warnings_left: u32,
     last_report: Instant,
     last_quantiles: Instant,
+    /// Last: the service is released only once the control service and the harvest writer
+    /// are gone, so a standby taking over never answers beside them.
+    _lock: ScorerLock,
 }
 
 /// A loaned verdict batch.

@@ -179,6 +179,16 @@ impl ServeProcess {
     }
 }
 
+/// A test that fails before `stop` must not leave its scorer running.
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 /// Polls `f` until it is true or `secs` pass.
 pub fn wait_until(secs: f64, mut f: impl FnMut() -> bool) -> bool {
     let end = std::time::Instant::now() + std::time::Duration::from_secs_f64(secs);
