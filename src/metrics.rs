@@ -1,13 +1,18 @@
 //! `serve --metrics ADDR:PORT`: the scorer's counters in the Prometheus text exposition format
 //! (version 0.0.4) on `GET /metrics`.
 //!
-//! The server is a thread of its own (tiny_http) that reads the hot loop's atomics
-//! ([`LiveStats`]) at each scrape and encodes them with prometheus-client; the hot loop never
-//! waits for it, and nothing listens unless `--metrics` is given. Each response is written by a
-//! short-lived thread, at most [`RESPONDERS`] at once, so a client that never reads its answer
-//! holds only its own responder, never the server or the scorer's exit.
+//! The server is a thread of its own that reads the hot loop's atomics ([`LiveStats`]) at each
+//! scrape and encodes them with prometheus-client; the hot loop never waits for it, and nothing
+//! listens unless `--metrics` is given. Its HTTP is the least a scraper needs, one request per
+//! connection, written here rather than taken from an HTTP crate for one property: every client
+//! socket has read and write timeouts ([`CLIENT_TIMEOUT`]), so a client that sends slowly or
+//! never reads holds one of at most [`RESPONDERS`] answering threads for at most that long, never
+//! the server or the scorer's exit. (tiny_http, tried first, writes without a timeout, and
+//! answers a connection's pipelined requests in order: one client that never read stalled
+//! every scrape and the exit.)
 
-use std::net::SocketAddr;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -31,10 +36,16 @@ pub enum MetricsError {
     Thread(String),
 }
 
-/// How often the server looks at its stop flag while no scrape comes.
-const STOP_POLL: Duration = Duration::from_millis(100);
-/// Responses being written at once; a request beyond them is dropped (its connection closed).
+/// How often the server looks for a connection (and at its stop flag).
+const ACCEPT_POLL: Duration = Duration::from_millis(20);
+/// Connections answered at once; one beyond them is closed unanswered.
 pub const RESPONDERS: usize = 4;
+/// Longest a client may take to send its request or to take its answer.
+const CLIENT_TIMEOUT: Duration = Duration::from_secs(2);
+/// Most bytes of a request's head read.
+const MAX_HEAD: usize = 8 << 10;
+/// The Prometheus text format, version 0.0.4.
+const CONTENT_TYPE: &str = prometheus_client::encoding::prometheus_text::CONTENT_TYPE;
 /// Longest a stopping scorer waits for the server thread.
 const EXIT_WAIT: Duration = Duration::from_secs(1);
 
@@ -153,11 +164,12 @@ impl MetricsServer {
             addr: addr.to_string(),
             cause,
         };
-        let server = tiny_http::Server::http(addr).map_err(|e| bind(e.to_string()))?;
-        let bound = server
-            .server_addr()
-            .to_ip()
-            .ok_or_else(|| bind("not an IP address".into()))?;
+        let listener = TcpListener::bind(addr).map_err(|e| bind(e.to_string()))?;
+        let bound = listener.local_addr().map_err(|e| bind(e.to_string()))?;
+        // Accepting without blocking lets the thread see its stop flag.
+        listener
+            .set_nonblocking(true)
+            .map_err(|e| bind(e.to_string()))?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let (done_tx, done) = std::sync::mpsc::sync_channel(1);
@@ -165,7 +177,7 @@ impl MetricsServer {
         let handle = std::thread::Builder::new()
             .name("gmmdet-metrics".into())
             .spawn(move || {
-                serve(&server, &live, &service, &flag);
+                accept_loop(&listener, &live, &service, &flag);
                 let _ = done_tx.send(());
             })
             .map_err(|e| MetricsError::Thread(e.to_string()))?;
@@ -194,23 +206,29 @@ impl Drop for MetricsServer {
     }
 }
 
-fn serve(server: &tiny_http::Server, live: &Arc<LiveStats>, service: &Arc<str>, stop: &AtomicBool) {
+fn accept_loop(
+    listener: &TcpListener,
+    live: &Arc<LiveStats>,
+    service: &Arc<str>,
+    stop: &AtomicBool,
+) {
     let busy = Arc::new(AtomicUsize::new(0));
     while !stop.load(Ordering::Relaxed) {
-        match server.recv_timeout(STOP_POLL) {
-            Ok(Some(request)) => respond_in_thread(request, live, service, &busy),
-            Ok(None) => {}
+        match listener.accept() {
+            Ok((stream, _)) => answer_in_thread(stream, live, service, &busy),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(ACCEPT_POLL),
             Err(e) => {
-                tracing::warn!("metrics server: {e}");
-                std::thread::sleep(STOP_POLL);
+                tracing::warn!("metrics server: accepting: {e}");
+                std::thread::sleep(ACCEPT_POLL);
             }
         }
     }
 }
 
-/// Answers on a thread of its own unless [`RESPONDERS`] are busy (then the request is dropped).
-fn respond_in_thread(
-    request: tiny_http::Request,
+/// Answers one connection on a thread of its own, unless [`RESPONDERS`] are busy (then the
+/// connection is closed at once).
+fn answer_in_thread(
+    stream: TcpStream,
     live: &Arc<LiveStats>,
     service: &Arc<str>,
     busy: &Arc<AtomicUsize>,
@@ -223,7 +241,9 @@ fn respond_in_thread(
     let spawned = std::thread::Builder::new()
         .name("gmmdet-metrics-answer".into())
         .spawn(move || {
-            answer(request, &live, &service);
+            if let Err(e) = answer(stream, &live, &service) {
+                tracing::debug!("metrics server: a client: {e}");
+            }
             done.fetch_sub(1, Ordering::AcqRel);
         });
     if spawned.is_err() {
@@ -231,27 +251,54 @@ fn respond_in_thread(
     }
 }
 
-/// `GET /metrics` gets the exposition; anything else a 404 or 405 naming what is served.
-fn answer(request: tiny_http::Request, live: &Arc<LiveStats>, service: &str) {
-    let path = request.url().split('?').next().unwrap_or("");
-    let response = match (request.method(), path) {
-        (tiny_http::Method::Get | tiny_http::Method::Head, "/metrics") => {
-            let r = tiny_http::Response::from_string(exposition(live, service));
-            match tiny_http::Header::from_bytes(
-                "Content-Type",
-                prometheus_client::encoding::prometheus_text::CONTENT_TYPE,
-            ) {
-                Ok(h) => r.with_header(h),
-                Err(()) => r,
-            }
-        }
-        (tiny_http::Method::Get | tiny_http::Method::Head, _) => {
-            tiny_http::Response::from_string("not found: gmmdet serves /metrics\n")
-                .with_status_code(404)
-        }
-        _ => tiny_http::Response::from_string("method not allowed: GET /metrics\n")
-            .with_status_code(405),
+/// One request per connection (`Connection: close`): `GET /metrics` (or `HEAD`) gets the
+/// exposition, another path 404, another method 405, anything unreadable 400.
+fn answer(mut stream: TcpStream, live: &Arc<LiveStats>, service: &str) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_read_timeout(Some(CLIENT_TIMEOUT))?;
+    stream.set_write_timeout(Some(CLIENT_TIMEOUT))?;
+    let head = read_head(&mut stream)?;
+    let line = head.lines().next().unwrap_or("");
+    let mut parts = line.split(' ');
+    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let path = target.split('?').next().unwrap_or("");
+    let (status, ctype, body) = match (method, path) {
+        ("GET" | "HEAD", "/metrics") => ("200 OK", CONTENT_TYPE, exposition(live, service)),
+        ("GET" | "HEAD", _) => (
+            "404 Not Found",
+            "text/plain",
+            "not found: gmmdet serves /metrics\n".into(),
+        ),
+        ("", _) => ("400 Bad Request", "text/plain", "bad request\n".into()),
+        _ => (
+            "405 Method Not Allowed",
+            "text/plain",
+            "method not allowed: GET /metrics\n".into(),
+        ),
     };
-    // A client that hung up is its own problem, not the scorer's.
-    let _ = request.respond(response);
+    let mut out = format!(
+        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    )
+    .into_bytes();
+    if method != "HEAD" {
+        out.extend_from_slice(body.as_bytes());
+    }
+    stream.write_all(&out)?;
+    stream.flush()
+}
+
+/// The request's head, up to the blank line (at most [`MAX_HEAD`] bytes; what follows is
+/// ignored).
+fn read_head(stream: &mut TcpStream) -> std::io::Result<String> {
+    let mut head = Vec::with_capacity(512);
+    let mut buf = [0u8; 1024];
+    while !head.windows(4).any(|w| w == b"\r\n\r\n") && head.len() < MAX_HEAD {
+        let n = stream.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        head.extend_from_slice(&buf[..n]);
+    }
+    Ok(String::from_utf8_lossy(&head).into_owned())
 }

@@ -252,3 +252,44 @@ fn without_the_flag_nothing_listens() {
     assert!(!serve.ready.contains("metrics on"), "{}", serve.ready);
     serve.stop();
 }
+
+#[test]
+fn a_client_that_never_reads_stalls_neither_scrapes_nor_exit() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.safetensors");
+    random_model(6, 3, 1).save(&model).unwrap();
+    let serve = ServeProcess::start(
+        &model,
+        &unique_service("metrics-stall"),
+        &["--metrics", "127.0.0.1:0"],
+    );
+    let addr = metrics_addr(&serve.ready);
+    // Thousands of pipelined requests whose answers (about 5 KB each) are never read: far more
+    // than the socket buffers hold, so a writer to this client blocks.
+    let mut hog = TcpStream::connect(&addr).unwrap();
+    let request = format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\n\r\n");
+    hog.set_write_timeout(Some(Duration::from_secs(5))).unwrap();
+    for _ in 0..3000 {
+        if hog.write_all(request.as_bytes()).is_err() {
+            break;
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let t = std::time::Instant::now();
+    let (code, _, body) = get(&addr, "/metrics");
+    assert_eq!(code, 200);
+    assert!(body.contains("gmmdet_batches_total"));
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "a scrape waited {:?}",
+        t.elapsed()
+    );
+    let t = std::time::Instant::now();
+    serve.stop();
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "exit took {:?}",
+        t.elapsed()
+    );
+    drop(hog);
+}
