@@ -68,8 +68,8 @@ fn next_line(rx: &Receiver<String>) -> String {
 }
 
 #[test]
-fn only_sigint_and_sigterm_stop_the_scorer_in_either_wait_mode() {
-    for wait in ["event", "spin"] {
+fn only_sigint_and_sigterm_stop_the_scorer_in_every_wait_mode() {
+    for wait in ["event", "spin", "adaptive"] {
         let service = unique_service(&format!("signals-{wait}"));
         let serve = ServeProcess::start(&model(), &service, &["--wait", wait]);
         let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
@@ -108,16 +108,151 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_either_wait_mode() {
         assert!(totals.contains(&format!("batches {frame} ")), "{totals}");
     }
     // SIGINT stops it too, and SIGTERM right after SIGCONT is not lost.
-    for last in [vec![Signal::INT], vec![Signal::TERM, Signal::CONT]] {
-        let service = unique_service("signals-int");
-        let mut serve = ServeProcess::start(&model(), &service, &[]);
-        for s in &last {
-            signal(&serve.child, *s);
+    for wait in ["event", "adaptive"] {
+        for last in [vec![Signal::INT], vec![Signal::TERM, Signal::CONT]] {
+            let service = unique_service("signals-int");
+            let mut serve = ServeProcess::start(&model(), &service, &["--wait", wait]);
+            for s in &last {
+                signal(&serve.child, *s);
+            }
+            let status = serve.child.wait().unwrap();
+            assert!(status.success(), "{wait} {last:?}: {status}");
+            let line = serve.stdout.recv_timeout(Duration::from_secs(5)).unwrap();
+            assert!(line.starts_with("stopped:"), "{line}");
         }
-        let status = serve.child.wait().unwrap();
-        assert!(status.success(), "{last:?}: {status}");
-        let line = serve.stdout.recv_timeout(Duration::from_secs(5)).unwrap();
-        assert!(line.starts_with("stopped:"), "{line}");
+    }
+}
+
+/// A stop requested while an adaptive scorer spins over a due frame (the detector paced it,
+/// then stopped sending) ends it as promptly as a sleeping one.
+#[test]
+fn an_adaptive_scorer_stops_while_it_expects_a_frame() {
+    let service = unique_service("signals-adaptive-due");
+    let serve = ServeProcess::start(&model(), &service, &["--wait", "adaptive"]);
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(wait_until(10.0, || det.scorers() > 0));
+    let start = std::time::Instant::now();
+    for frame in 0..20u64 {
+        let due = start + Duration::from_millis(10 * frame);
+        std::thread::sleep(due.saturating_duration_since(std::time::Instant::now()));
+        assert!(round_trip(&det, &mut sub, frame));
+    }
+    // The next frame would be due now: the scorer is awake, spinning, when SIGTERM lands.
+    std::thread::sleep(
+        (start + Duration::from_millis(200) - Duration::from_micros(100))
+            .saturating_duration_since(std::time::Instant::now()),
+    );
+    let t = std::time::Instant::now();
+    let totals = serve.stop();
+    assert!(totals.contains("batches 20 "), "{totals}");
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+}
+
+/// The verdicts of `frames` (detection counts), published at the offsets given (ms from the
+/// start), by a scorer started with `wait`: each frame's records, as bits.
+fn verdicts_at_times(wait: &str, frames: &[(u64, usize)]) -> Vec<Vec<[u32; 4]>> {
+    let qos = Qos {
+        buffer: 64,
+        ..Qos::default()
+    };
+    let service = unique_service(&format!("uneven-{wait}"));
+    let serve = ServeProcess::start(&model(), &service, &["--wait", wait, "--buffer", "64"]);
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, qos).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, qos).unwrap();
+    assert!(wait_until(10.0, || det.scorers() > 0 && sub.scorers() > 0));
+    let start = std::time::Instant::now();
+    let mut out = Vec::new();
+    for (id, &(at_ms, n)) in frames.iter().enumerate() {
+        let due = start + Duration::from_millis(at_ms);
+        std::thread::sleep(due.saturating_duration_since(std::time::Instant::now()));
+        let f = uneven_frame(id as u64, n);
+        det.publish(&f.frame(id as u64, gmmdet::ipc::monotonic_ns()))
+            .unwrap();
+        // Bursts: collect what has come without waiting, the rest at the end.
+        while let Some(b) = sub.receive().unwrap() {
+            assert_eq!(b.header().frame_id, out.len() as u64, "in order");
+            out.push(records(&b));
+        }
+    }
+    while out.len() < frames.len() {
+        let b = sub
+            .wait(Duration::from_secs(10))
+            .unwrap()
+            .expect("every frame answered");
+        assert_eq!(b.header().frame_id, out.len() as u64, "in order");
+        out.push(records(&b));
+    }
+    assert_eq!(sub.lost(), 0, "{wait}");
+    let totals = serve.stop();
+    assert!(
+        totals.contains(&format!("batches {} ", frames.len())),
+        "{totals}"
+    );
+    out
+}
+
+fn records(b: &gmmdet::ipc::VerdictBatch) -> Vec<[u32; 4]> {
+    b.verdicts()
+        .iter()
+        .map(|v| {
+            [
+                v.max_log_likelihood.to_bits(),
+                v.best_class,
+                v.predicted_class,
+                v.flags,
+            ]
+        })
+        .collect()
+}
+
+/// Frame `id` of `n` detections, its logits a function of the id (D = 7).
+fn uneven_frame(id: u64, n: usize) -> gmmdet::synthetic::FrameArrays {
+    gmmdet::synthetic::FrameArrays {
+        boxes: vec![[0.0, 0.0, 1.0, 1.0]; n],
+        scores: vec![0.9; n],
+        labels: (0..n as u32).map(|i| i % 6).collect(),
+        logits: (0..n * 7)
+            .map(|i| {
+                let x = (i as u64 * 2654435761 + id * 40503) % 1000;
+                x as f32 / 100.0 - 5.0
+            })
+            .collect(),
+    }
+}
+
+#[test]
+fn adaptive_waiting_answers_an_uneven_detector_exactly_as_event_waiting_does() {
+    // Steady at 100 Hz (the scorer paces it), then bursts of five back to back between
+    // pauses, a steady 30 Hz, a skipped frame and one late, and a last stretch at 200 Hz; the
+    // frames' sizes vary from 1 to 40 detections.
+    let mut times = Vec::new();
+    let mut t = 0;
+    let mut at = |times: &mut Vec<u64>, dt: u64| {
+        t += dt;
+        times.push(t);
+    };
+    (0..30).for_each(|_| at(&mut times, 10));
+    for pause in [50, 5, 80, 20] {
+        at(&mut times, pause);
+        (0..4).for_each(|_| at(&mut times, 0));
+    }
+    (0..15).for_each(|_| at(&mut times, 33));
+    at(&mut times, 66);
+    at(&mut times, 40);
+    (0..5).for_each(|_| at(&mut times, 26));
+    (0..30).for_each(|_| at(&mut times, 5));
+    let frames: Vec<(u64, usize)> = times
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| (t, 1 + (i * 7) % 40))
+        .collect();
+    let event = verdicts_at_times("event", &frames);
+    let adaptive = verdicts_at_times("adaptive", &frames);
+    assert_eq!(event.len(), frames.len());
+    for (i, (e, a)) in event.iter().zip(&adaptive).enumerate() {
+        assert_eq!(e.len(), frames[i].1, "frame {i}");
+        assert_eq!(e, a, "frame {i}: adaptive's verdicts differ from event's");
     }
 }
 

@@ -157,6 +157,7 @@ impl ScorerChild {
         let wait = match wait {
             WaitArg::Event => "event",
             WaitArg::Spin => "spin",
+            WaitArg::Adaptive => "adaptive",
         };
         let exe = std::env::current_exe().context("locating the gmmdet binary")?;
         let mut child = Command::new(exe)

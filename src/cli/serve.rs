@@ -19,6 +19,9 @@ pub enum WaitArg {
     Event,
     /// Busy-poll for the lowest latency (one core at 100%).
     Spin,
+    /// As event, but for a detector at a steady rate wake a little before its next frame is
+    /// due, warm the kernel and spin over its arrival (bench/results/rate.md).
+    Adaptive,
 }
 
 /// QoS flags shared by every command that opens the services; all processes must agree.
@@ -105,6 +108,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         wait: match a.wait {
             WaitArg::Event => WaitMode::Event,
             WaitArg::Spin => WaitMode::Spin,
+            WaitArg::Adaptive => WaitMode::Adaptive,
         },
         per_class: a.per_class,
         qos: a.qos.qos(),

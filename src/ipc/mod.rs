@@ -12,6 +12,7 @@ pub mod detectors;
 pub mod domain;
 mod exclusive;
 pub mod live;
+mod pacing;
 pub mod qos;
 pub mod schema;
 mod serve;

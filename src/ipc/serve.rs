@@ -20,6 +20,7 @@ use super::exclusive::ScorerLock;
 use super::live::{
     swap_channel, LiveStats, LoadedModel, ModelRecipe, ServeTotals, SwapReceiver, Switched,
 };
+use super::pacing::{self, Pacing, Wake};
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;
 use super::{iox, monotonic_ns, IpcError, Qos};
@@ -33,6 +34,21 @@ pub enum WaitMode {
     Event,
     /// Busy-poll the subscriber (lowest latency, one core at 100%).
     Spin,
+    /// Sleep in the WaitSet like `Event`, but wake a little before the next batch is due
+    /// (predicted from the detector's recent frame period, [`super::pacing`]), warm the kernel
+    /// and spin over its arrival; without a steady period, exactly `Event`.
+    Adaptive,
+}
+
+impl WaitMode {
+    /// The name `serve --wait` takes and status reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            WaitMode::Event => "event",
+            WaitMode::Spin => "spin",
+            WaitMode::Adaptive => "adaptive",
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -78,6 +94,8 @@ pub struct Server {
     warnings_left: u32,
     last_report: Instant,
     last_quantiles: Instant,
+    /// The detectors' recent arrivals: when `--wait adaptive` expects the next batch.
+    pacing: Pacing,
 }
 
 /// A loaned verdict batch.
@@ -129,7 +147,7 @@ impl Server {
             .create()
             .map_err(iox("creating the verdict notifier"))?;
         let listener = match opts.wait {
-            WaitMode::Event => Some(
+            WaitMode::Event | WaitMode::Adaptive => Some(
                 logit_events
                     .listener_builder()
                     .create()
@@ -158,10 +176,7 @@ impl Server {
             recipe,
             model_path: opts.model_path.clone(),
             model_id,
-            wait: match opts.wait {
-                WaitMode::Event => "event",
-                WaitMode::Spin => "spin",
-            },
+            wait: opts.wait.name(),
             per_class: opts.per_class,
             live: Arc::clone(&live),
             swap: swap_tx,
@@ -188,6 +203,7 @@ impl Server {
             warnings_left: WARNINGS_PER_PERIOD,
             last_report: Instant::now(),
             last_quantiles: Instant::now(),
+            pacing: Pacing::new(),
         })
     }
 
@@ -212,9 +228,10 @@ impl Server {
     /// Serves until SIGINT or SIGTERM; the batch in hand is always finished. Any other signal
     /// (job control, SIGUSR1, SIGHUP, ...) wakes the loop and is otherwise ignored.
     pub fn run(&mut self) -> Result<&ServeTotals, IpcError> {
-        match self.listener.take() {
-            Some(listener) => self.run_event(&listener)?,
-            None => self.run_spin()?,
+        match (self.listener.take(), self.opts.wait) {
+            (Some(listener), WaitMode::Adaptive) => self.run_adaptive(&listener)?,
+            (Some(listener), _) => self.run_event(&listener)?,
+            (None, _) => self.run_spin()?,
         }
         Ok(&self.totals)
     }
@@ -240,6 +257,54 @@ impl Server {
             if self.signals.stop_requested() || matches!(r, WaitSetRunResult::TerminationRequest) {
                 return Ok(());
             }
+        }
+    }
+
+    /// Event mode that, for a detector at a steady rate, is awake and spinning when its next
+    /// batch arrives: sleep, in the WaitSet, until a little before the batch is due; then warm
+    /// the kernel and spin until it comes or the grace time passes.
+    fn run_adaptive(&mut self, listener: &Listener<ipc::Service>) -> Result<(), IpcError> {
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(iox("creating the WaitSet"))?;
+        let _guard = waitset
+            .attach_notification(listener)
+            .map_err(iox("attaching the listener"))?;
+        let longest = self.opts.report_every.min(SIGNAL_POLL);
+        loop {
+            let sleep = match self.pacing.plan(monotonic_ns(), longest) {
+                Wake::SpinUntil(give_up_ns) => {
+                    self.spin_for_batch(give_up_ns);
+                    Duration::ZERO // a look at the WaitSet: the batch's event, and signals
+                }
+                Wake::Sleep(d) => d,
+                Wake::OnEvent => longest,
+            };
+            // An Interrupt result is any signal iceoryx2 saw; only our flags say which.
+            let r = waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, sleep)
+                .map_err(iox("waiting"))?;
+            // As in run_event: the events first, so no batch sent before the drain waits.
+            let _ = listener.try_wait(|_| {});
+            self.process_pending();
+            self.between_batches();
+            if self.signals.stop_requested() || matches!(r, WaitSetRunResult::TerminationRequest) {
+                return Ok(());
+            }
+        }
+    }
+
+    /// Spins, keeping the vector unit warm, until a batch has been scored, a stop is requested
+    /// or `give_up_ns` passes. The kernel's data is warmed once first: a sleeping core's caches
+    /// have served other processes since the last batch.
+    fn spin_for_batch(&mut self, give_up_ns: u64) {
+        self.loaded.batches.scorer().warm_caches();
+        while monotonic_ns() < give_up_ns && !self.signals.stop_requested() {
+            if self.process_pending() > 0 {
+                return;
+            }
+            self.loaded.batches.scorer().keep_warm();
+            std::hint::spin_loop();
         }
     }
 
@@ -293,6 +358,8 @@ impl Server {
         let receive_ns = monotonic_ns();
         self.maybe_switch();
         let h = *sample.user_header();
+        self.pacing
+            .arrived(pacing::arrival_ns(h.publish_ns, receive_ns));
         let plan = self.check(&h, sample.payload().len());
         let mut out = self.loan(&plan)?;
         let counts = self
