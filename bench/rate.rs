@@ -1,0 +1,456 @@
+//! Latency at the detector's real rate: a detector publishes 20-detection frames (VOC-sized
+//! model, D = 16) to `gmmdet serve` (a child process) at 30 Hz, at 100 Hz and back to back
+//! (the next frame as soon as the verdicts arrive), for each wait mode of `serve` (event, spin,
+//! adaptive). Per setting:
+//!
+//! - the round trip, detector publish -> verdicts received, timed by the client, which
+//!   busy-polls for its verdicts in every mode (so the modes differ only in how `serve` waits);
+//! - `serve`'s own scoring time, from the verdict header's receive_ns to its publish_ns;
+//! - the round trip minus that scoring time, frame by frame: transport and wake-ups;
+//! - `serve`'s CPU time per second of wall time over the timed frames (% of one core): the
+//!   process's CPU-time clock (`clock_getcpuclockid`: all its threads, to the nanosecond; the
+//!   time getrusage and /proc/PID/stat's utime + stime report in 10 ms ticks, which the JSON
+//!   gives as a cross-check).
+//!
+//! `cargo bench --bench rate [-- --frames N | --smoke] [--out DIR]` writes rate.json and rate.md
+//! to DIR (default bench/results). N frames are timed per setting (default 600), after warm-up
+//! frames at the same rate (the adaptive predictor needs eight periods).
+
+use std::io::BufRead;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use gmmdet::model::Head;
+use gmmdet::synthetic::{random_model, World};
+use hdrhistogram::Histogram;
+use serde_json::json;
+
+const DETECTIONS: usize = 20;
+const CLASSES: usize = 15;
+const MODES: [&str; 3] = ["event", "spin", "adaptive"];
+
+fn hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
+}
+
+/// The detector's pace: frames per second, or `None` for back to back.
+#[derive(Clone, Copy)]
+struct Rate(Option<f64>);
+
+impl Rate {
+    fn label(self) -> String {
+        self.0
+            .map_or("back to back".to_string(), |hz| format!("{hz} Hz"))
+    }
+    /// Untimed frames first: at a rate, enough for the adaptive predictor's window (and a
+    /// second of it); back to back, as many as the round-trip bench.
+    fn warm_up(self, smoke: bool) -> u64 {
+        match (self.0, smoke) {
+            (Some(_), true) => 12,
+            (Some(hz), false) => (hz as u64).max(20),
+            (None, _) => 200,
+        }
+    }
+}
+
+struct Frames {
+    pool: Vec<Vec<f32>>,
+    boxes: Vec<[f32; 4]>,
+    scores: Vec<f32>,
+    labels: Vec<u32>,
+}
+
+fn frame_pool() -> Frames {
+    let mut w = World::new(CLASSES, 5);
+    let pool = (0..64)
+        .map(|_| {
+            w.frame(DETECTIONS)
+                .iter()
+                .flat_map(|d| d.logits.clone())
+                .collect()
+        })
+        .collect();
+    Frames {
+        pool,
+        boxes: vec![[0.0, 0.0, 10.0, 10.0]; DETECTIONS],
+        scores: vec![0.9; DETECTIONS],
+        labels: vec![0; DETECTIONS],
+    }
+}
+
+fn start_serve(model: &Path, service: &str, wait: &str) -> Child {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(["serve", "--model", model.to_str().expect("utf-8")])
+        .args(["--service", service, "--wait", wait])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("starting gmmdet serve");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
+        .read_line(&mut line)
+        .expect("ready line");
+    assert!(line.starts_with("ready"), "{line}");
+    child
+}
+
+fn stop(mut child: Child) {
+    let _ = rustix::process::kill_process(
+        rustix::process::Pid::from_child(&child),
+        rustix::process::Signal::TERM,
+    );
+    let _ = child.wait();
+}
+
+/// A process's CPU time so far: all threads (ns, its CPU-time clock), its main thread, the
+/// scorer's hot loop (ns, schedstat: behind by up to one scheduler tick while it runs), and as
+/// /proc/PID/stat counts it (utime + stime, clock ticks).
+#[derive(Clone, Copy)]
+struct CpuTime {
+    exact_ns: u64,
+    main_ns: u64,
+    ticks: u64,
+}
+
+fn cpu_time(pid: u32) -> CpuTime {
+    let mut clock: libc::clockid_t = 0;
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: both are valid, writable out-parameters; the child is alive (not yet waited for).
+    let ok = unsafe {
+        libc::clock_getcpuclockid(pid as libc::pid_t, &mut clock) == 0
+            && libc::clock_gettime(clock, &mut t) == 0
+    };
+    assert!(ok, "the child's CPU-time clock");
+    let exact_ns = t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64;
+    let main_ns = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/schedstat"))
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .expect("the child's main thread's schedstat");
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("the child's stat");
+    // Fields after the command name (which may hold spaces) start at the state, field 3;
+    // utime and stime are fields 14 and 15.
+    let after_name = &stat[stat.rfind(')').expect("stat has a command name") + 2..];
+    let fields: Vec<u64> = after_name
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .map(|f| f.parse().expect("a tick count"))
+        .collect();
+    CpuTime {
+        exact_ns,
+        main_ns,
+        ticks: fields.iter().sum(),
+    }
+}
+
+/// /proc/PID/stat's tick rate.
+fn ticks_per_s() -> i64 {
+    // SAFETY: sysconf only reads a configuration value.
+    unsafe { libc::sysconf(libc::_SC_CLK_TCK) }
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}
+
+/// One setting's figures.
+struct Run {
+    round_trip: Histogram<u64>,
+    scoring: Histogram<u64>,
+    rest: Histogram<u64>,
+    /// % of one core: the hot loop's thread, serve's other threads, all of them (exact).
+    cpu_hot: f64,
+    cpu_other: f64,
+    cpu_share: f64,
+    /// The raw counts behind them: serve's CPU time (ns, all threads; ticks of
+    /// /proc/PID/stat) over `wall_s`.
+    cpu_ns: u64,
+    cpu_ticks: u64,
+    wall_s: f64,
+    load_before: String,
+    load_after: String,
+}
+
+/// Waits until `due` (a sleep, then a short spin: the sleep's timer slack would otherwise
+/// delay every frame by tens of microseconds, not the detector's jitter we want to model).
+fn wait_until(due: Instant) {
+    let now = Instant::now();
+    if due > now + Duration::from_micros(200) {
+        std::thread::sleep(due - now - Duration::from_micros(200));
+    }
+    while Instant::now() < due {
+        std::hint::spin_loop();
+    }
+}
+
+/// `frames` timed frames (after the warm-up) from a detector at `rate` to a fresh `serve --wait
+/// mode`; the client busy-polls for each frame's verdicts.
+fn measure(model: &Path, f: &Frames, mode: &str, rate: Rate, frames: u64, smoke: bool) -> Run {
+    let service = format!("gmmdet-rate-{}-{}", std::process::id(), monotonic_ns());
+    let child = start_serve(model, &service, mode);
+    let det = DetectorPublisher::new(
+        &service,
+        1,
+        Head::Softmax,
+        CLASSES as u32 + 1,
+        Qos::default(),
+    )
+    .expect("publisher");
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).expect("subscriber");
+    let t = Instant::now();
+    while (det.scorers() == 0 || sub.scorers() == 0) && t.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let warm_up = rate.warm_up(smoke);
+    let period = rate.0.map(|hz| Duration::from_secs_f64(1.0 / hz));
+    let (mut round_trip, mut scoring, mut rest) = (hist(), hist(), hist());
+    let load_before = loadavg();
+    let start = Instant::now();
+    let (mut cpu0, mut wall0) = (cpu_time(child.id()), Instant::now());
+    // At least `min_wall` of timed frames, so that the CPU counters' granularity (a scheduler
+    // tick) is a small part of the time measured.
+    let min_wall = Duration::from_secs_f64(if smoke { 0.2 } else { 2.0 });
+    let mut i = 0;
+    while i < warm_up + frames || wall0.elapsed() < min_wall {
+        if let Some(p) = period {
+            wait_until(start + p * i as u32);
+        }
+        if i == warm_up {
+            (cpu0, wall0) = (cpu_time(child.id()), Instant::now());
+        }
+        let t0 = monotonic_ns();
+        det.publish(&Frame {
+            frame_id: i,
+            capture_ns: t0,
+            boxes: &f.boxes,
+            scores: &f.scores,
+            labels: &f.labels,
+            logits: &f.pool[i as usize % f.pool.len()],
+        })
+        .expect("publish");
+        let b = loop {
+            if let Some(b) = sub.receive().expect("receive") {
+                break b;
+            }
+            std::hint::spin_loop();
+        };
+        let t1 = monotonic_ns();
+        let h = b.header();
+        assert_eq!(h.frame_id, i, "verdicts arrive in order");
+        assert_eq!(b.verdicts().len(), DETECTIONS);
+        if i >= warm_up {
+            let rt = t1 - t0;
+            let own = h.publish_ns.saturating_sub(h.receive_ns);
+            round_trip.saturating_record(rt.max(1));
+            scoring.saturating_record(own.max(1));
+            rest.saturating_record(rt.saturating_sub(own).max(1));
+        }
+        i += 1;
+    }
+    let (cpu1, wall) = (cpu_time(child.id()), wall0.elapsed());
+    let load_after = loadavg();
+    assert_eq!(sub.lost(), 0, "no verdict lost");
+    stop(child);
+    let wall_ns = wall.as_nanos() as f64;
+    Run {
+        round_trip,
+        scoring,
+        rest,
+        cpu_hot: 100.0 * (cpu1.main_ns - cpu0.main_ns) as f64 / wall_ns,
+        cpu_other: 100.0 * (cpu1.exact_ns - cpu0.exact_ns) as f64 / wall_ns
+            - 100.0 * (cpu1.main_ns - cpu0.main_ns) as f64 / wall_ns,
+        cpu_share: 100.0 * (cpu1.exact_ns - cpu0.exact_ns) as f64 / wall_ns,
+        cpu_ns: cpu1.exact_ns - cpu0.exact_ns,
+        cpu_ticks: cpu1.ticks - cpu0.ticks,
+        wall_s: wall.as_secs_f64(),
+        load_before,
+        load_after,
+    }
+}
+
+/// How far behind a running thread's schedstat may be at each read: one scheduler tick (10 ms
+/// at the coarsest, HZ = 100).
+const TICK_LAG_S: f64 = 0.010;
+
+impl Run {
+    /// The hot loop's share as shown: a reading above 100% by no more than the counter's lag
+    /// (two reads, each up to a tick behind) is a saturated core, 100%; `None` past that, which
+    /// would be a measurement error.
+    fn hot_shown(&self) -> Option<f64> {
+        let allowance = 100.0 * 2.0 * TICK_LAG_S / self.wall_s;
+        (self.cpu_hot <= 100.0 + allowance).then(|| self.cpu_hot.min(100.0))
+    }
+
+    /// The other threads' share (the control thread's polls); a reading below zero by the
+    /// same lag is zero.
+    fn other_shown(&self) -> f64 {
+        self.cpu_other.max(0.0)
+    }
+}
+
+fn us(h: &Histogram<u64>, q: f64) -> f64 {
+    h.value_at_quantile(q) as f64 / 1000.0
+}
+
+/// `--frames N` (default 600, 30 with `--smoke`), `--out DIR` (default bench/results).
+fn args() -> (u64, String, bool) {
+    let args: Vec<String> = std::env::args().collect();
+    let smoke = args.iter().any(|a| a == "--smoke");
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+    };
+    let frames = value("--frames")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(if smoke { 30 } else { 600 });
+    let out = value("--out").map_or("bench/results".to_string(), |s| s.clone());
+    (frames, out, smoke)
+}
+
+fn machine() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .map_or("unknown CPU", str::trim)
+        .to_string();
+    let avx = if cpuinfo.contains(" avx512f") {
+        "AVX-512"
+    } else if cpuinfo.contains(" avx2") {
+        "AVX2"
+    } else {
+        "no AVX2"
+    };
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{model}, {cpus} vCPUs, {avx}")
+}
+
+/// The issue's goals at 30 Hz, against the figures: adaptive's scoring p50 within 1.2x of the
+/// back-to-back one (spin mode's, the warmest), its round trip p50 within 5 us of spin's at
+/// 30 Hz, and under 10% of one core.
+fn goals(rows: &[(String, &str, Run)]) -> (serde_json::Value, String) {
+    let find = |rate: &str, mode: &str| {
+        rows.iter()
+            .find(|(r, m, _)| r == rate && *m == mode)
+            .map(|(_, _, run)| run)
+            .expect("every setting ran")
+    };
+    let (adaptive, spin, b2b) = (
+        find("30 Hz", "adaptive"),
+        find("30 Hz", "spin"),
+        find("back to back", "spin"),
+    );
+    let scoring_ratio = us(&adaptive.scoring, 0.5) / us(&b2b.scoring, 0.5);
+    let rt_over_spin = us(&adaptive.round_trip, 0.5) - us(&spin.round_trip, 0.5);
+    let cpu = adaptive.cpu_share;
+    let met = |ok: bool| if ok { "met" } else { "not met" };
+    let md = format!(
+        "Goals at 30 Hz (adaptive):\n\n\
+         - serve's scoring p50 {:.1} us = {scoring_ratio:.2}x the back-to-back p50 ({:.1} us, spin): goal 1.2x, {}\n\
+         - round trip p50 {:.1} us = spin's at 30 Hz ({:.1} us) {rt_over_spin:+.1} us: goal within 5 us, {}\n\
+         - CPU {cpu:.1}% of one core (all of serve's threads): goal under 10%, {}\n",
+        us(&adaptive.scoring, 0.5),
+        us(&b2b.scoring, 0.5),
+        met(scoring_ratio <= 1.2),
+        us(&adaptive.round_trip, 0.5),
+        us(&spin.round_trip, 0.5),
+        met(rt_over_spin <= 5.0),
+        met(cpu < 10.0),
+    );
+    let json = json!({
+        "scoring_p50_over_back_to_back": scoring_ratio, "scoring_goal_met": scoring_ratio <= 1.2,
+        "round_trip_p50_minus_spin_us": rt_over_spin, "round_trip_goal_met": rt_over_spin <= 5.0,
+        "cpu_percent_of_one_core": cpu, "cpu_goal_met": cpu < 10.0,
+    });
+    (json, md)
+}
+
+fn main() {
+    let (frames, out_dir, smoke) = args();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let model_path = dir.path().join("voc.safetensors");
+    random_model(CLASSES, 5, 1)
+        .save(&model_path)
+        .expect("model");
+    let f = frame_pool();
+    let load_start = loadavg();
+    let mut rows = Vec::new();
+    for rate in [Rate(None), Rate(Some(100.0)), Rate(Some(30.0))] {
+        for mode in MODES {
+            let run = measure(&model_path, &f, mode, rate, frames, smoke);
+            println!(
+                "{:>12} {mode:>8}: round trip p50 {:.1} us, scoring p50 {:.1} us, CPU {:.1}% + {:.1}%",
+                rate.label(),
+                us(&run.round_trip, 0.5),
+                us(&run.scoring, 0.5),
+                run.cpu_hot,
+                run.cpu_other
+            );
+            rows.push((rate.label(), mode, run));
+        }
+    }
+    // One thread above 100% of one core is a measurement error: write nothing.
+    if let Some((rate, mode, run)) = rows.iter().find(|(_, _, r)| r.hot_shown().is_none()) {
+        eprintln!(
+            "rate bench: {rate} {mode}: the hot loop's thread at {:.2}% of one core is impossible; nothing written",
+            run.cpu_hot
+        );
+        std::process::exit(1);
+    }
+    let machine = machine();
+    let mut md = format!(
+        "{machine}; {frames} timed frames per row, {DETECTIONS} detections each, VOC-sized model \
+         (15 classes, k = 5, D = 16). Load average {load_start} at the start.\n\n\
+         | detector rate | serve --wait | round trip p50 us | p99 us | serve scoring p50 us | p99 us | round trip - scoring p50 us | serve CPU, hot loop, % of one core | other threads, % of one core | loadavg before -> after |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    let mut json_rows = Vec::new();
+    for (rate, mode, r) in &rows {
+        md += &format!(
+            "| {rate} | {mode} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} -> {} |\n",
+            us(&r.round_trip, 0.5),
+            us(&r.round_trip, 0.99),
+            us(&r.scoring, 0.5),
+            us(&r.scoring, 0.99),
+            us(&r.rest, 0.5),
+            r.hot_shown().unwrap_or(100.0),
+            r.other_shown(),
+            r.load_before,
+            r.load_after
+        );
+        json_rows.push(json!({
+            "rate": rate, "wait": mode, "frames": r.round_trip.len(), "wall_s": r.wall_s,
+            "round_trip_p50_us": us(&r.round_trip, 0.5), "round_trip_p99_us": us(&r.round_trip, 0.99),
+            "round_trip_max_us": r.round_trip.max() as f64 / 1000.0,
+            "scoring_p50_us": us(&r.scoring, 0.5), "scoring_p99_us": us(&r.scoring, 0.99),
+            "rest_p50_us": us(&r.rest, 0.5), "rest_p99_us": us(&r.rest, 0.99),
+            "cpu_hot_loop_percent_of_one_core": r.hot_shown(), "cpu_other_threads_percent_of_one_core": r.other_shown(),
+            "serve_cpu_ns": r.cpu_ns, "serve_cpu_stat_ticks": r.cpu_ticks, "ticks_per_s": ticks_per_s(),
+            "loadavg_before": r.load_before, "loadavg_after": r.load_after,
+        }));
+    }
+    let (goals_json, goals_md) = goals(&rows);
+    md += &format!("\n{goals_md}");
+    std::fs::create_dir_all(&out_dir).expect("results dir");
+    let json = json!({
+        "machine": machine, "frames": frames, "detections": DETECTIONS, "classes": CLASSES,
+        "components": 5, "dim": CLASSES + 1, "loadavg_start": load_start, "smoke": smoke,
+        "results": json_rows, "goals_30hz": goals_json,
+    });
+    std::fs::write(
+        format!("{out_dir}/rate.json"),
+        serde_json::to_string_pretty(&json).expect("json"),
+    )
+    .expect("write");
+    std::fs::write(format!("{out_dir}/rate.md"), &md).expect("write");
+    println!("{md}");
+}
