@@ -1,20 +1,22 @@
 //! Latency at the detector's real rate: a detector publishes 20-detection frames (VOC-sized
 //! model, D = 16) to `gmmdet serve` (a child process) at 30 Hz, at 100 Hz and back to back
 //! (the next frame as soon as the verdicts arrive), for each wait mode of `serve` (event, spin,
-//! adaptive). Per setting:
+//! adaptive), with the two processes where the scheduler puts them and pinned to two different
+//! CPUs. Per setting:
 //!
 //! - the round trip, detector publish -> verdicts received, timed by the client, which
 //!   busy-polls for its verdicts in every mode (so the modes differ only in how `serve` waits);
 //! - `serve`'s own scoring time, from the verdict header's receive_ns to its publish_ns;
 //! - the round trip minus that scoring time, frame by frame: transport and wake-ups;
-//! - `serve`'s CPU time per second of wall time over the timed frames (% of one core): the
-//!   process's CPU-time clock (`clock_getcpuclockid`: all its threads, to the nanosecond; the
-//!   time getrusage and /proc/PID/stat's utime + stime report in 10 ms ticks, which the JSON
-//!   gives as a cross-check).
+//! - `serve`'s CPU time per second of wall time over the timed frames (% of one core): its main
+//!   thread (the hot loop; schedstat) and its other threads (the process's CPU-time clock,
+//!   `clock_getcpuclockid`, minus the main thread). The JSON has the raw counts, with
+//!   /proc/PID/stat's utime + stime (getrusage's figure, in ticks) as a cross-check.
 //!
 //! `cargo bench --bench rate [-- --frames N | --smoke] [--out DIR]` writes rate.json and rate.md
-//! to DIR (default bench/results). N frames are timed per setting (default 600), after warm-up
-//! frames at the same rate (the adaptive predictor needs eight periods).
+//! to DIR (default bench/results). N frames are timed per setting (default 300, and at least
+//! 2 s of them), after warm-up frames at the same rate (the adaptive predictor needs eight
+//! periods).
 
 use std::io::BufRead;
 use std::path::Path;
@@ -190,11 +192,54 @@ fn wait_until(due: Instant) {
     }
 }
 
+/// Where the two processes run: wherever the scheduler puts them, or apart (the detector on
+/// the first CPU it may use, serve on the next), as an operator can pin them.
+#[derive(Clone, Copy, PartialEq)]
+enum Placement {
+    Free,
+    Apart,
+}
+
+impl Placement {
+    fn label(self) -> &'static str {
+        match self {
+            Placement::Free => "unpinned",
+            Placement::Apart => "pinned apart",
+        }
+    }
+}
+
+/// Pins this thread and `child` to two different CPUs; returns this thread's affinity before.
+fn pin_apart(child: &Child) -> rustix::thread::CpuSet {
+    use rustix::thread::{sched_getaffinity, sched_setaffinity, CpuSet};
+    let all = sched_getaffinity(None).expect("affinity");
+    let mut cpus = (0..CpuSet::MAX_CPU).filter(|&c| all.is_set(c));
+    let (Some(mine), Some(theirs)) = (cpus.next(), cpus.next()) else {
+        panic!("pinning apart needs two CPUs");
+    };
+    let one = |c| {
+        let mut s = CpuSet::new();
+        s.set(c);
+        s
+    };
+    sched_setaffinity(None, &one(mine)).expect("pinning the detector");
+    sched_setaffinity(Some(rustix::process::Pid::from_child(child)), &one(theirs))
+        .expect("pinning serve");
+    all
+}
+
 /// `frames` timed frames (after the warm-up) from a detector at `rate` to a fresh `serve --wait
 /// mode`; the client busy-polls for each frame's verdicts.
-fn measure(model: &Path, f: &Frames, mode: &str, rate: Rate, frames: u64, smoke: bool) -> Run {
+fn measure(
+    model: &Path,
+    f: &Frames,
+    (placement, mode, rate): (Placement, &str, Rate),
+    frames: u64,
+    smoke: bool,
+) -> Run {
     let service = format!("gmmdet-rate-{}-{}", std::process::id(), monotonic_ns());
     let child = start_serve(model, &service, mode);
+    let affinity = (placement == Placement::Apart).then(|| pin_apart(&child));
     let det = DetectorPublisher::new(
         &service,
         1,
@@ -258,6 +303,9 @@ fn measure(model: &Path, f: &Frames, mode: &str, rate: Rate, frames: u64, smoke:
     let load_after = loadavg();
     assert_eq!(sub.lost(), 0, "no verdict lost");
     stop(child);
+    if let Some(all) = affinity {
+        rustix::thread::sched_setaffinity(None, &all).expect("restoring the affinity");
+    }
     let wall_ns = wall.as_nanos() as f64;
     Run {
         round_trip,
@@ -299,7 +347,7 @@ fn us(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1000.0
 }
 
-/// `--frames N` (default 600, 30 with `--smoke`), `--out DIR` (default bench/results).
+/// `--frames N` (default 300, 30 with `--smoke`), `--out DIR` (default bench/results).
 fn args() -> (u64, String, bool) {
     let args: Vec<String> = std::env::args().collect();
     let smoke = args.iter().any(|a| a == "--smoke");
@@ -310,7 +358,7 @@ fn args() -> (u64, String, bool) {
     };
     let frames = value("--frames")
         .and_then(|s| s.parse().ok())
-        .unwrap_or(if smoke { 30 } else { 600 });
+        .unwrap_or(if smoke { 30 } else { 300 });
     let out = value("--out").map_or("bench/results".to_string(), |s| s.clone());
     (frames, out, smoke)
 }
@@ -334,14 +382,22 @@ fn machine() -> String {
     format!("{model}, {cpus} vCPUs, {avx}")
 }
 
-/// The issue's goals at 30 Hz, against the figures: adaptive's scoring p50 within 1.2x of the
-/// back-to-back one (spin mode's, the warmest), its round trip p50 within 5 us of spin's at
-/// 30 Hz, and under 10% of one core.
-fn goals(rows: &[(String, &str, Run)]) -> (serde_json::Value, String) {
+/// One measured setting.
+struct Row {
+    placement: Placement,
+    rate: String,
+    mode: &'static str,
+    run: Run,
+}
+
+/// The issue's goals at 30 Hz for one placement, against the figures: adaptive's scoring p50
+/// within 1.2x of the back-to-back one (spin mode's, the warmest), its round trip p50 within
+/// 5 us of spin's at 30 Hz, and under 10% of one core.
+fn goals(rows: &[Row], placement: Placement) -> (serde_json::Value, String) {
     let find = |rate: &str, mode: &str| {
         rows.iter()
-            .find(|(r, m, _)| r == rate && *m == mode)
-            .map(|(_, _, run)| run)
+            .find(|r| r.placement == placement && r.rate == rate && r.mode == mode)
+            .map(|r| &r.run)
             .expect("every setting ran")
     };
     let (adaptive, spin, b2b) = (
@@ -354,10 +410,11 @@ fn goals(rows: &[(String, &str, Run)]) -> (serde_json::Value, String) {
     let cpu = adaptive.cpu_share;
     let met = |ok: bool| if ok { "met" } else { "not met" };
     let md = format!(
-        "Goals at 30 Hz (adaptive):\n\n\
+        "Goals at 30 Hz, adaptive, {}:\n\n\
          - serve's scoring p50 {:.1} us = {scoring_ratio:.2}x the back-to-back p50 ({:.1} us, spin): goal 1.2x, {}\n\
          - round trip p50 {:.1} us = spin's at 30 Hz ({:.1} us) {rt_over_spin:+.1} us: goal within 5 us, {}\n\
          - CPU {cpu:.1}% of one core (all of serve's threads): goal under 10%, {}\n",
+        placement.label(),
         us(&adaptive.scoring, 0.5),
         us(&b2b.scoring, 0.5),
         met(scoring_ratio <= 1.2),
@@ -367,6 +424,7 @@ fn goals(rows: &[(String, &str, Run)]) -> (serde_json::Value, String) {
         met(cpu < 10.0),
     );
     let json = json!({
+        "placement": placement.label(),
         "scoring_p50_over_back_to_back": scoring_ratio, "scoring_goal_met": scoring_ratio <= 1.2,
         "round_trip_p50_minus_spin_us": rt_over_spin, "round_trip_goal_met": rt_over_spin <= 5.0,
         "cpu_percent_of_one_core": cpu, "cpu_goal_met": cpu < 10.0,
@@ -374,49 +432,52 @@ fn goals(rows: &[(String, &str, Run)]) -> (serde_json::Value, String) {
     (json, md)
 }
 
-fn main() {
-    let (frames, out_dir, smoke) = args();
-    let dir = tempfile::tempdir().expect("temp dir");
-    let model_path = dir.path().join("voc.safetensors");
-    random_model(CLASSES, 5, 1)
-        .save(&model_path)
-        .expect("model");
-    let f = frame_pool();
-    let load_start = loadavg();
+const PLACEMENTS: [Placement; 2] = [Placement::Free, Placement::Apart];
+
+/// Every placement, rate and mode, printed as it goes.
+fn measure_all(model_path: &Path, f: &Frames, frames: u64, smoke: bool) -> Vec<Row> {
     let mut rows = Vec::new();
-    for rate in [Rate(None), Rate(Some(100.0)), Rate(Some(30.0))] {
-        for mode in MODES {
-            let run = measure(&model_path, &f, mode, rate, frames, smoke);
-            println!(
-                "{:>12} {mode:>8}: round trip p50 {:.1} us, scoring p50 {:.1} us, CPU {:.1}% + {:.1}%",
-                rate.label(),
-                us(&run.round_trip, 0.5),
-                us(&run.scoring, 0.5),
-                run.cpu_hot,
-                run.cpu_other
-            );
-            rows.push((rate.label(), mode, run));
+    for placement in PLACEMENTS {
+        for rate in [Rate(None), Rate(Some(100.0)), Rate(Some(30.0))] {
+            for mode in MODES {
+                let run = measure(model_path, f, (placement, mode, rate), frames, smoke);
+                println!(
+                    "{:>12} {:>12} {mode:>8}: round trip p50 {:.1} us, scoring p50 {:.1} us, CPU {:.1}% + {:.1}%",
+                    placement.label(),
+                    rate.label(),
+                    us(&run.round_trip, 0.5),
+                    us(&run.scoring, 0.5),
+                    run.cpu_hot,
+                    run.cpu_other
+                );
+                rows.push(Row {
+                    placement,
+                    rate: rate.label(),
+                    mode,
+                    run,
+                });
+            }
         }
     }
-    // One thread above 100% of one core is a measurement error: write nothing.
-    if let Some((rate, mode, run)) = rows.iter().find(|(_, _, r)| r.hot_shown().is_none()) {
-        eprintln!(
-            "rate bench: {rate} {mode}: the hot loop's thread at {:.2}% of one core is impossible; nothing written",
-            run.cpu_hot
-        );
-        std::process::exit(1);
-    }
-    let machine = machine();
-    let mut md = format!(
-        "{machine}; {frames} timed frames per row, {DETECTIONS} detections each, VOC-sized model \
-         (15 classes, k = 5, D = 16). Load average {load_start} at the start.\n\n\
-         | detector rate | serve --wait | round trip p50 us | p99 us | serve scoring p50 us | p99 us | round trip - scoring p50 us | serve CPU, hot loop, % of one core | other threads, % of one core | loadavg before -> after |\n\
-         |---|---|---|---|---|---|---|---|---|---|\n"
+    rows
+}
+
+fn table(rows: &[Row]) -> (String, Vec<serde_json::Value>) {
+    let mut md = String::from(
+        "| processes | detector rate | serve --wait | round trip p50 us | p99 us | serve scoring p50 us | p99 us | round trip - scoring p50 us | serve CPU, hot loop, % of one core | other threads, % of one core | loadavg before -> after |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let mut json_rows = Vec::new();
-    for (rate, mode, r) in &rows {
+    for Row {
+        placement,
+        rate,
+        mode,
+        run: r,
+    } in rows
+    {
         md += &format!(
-            "| {rate} | {mode} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} -> {} |\n",
+            "| {} | {rate} | {mode} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} -> {} |\n",
+            placement.label(),
             us(&r.round_trip, 0.5),
             us(&r.round_trip, 0.99),
             us(&r.scoring, 0.5),
@@ -428,7 +489,7 @@ fn main() {
             r.load_after
         );
         json_rows.push(json!({
-            "rate": rate, "wait": mode, "frames": r.round_trip.len(), "wall_s": r.wall_s,
+            "processes": placement.label(), "rate": rate, "wait": mode, "frames": r.round_trip.len(), "wall_s": r.wall_s,
             "round_trip_p50_us": us(&r.round_trip, 0.5), "round_trip_p99_us": us(&r.round_trip, 0.99),
             "round_trip_max_us": r.round_trip.max() as f64 / 1000.0,
             "scoring_p50_us": us(&r.scoring, 0.5), "scoring_p99_us": us(&r.scoring, 0.99),
@@ -438,13 +499,49 @@ fn main() {
             "loadavg_before": r.load_before, "loadavg_after": r.load_after,
         }));
     }
-    let (goals_json, goals_md) = goals(&rows);
-    md += &format!("\n{goals_md}");
+    (md, json_rows)
+}
+
+fn main() {
+    let (frames, out_dir, smoke) = args();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let model_path = dir.path().join("voc.safetensors");
+    random_model(CLASSES, 5, 1)
+        .save(&model_path)
+        .expect("model");
+    let f = frame_pool();
+    let load_start = loadavg();
+    let rows = measure_all(&model_path, &f, frames, smoke);
+    let load_end = loadavg();
+    // One thread above 100% of one core is a measurement error: write nothing.
+    if let Some(r) = rows.iter().find(|r| r.run.hot_shown().is_none()) {
+        eprintln!(
+            "rate bench: {} {} {}: the hot loop's thread at {:.2}% of one core is impossible; nothing written",
+            r.placement.label(),
+            r.rate,
+            r.mode,
+            r.run.cpu_hot
+        );
+        std::process::exit(1);
+    }
+    let machine = machine();
+    let (table_md, json_rows) = table(&rows);
+    let mut md = format!(
+        "{machine}; {frames} timed frames per row (at least 2 s of them), {DETECTIONS} detections \
+         each, VOC-sized model (15 classes, k = 5, D = 16). Load average {load_start} at the start, \
+         {load_end} at the end.\n\n{table_md}"
+    );
+    let mut goals_json = Vec::new();
+    for placement in PLACEMENTS {
+        let (j, g) = goals(&rows, placement);
+        md += &format!("\n{g}");
+        goals_json.push(j);
+    }
     std::fs::create_dir_all(&out_dir).expect("results dir");
     let json = json!({
         "machine": machine, "frames": frames, "detections": DETECTIONS, "classes": CLASSES,
-        "components": 5, "dim": CLASSES + 1, "loadavg_start": load_start, "smoke": smoke,
-        "results": json_rows, "goals_30hz": goals_json,
+        "components": 5, "dim": CLASSES + 1, "loadavg_start": load_start, "loadavg_end": load_end,
+        "smoke": smoke, "results": json_rows, "goals_30hz": goals_json,
     });
     std::fs::write(
         format!("{out_dir}/rate.json"),

@@ -77,11 +77,6 @@ impl Scorer {
         self.kernel.keep_warm();
     }
 
-    /// See [`Kernel::warm_caches`]: for loops that sleep between frames and wake before the next.
-    pub fn warm_caches(&self) {
-        self.kernel.warm_caches();
-    }
-
     pub fn isa(&self) -> Isa {
         self.kernel.isa()
     }

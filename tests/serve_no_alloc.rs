@@ -13,10 +13,10 @@ use std::time::Duration;
 
 use common::{sklearn_fixtures, unique_service};
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
-use gmmdet::ipc::schema::{LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
+use gmmdet::ipc::schema::{logit_batch_words, LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
 use gmmdet::ipc::{
-    monotonic_ns, DetectorPublisher, Qos, ScorerLock, ServeOptions, Server, VerdictSubscriber,
-    WaitMode,
+    monotonic_ns, BatchScorer, DetectorPublisher, Qos, ScorerLock, ServeOptions, Server,
+    VerdictSubscriber, WaitMode,
 };
 use gmmdet::model::Head;
 use gmmdet::synthetic::FrameArrays;
@@ -93,6 +93,42 @@ fn processing_a_batch_allocates_nothing() {
         }
         assert_eq!(counted, 36);
         assert_eq!(server.totals().batches, 40);
+    }
+}
+
+/// What `serve --wait adaptive` runs just before a batch is due, the kernel's rehearsal on a
+/// zero frame of the last batch's size, allocates nothing either (the per-batch path above also
+/// covers its period predictor, which every batch feeds).
+#[test]
+fn rehearsing_the_kernel_allocates_nothing() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
+    let mut scorer = BatchScorer::new(&model, false).unwrap();
+    for n in [1u32, 20, 100, 300] {
+        let header = LogitBatchHeader {
+            schema_version: SCHEMA_VERSION,
+            head: HEAD_SOFTMAX,
+            detector_id: 1,
+            frame_id: n as u64,
+            capture_ns: 0,
+            publish_ns: 0,
+            num_detections: n,
+            logit_dim: 7,
+        };
+        let payload = vec![Word::default(); logit_batch_words(n, 7).unwrap()];
+        let plan = scorer.plan(&header, payload.len());
+        let mut out = vec![Word::default(); plan.words()];
+        scorer.fill(&plan, &payload, &mut out);
+        scorer.rehearse(); // warm-up
+        let before = common::alloc::allocations_here();
+        for _ in 0..10 {
+            scorer.rehearse();
+        }
+        assert_eq!(
+            common::alloc::allocations_here() - before,
+            0,
+            "{n} detections"
+        );
     }
 }
 

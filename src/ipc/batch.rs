@@ -6,7 +6,7 @@
 //! records without a look at its payload (flagged) or none at all (malformed).
 
 use super::schema::*;
-use crate::kernel::KernelError;
+use crate::kernel::{KernelError, CHUNK};
 use crate::model::{Head, Model};
 use crate::scorer::Scorer;
 
@@ -65,6 +65,10 @@ pub struct BatchScorer {
     head: u32,
     classes: usize,
     per_class: bool,
+    /// A zero frame of up to one kernel chunk and its verdicts, for [`BatchScorer::rehearse`].
+    rehearsal: (Vec<f32>, Vec<Verdict>),
+    /// Detections of the last scored batch, up to one chunk: the size a rehearsal scores.
+    last_scored: usize,
     /// Set only by [`BatchScorer::transport_only`]; absent from builds without `hooks`.
     #[cfg(feature = "hooks")]
     transport_only: bool,
@@ -79,6 +83,11 @@ impl BatchScorer {
             head: head_code(model.meta().head),
             classes: model.num_classes(),
             per_class,
+            rehearsal: (
+                vec![0.0; CHUNK * model.dim()],
+                vec![Verdict::default(); CHUNK],
+            ),
+            last_scored: 0,
             #[cfg(feature = "hooks")]
             transport_only: false,
         })
@@ -106,6 +115,21 @@ impl BatchScorer {
     }
     pub fn head(&self) -> u32 {
         self.head
+    }
+
+    /// Scores a zero frame of the last scored batch's size (one chunk at most) into buffers of
+    /// its own: the kernel's code, the packed model it reads on that path and its scratch are
+    /// then in this core's caches, and its vector unit awake, for a batch due next. A loop
+    /// that slept since the last batch runs it just before the next. Allocates nothing.
+    pub fn rehearse(&mut self) {
+        let n = self.last_scored;
+        let (logits, out) = &mut self.rehearsal;
+        if n > 0 {
+            // The shapes are the scorer's own, so this cannot fail; a rehearsal has no result.
+            let _ = self
+                .scorer
+                .score(&logits[..n * self.dim as usize], &mut out[..n], None);
+        }
     }
 
     /// Checks the header against the payload's length and the model.
@@ -151,6 +175,7 @@ impl BatchScorer {
             return BatchCounts::default();
         }
         if plan.scored() {
+            self.last_scored = n.min(CHUNK);
             let d = self.dim as usize;
             let logits: &[f32] =
                 bytemuck::cast_slice(&payload[n * META_WORDS..n * (META_WORDS + d)]);

@@ -96,6 +96,8 @@ pub struct Server {
     last_quantiles: Instant,
     /// The detectors' recent arrivals: when `--wait adaptive` expects the next batch.
     pacing: Pacing,
+    /// Words of the last verdict batch loaned: the size a rehearsed loan takes.
+    last_words: usize,
 }
 
 /// A loaned verdict batch.
@@ -204,6 +206,7 @@ impl Server {
             last_report: Instant::now(),
             last_quantiles: Instant::now(),
             pacing: Pacing::new(),
+            last_words: 1,
         })
     }
 
@@ -295,16 +298,27 @@ impl Server {
     }
 
     /// Spins, keeping the vector unit warm, until a batch has been scored, a stop is requested
-    /// or `give_up_ns` passes. The kernel's data is warmed once first: a sleeping core's caches
-    /// have served other processes since the last batch.
+    /// or `give_up_ns` passes. The kernel and a loan are rehearsed first: a sleeping core's
+    /// caches have served other processes since the last batch.
     fn spin_for_batch(&mut self, give_up_ns: u64) {
-        self.loaded.batches.scorer().warm_caches();
+        self.loaded.batches.rehearse();
+        self.rehearse_loan();
         while monotonic_ns() < give_up_ns && !self.signals.stop_requested() {
             if self.process_pending() > 0 {
                 return;
             }
             self.loaded.batches.scorer().keep_warm();
             std::hint::spin_loop();
+        }
+    }
+
+    /// Loans a verdict sample of the last batch's size, zeroes it and returns it unsent: the
+    /// transport's loan path, its pool's bookkeeping and the chunk (the pool hands the same one
+    /// out next) are then warm for the batch due next. A failed loan is the real batch's to
+    /// report.
+    fn rehearse_loan(&mut self) {
+        if let Ok(out) = self.publisher.loan_slice_uninit(self.last_words) {
+            drop(out.write_from_fn(|_| Word::default()));
         }
     }
 
@@ -362,6 +376,7 @@ impl Server {
             .arrived(pacing::arrival_ns(h.publish_ns, receive_ns));
         let plan = self.check(&h, sample.payload().len());
         let mut out = self.loan(&plan)?;
+        self.last_words = plan.words();
         let counts = self
             .loaded
             .batches

@@ -15,7 +15,7 @@
 //! registers and each feeds all its blocks (`held`); past that, block by block from centred rows
 //! kept in scratch (`streamed`: with more blocks held the accumulators spill).
 
-use super::pack::{self, packed_len, ClassParams, Lines};
+use super::pack::{packed_len, ClassParams, Lines};
 use super::plan::{self, tuning};
 use super::simd::{groups, Simd, NEG_HALF_LOG2_E};
 
@@ -38,11 +38,6 @@ pub(crate) struct Packing {
 }
 
 impl Packing {
-    /// [`pack::touch`] for the interleaved parameters.
-    pub(crate) fn touch(&self) -> f32 {
-        pack::touch(&self.means) + pack::touch(&self.chol) + pack::touch(&self.consts)
-    }
-
     /// The detection-lane packing's classes, interleaved for `l` lanes.
     pub(crate) fn new(classes: &[ClassParams], dp: usize, l: usize, k_max: usize) -> Self {
         let g = l / 4;

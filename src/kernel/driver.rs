@@ -6,7 +6,7 @@
 
 use super::component_lanes::{self, Packing};
 use super::detection_lanes::{self, Tiles, Values};
-use super::pack::{self, ClassParams, Lines};
+use super::pack::{ClassParams, Lines};
 use super::plan::{Path, Plan};
 use super::simd::{exp2_neg, ln, Simd};
 use crate::verdict::{Verdict, ACCEPT, INVALID_INPUT};
@@ -28,13 +28,6 @@ pub(crate) struct Params {
     /// The same components interleaved for the component-lane product.
     pub across: Packing,
     pub plan: Plan,
-}
-
-impl Params {
-    /// [`pack::touch`] for every packed parameter.
-    pub(crate) fn touch(&self) -> f32 {
-        self.classes.iter().map(ClassParams::touch).sum::<f32>() + self.across.touch()
-    }
 }
 
 /// Scratch memory for one chunk, allocated once with the kernel.
@@ -63,24 +56,6 @@ pub(crate) struct Scratch {
 }
 
 impl Scratch {
-    /// [`pack::touch`] for every scratch buffer.
-    pub(crate) fn touch(&self) -> f32 {
-        [
-            &self.xt,
-            &self.centred,
-            &self.quad,
-            &self.comp,
-            &self.partial,
-            &self.best,
-            &self.best_class,
-            &self.valid,
-            &self.class_ll,
-        ]
-        .into_iter()
-        .map(|l| pack::touch(l))
-        .sum()
-    }
-
     /// Room for `tiles` tiles of `p`'s shape.
     pub(crate) fn new(p: &Params, tiles: usize) -> Self {
         let (dp, l, k_max, nc) = (p.dp, p.lanes, p.k_max, p.classes.len());

@@ -281,12 +281,6 @@ impl Kernel {
         }
     }
 
-    /// Reads every cache line of the packed model and the scratch. A caller that slept
-    /// between frames runs it just before the next: other processes had the core's caches.
-    pub fn warm_caches(&self) {
-        std::hint::black_box(self.params.touch() + self.scratch.touch());
-    }
-
     /// The one dispatch to an instruction set's entry point.
     fn score_chunk(&mut self, rows: &[f32], m: usize, want_pc: bool) {
         let (p, sc) = (&self.params, &mut self.scratch);

@@ -77,19 +77,6 @@ pub(crate) fn packed_len(dp: usize) -> usize {
     16 * nb * (nb + 1) / 2
 }
 
-/// Reads one float of every cache line of `data` (a sum, for the caller to black-box), so the
-/// lines are in this core's caches when the kernel next runs.
-pub(crate) fn touch(data: &[f32]) -> f32 {
-    data.iter().step_by(16).sum()
-}
-
-impl ClassParams {
-    /// [`touch`] for the class's packed parameters.
-    pub(crate) fn touch(&self) -> f32 {
-        touch(&self.means) + touch(&self.chol) + touch(&self.consts)
-    }
-}
-
 /// One cache line of floats.
 #[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C, align(64))]
