@@ -4,7 +4,9 @@
 //! The period is the median of the last [`WINDOW`] inter-arrival times, trusted only when the
 //! middle six of them agree (a detector at a steady rate, allowing one late or missed frame
 //! either way); bursts, pauses or several detectors out of phase give no period, and the scorer
-//! then waits for events as `--wait event` does.
+//! then waits for events as `--wait event` does. The next due time is the median of the last
+//! arrivals each carried forward by whole periods, so one late frame (a detector that keeps its
+//! own schedule catches up) does not move it.
 
 use std::time::Duration;
 
@@ -40,53 +42,73 @@ pub(crate) enum Wake {
     SpinUntil(u64),
 }
 
-/// The last arrivals of logit batches and the period they show.
+/// Arrivals kept: one more than the intervals between them.
+const ARRIVALS: usize = WINDOW + 1;
+
+/// The last arrivals of logit batches and the period and due time they show.
 #[derive(Debug, Clone)]
 pub(crate) struct Pacing {
-    intervals: [u64; WINDOW],
-    /// Intervals recorded so far, up to [`WINDOW`].
+    /// A ring, never decreasing: the oldest at `next` once full.
+    arrivals: [u64; ARRIVALS],
+    /// Arrivals recorded so far, up to [`ARRIVALS`].
     filled: usize,
-    /// Where the next interval goes in the ring.
+    /// Where the next arrival goes in the ring.
     next: usize,
-    last_arrival: Option<u64>,
-    /// The period of the last full window, if stable (kept so planning sorts nothing).
+    /// The period of the last full window, if steady, and the next due time it gives (kept so
+    /// planning sorts nothing).
     period: Option<u64>,
+    due: Option<u64>,
 }
 
 impl Pacing {
     pub(crate) fn new() -> Self {
         Self {
-            intervals: [0; WINDOW],
+            arrivals: [0; ARRIVALS],
             filled: 0,
             next: 0,
-            last_arrival: None,
             period: None,
+            due: None,
         }
     }
 
     /// Notes a batch's arrival (ns, CLOCK_MONOTONIC). Arrivals going backwards (a detector's
     /// stamp older than the last) count as a zero interval: not a steady rate.
     pub(crate) fn arrived(&mut self, at_ns: u64) {
-        if let Some(last) = self.last_arrival {
-            self.intervals[self.next] = at_ns.saturating_sub(last);
-            self.next = (self.next + 1) % WINDOW;
-            self.filled = (self.filled + 1).min(WINDOW);
-            self.period = self.stable_period();
-        }
-        self.last_arrival = Some(self.last_arrival.map_or(at_ns, |l| l.max(at_ns)));
+        let latest = self.arrivals[(self.next + ARRIVALS - 1) % ARRIVALS]; // 0 while empty
+        self.arrivals[self.next] = at_ns.max(latest);
+        self.next = (self.next + 1) % ARRIVALS;
+        self.filled = (self.filled + 1).min(ARRIVALS);
+        self.period = self.stable_period();
+        self.due = self.period.map(|p| self.projected_due(p));
+    }
+
+    /// The `i`-th arrival, oldest first, once the ring is full.
+    fn arrival(&self, i: usize) -> Option<u64> {
+        (self.filled == ARRIVALS).then(|| self.arrivals[(self.next + i) % ARRIVALS])
     }
 
     /// The median interval, when the window is full and steady and the period within range.
     fn stable_period(&self) -> Option<u64> {
-        if self.filled < WINDOW {
-            return None;
+        let mut s = [0u64; WINDOW];
+        for (i, interval) in s.iter_mut().enumerate() {
+            *interval = self.arrival(i + 1)?.saturating_sub(self.arrival(i)?);
         }
-        let mut s = self.intervals;
         s.sort_unstable(); // eight words on the stack
         let median = s[WINDOW / 2];
         let steady = s[WINDOW - 2] - s[1] <= median >> SPREAD_SHIFT;
         let in_range = (MIN_PERIOD_NS..=MAX_PERIOD_NS).contains(&median);
         (steady && in_range).then_some(median)
+    }
+
+    /// The median of the arrivals each carried forward to the next frame by whole periods.
+    fn projected_due(&self, period: u64) -> u64 {
+        let mut at = [0u64; ARRIVALS];
+        for (i, due) in at.iter_mut().enumerate() {
+            let carried = (ARRIVALS - i) as u64 * period;
+            *due = self.arrival(i).unwrap_or(0).saturating_add(carried);
+        }
+        at.sort_unstable();
+        at[ARRIVALS / 2]
     }
 
     /// The detector's period, if it keeps a steady one.
@@ -97,7 +119,7 @@ impl Pacing {
 
     /// When the next batch is due (ns), if the detector keeps a steady period.
     pub(crate) fn next_due(&self) -> Option<u64> {
-        Some(self.last_arrival? + self.period?)
+        self.due
     }
 
     /// What to do at `now_ns` until the next batch, sleeping at most `longest`.
@@ -165,6 +187,17 @@ mod tests {
         }
         let period = p.period().expect("steady");
         assert!(period.abs_diff(10 * MS) < 200_000, "{period}");
+    }
+
+    #[test]
+    fn a_late_frame_does_not_move_the_next_due_time() {
+        let mut p = Pacing::new();
+        for i in 0..20u64 {
+            let late = if i == 19 { 3 * MS } else { 0 };
+            p.arrived(1_000 * MS + i * 10 * MS + late);
+        }
+        assert_eq!(p.period(), Some(10 * MS));
+        assert_eq!(p.next_due(), Some(1_000 * MS + 20 * 10 * MS));
     }
 
     #[test]
