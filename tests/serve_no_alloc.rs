@@ -15,10 +15,10 @@ use common::{sklearn_fixtures, unique_service};
 use gmmdet::harvest::HarvestOptions;
 use gmmdet::ipc::control;
 use gmmdet::ipc::schema::HEAD_SOFTMAX;
-use gmmdet::ipc::schema::{LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
+use gmmdet::ipc::schema::{logit_batch_words, LogitBatchHeader, Word, META_WORDS, SCHEMA_VERSION};
 use gmmdet::ipc::{
-    monotonic_ns, DetectorPublisher, Qos, ScorerLock, ServeOptions, Server, VerdictSubscriber,
-    WaitMode,
+    monotonic_ns, BatchScorer, DetectorPublisher, Qos, ScorerLock, ServeOptions, Server,
+    VerdictSubscriber, WaitMode,
 };
 use gmmdet::model::Head;
 use gmmdet::synthetic::FrameArrays;
@@ -169,6 +169,42 @@ fn recording_and_a_model_switch_allocate_nothing() {
     assert!(switched_at.is_some_and(|f| f >= 20), "{switched_at:?}");
     assert_eq!(server.totals().recorded, 60 * n as u64);
     assert_eq!(server.totals().records_dropped, 0);
+}
+
+/// What `serve --wait adaptive` runs just before a batch is due, the kernel's rehearsal on a
+/// zero frame of the last batch's size, allocates nothing either (the per-batch path above also
+/// covers its period predictor, which every batch feeds).
+#[test]
+fn rehearsing_the_kernel_allocates_nothing() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let model = Model::load(&sklearn_fixtures().join("sk_k5.safetensors")).unwrap();
+    let mut scorer = BatchScorer::new(&model, false).unwrap();
+    for n in [1u32, 20, 100, 300] {
+        let header = LogitBatchHeader {
+            schema_version: SCHEMA_VERSION,
+            head: HEAD_SOFTMAX,
+            detector_id: 1,
+            frame_id: n as u64,
+            capture_ns: 0,
+            publish_ns: 0,
+            num_detections: n,
+            logit_dim: 7,
+        };
+        let payload = vec![Word::default(); logit_batch_words(n, 7).unwrap()];
+        let plan = scorer.plan(&header, payload.len());
+        let mut out = vec![Word::default(); plan.words()];
+        scorer.fill(&plan, &payload, &mut out);
+        scorer.rehearse(); // warm-up
+        let before = common::alloc::allocations_here();
+        for _ in 0..10 {
+            scorer.rehearse();
+        }
+        assert_eq!(
+            common::alloc::allocations_here() - before,
+            0,
+            "{n} detections"
+        );
+    }
 }
 
 /// Detector ids are the detectors' word: 100k distinct ones (good batches and bad, frame ids
