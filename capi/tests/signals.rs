@@ -32,7 +32,7 @@ fn view() -> gmmdet_verdict_view {
     }
 }
 
-/// The disposition of `sig` now: SIG_DFL unless someone installed a handler.
+/// The disposition of `sig` now: SIG_DFL or SIG_IGN unless someone installed a handler.
 fn disposition(sig: i32) -> libc::sighandler_t {
     // SAFETY: a query only (NULL new action), into a zeroed struct.
     unsafe {
@@ -57,9 +57,12 @@ const WATCHED: [i32; 7] = [
 #[test]
 fn opening_and_waiting_install_no_handler() {
     let before: Vec<_> = WATCHED.iter().map(|&s| disposition(s)).collect();
+    // No handler yet: default or ignored (a parent such as nohup may leave SIGHUP ignored).
     assert!(
-        before.iter().all(|&d| d == libc::SIG_DFL),
-        "the test starts clean"
+        before
+            .iter()
+            .all(|&d| d == libc::SIG_DFL || d == libc::SIG_IGN),
+        "the test starts with no handler installed"
     );
     let name = service("quiet");
     let (mut p, mut s) = (null_mut(), null_mut());
