@@ -524,3 +524,69 @@ mod tests {
         assert_eq!(json["totals"]["detectors"][0]["frames"], 1);
     }
 }
+
+/// One verdict batch as `gmmdet tail` prints it: the header's fields, when it was received, the
+/// subscriber's loss count so far, and every record. A record's `max_log_likelihood` is the f32
+/// itself (shortest decimal that reads back to the same f32), `null` when not scored.
+#[derive(Debug, Serialize)]
+pub struct BatchRecord {
+    pub sequence: u64,
+    /// 16 lowercase hex digits, as in `gmmdet status`.
+    pub scorer_id: String,
+    pub model_id: String,
+    pub detector_id: u64,
+    pub frame_id: u64,
+    pub batch_flags: u32,
+    pub capture_ns: u64,
+    pub publish_ns: u64,
+    /// CLOCK_MONOTONIC when this subscriber took the batch.
+    pub received_ns: u64,
+    pub num_detections: u32,
+    pub num_rejected: u32,
+    pub num_invalid: u32,
+    /// [`crate::ipc::VerdictSubscriber::lost_batches`] after this batch.
+    pub lost_batches: u64,
+    pub verdicts: Vec<RecordJson>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct RecordJson {
+    pub max_log_likelihood: Option<f32>,
+    pub best_class: u32,
+    pub predicted_class: u32,
+    pub flags: u32,
+}
+
+impl BatchRecord {
+    pub fn new(
+        h: &VerdictBatchHeader,
+        verdicts: &[Verdict],
+        received_ns: u64,
+        lost_batches: u64,
+    ) -> Self {
+        Self {
+            sequence: h.sequence,
+            scorer_id: format!("{:016x}", h.scorer_id),
+            model_id: format!("{:016x}", h.model_id),
+            detector_id: h.detector_id,
+            frame_id: h.frame_id,
+            batch_flags: h.batch_flags,
+            capture_ns: h.capture_ns,
+            publish_ns: h.publish_ns,
+            received_ns,
+            num_detections: h.num_detections,
+            num_rejected: h.num_rejected,
+            num_invalid: h.num_invalid,
+            lost_batches,
+            verdicts: verdicts
+                .iter()
+                .map(|v| RecordJson {
+                    max_log_likelihood: Some(v.max_log_likelihood).filter(|x| !x.is_nan()),
+                    best_class: v.best_class,
+                    predicted_class: v.predicted_class,
+                    flags: v.flags,
+                })
+                .collect(),
+        }
+    }
+}

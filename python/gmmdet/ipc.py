@@ -58,8 +58,8 @@ class Qos:
     max_nodes: int = 64
 
 
-LOGIT_SUBSCRIBERS = 4
-VERDICT_PUBLISHERS = 2
+LOGIT_SUBSCRIBERS = 6
+VERDICT_PUBLISHERS = 4
 
 DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
 _domain: tuple[Any, str | None] | None = None

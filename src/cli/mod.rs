@@ -20,6 +20,7 @@ mod monitor;
 mod rehash;
 mod score;
 mod serve;
+mod tail;
 mod value;
 
 use clap::{Parser, Subcommand};
@@ -67,6 +68,8 @@ enum Command {
     /// Watch a service's verdicts live: per detector frames/s, reject rate, class disagreements,
     /// capture-to-verdict latency, lost frames and restarts.
     Monitor(monitor::Args),
+    /// Print a service's verdict batches as JSON lines, one per batch, as any subscriber gets them.
+    Tail(tail::Args),
     /// The whole loop on this machine: synthetic detector -> gmmdet serve -> two subscribers.
     Demo(demo::Args),
     /// Publish synthetic detector frames (for tests, benchmarks, and trying `serve`).
@@ -87,6 +90,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Status(a) => control::status(a),
         Command::Reload(a) => control::reload(a),
         Command::Monitor(a) => monitor::run(a),
+        Command::Tail(a) => tail::run(a),
         Command::Demo(a) => demo::run(a),
         Command::SyntheticDetector(a) => detector::run(a),
     }

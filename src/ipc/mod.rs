@@ -14,6 +14,7 @@ mod exclusive;
 pub mod live;
 mod pacing;
 pub mod qos;
+pub mod relay;
 pub mod schema;
 mod serve;
 

@@ -68,10 +68,12 @@ impl Qos {
     }
 }
 
-/// Scorers per service: a restarted scorer may overlap the one it replaces, and a monitor may
-/// listen to the logits.
-const LOGIT_SUBSCRIBERS: usize = 4;
-const VERDICT_PUBLISHERS: usize = 2;
+/// Ports the scorer's side holds on a leg: on `NAME/logits` the scorer, a standby or a
+/// restarted scorer overlapping the one it replaces, a monitor, and a relay to other hosts
+/// (`gmmdet-tunnel`: its bridge and its wake-up listener); on `NAME/verdicts` the scorer, its
+/// successor, and a relay and its successor (a relay publishes what it receives).
+const LOGIT_SUBSCRIBERS: usize = 6;
+const VERDICT_PUBLISHERS: usize = 4;
 
 pub(crate) type LogitService =
     publish_subscribe::PortFactory<ipc::Service, [Word], LogitBatchHeader>;

@@ -1,0 +1,545 @@
+//! Hosts made of network namespaces on this machine, each with its own iceoryx2 domain, and the
+//! gmmdet processes the tests and the bench run on them.
+//!
+//! One namespace is the switch (a Linux bridge); each host is a namespace with `eth0`, a veth
+//! whose other end is on the bridge, at 10.77.0.(i+1)/24. Each host's processes get their own
+//! `XDG_RUNTIME_DIR`, so gmmdet gives each host its own iceoryx2 root and shared-memory prefix,
+//! as separate machines have. Namespaces are named `gmt-<pid>-<n>-...`: dropped with their
+//! [`Net`], and those of a test process that died without dropping them are removed by the next
+//! [`Net::new`].
+
+#![allow(dead_code)] // each test binary uses part of it
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc::{channel, Receiver};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+const PREFIX: &str = "gmt-";
+
+/// The `gmmdet-tunnel` binary under test.
+pub fn tunnel_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_gmmdet-tunnel"))
+}
+
+/// The `gmmdet` binary of the same build (`cargo test --workspace` builds it beside ours).
+pub fn gmmdet_bin() -> PathBuf {
+    let p = tunnel_bin().with_file_name("gmmdet");
+    assert!(
+        p.is_file(),
+        "{} is missing: build the workspace (`cargo test --workspace` does)",
+        p.display()
+    );
+    p
+}
+
+/// A switch and hosts on it.
+pub struct Net {
+    pub hosts: Vec<Host>,
+    switch: String,
+}
+
+/// One host: a network namespace and a runtime directory.
+pub struct Host {
+    pub ns: String,
+    pub ip: String,
+    run_dir: tempfile::TempDir,
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("running ip {args:?}: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl Net {
+    /// `n` hosts on one switch, or why namespaces cannot be made here. With
+    /// `GMMDET_NETNS=require` (scripts/test sets it when running as root) that is a failure.
+    pub fn new(n: usize) -> Option<Net> {
+        sweep_dead();
+        match Self::build(n) {
+            Ok(net) => Some(net),
+            Err(e) if std::env::var("GMMDET_NETNS").as_deref() != Ok("require") => {
+                eprintln!("SKIPPED: cannot create network namespaces here: {e}");
+                None
+            }
+            Err(e) => panic!("cannot create network namespaces (GMMDET_NETNS=require): {e}"),
+        }
+    }
+
+    fn build(n: usize) -> Result<Net, String> {
+        static NEXT: AtomicU32 = AtomicU32::new(0);
+        let tag = format!(
+            "{PREFIX}{}-{}",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::SeqCst)
+        );
+        let switch = format!("{tag}-sw");
+        ip(&["netns", "add", &switch])?;
+        let mut net = Net {
+            hosts: Vec::new(),
+            switch,
+        };
+        ip(&["-n", &net.switch, "link", "add", "br0", "type", "bridge"])?;
+        ip(&["-n", &net.switch, "link", "set", "br0", "up"])?;
+        for i in 0..n {
+            let ns = format!("{tag}-{}", (b'a' + i as u8) as char);
+            ip(&["netns", "add", &ns])?;
+            let host = Host {
+                ip: format!("10.77.0.{}", i + 1),
+                ns,
+                run_dir: tempfile::tempdir().map_err(|e| e.to_string())?,
+            };
+            let port = format!("p{i}");
+            #[rustfmt::skip]
+            ip(&["link", "add", "eth0", "netns", &host.ns, "type", "veth",
+                 "peer", "name", &port, "netns", &net.switch])?;
+            ip(&[
+                "-n",
+                &net.switch,
+                "link",
+                "set",
+                &port,
+                "master",
+                "br0",
+                "up",
+            ])?;
+            let addr = format!("{}/24", host.ip);
+            ip(&["-n", &host.ns, "addr", "add", &addr, "dev", "eth0"])?;
+            ip(&["-n", &host.ns, "link", "set", "eth0", "up"])?;
+            ip(&["-n", &host.ns, "link", "set", "lo", "up"])?;
+            net.hosts.push(host);
+        }
+        Ok(net)
+    }
+
+    pub fn host(&self, i: usize) -> &Host {
+        &self.hosts[i]
+    }
+}
+
+impl Drop for Net {
+    fn drop(&mut self) {
+        for h in &self.hosts {
+            let _ = ip(&["netns", "del", &h.ns]);
+        }
+        let _ = ip(&["netns", "del", &self.switch]);
+    }
+}
+
+/// The namespaces of this harness whose test process is gone.
+fn sweep_dead() {
+    let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else {
+        return;
+    };
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let name = line.split_whitespace().next().unwrap_or("");
+        let Some(pid) = name
+            .strip_prefix(PREFIX)
+            .and_then(|rest| rest.split('-').next())
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = ip(&["netns", "del", name]);
+        }
+    }
+}
+
+/// Whether a namespace of this name exists.
+pub fn netns_exists(name: &str) -> bool {
+    Path::new("/run/netns").join(name).exists()
+}
+
+impl Host {
+    /// Starts `program args` in this host's namespace and domain.
+    pub fn spawn(&self, program: &Path, args: &[&str]) -> Proc {
+        let mut child = Command::new("ip")
+            .args(["netns", "exec", &self.ns])
+            .arg(program)
+            .args(args)
+            .env("XDG_RUNTIME_DIR", self.run_dir.path())
+            .env_remove("GMMDET_IPC_DOMAIN")
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {}: {e}", program.display()));
+        let (tx, stdout) = channel();
+        let out = child.stdout.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let err = child.stderr.take().unwrap();
+        let sink = Arc::clone(&stderr);
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        Proc {
+            child,
+            stdout,
+            stderr,
+            what: format!("{} {}", program.display(), args.join(" ")),
+        }
+    }
+
+    /// `gmmdet args` on this host.
+    pub fn gmmdet(&self, args: &[&str]) -> Proc {
+        self.spawn(&gmmdet_bin(), args)
+    }
+
+    /// `gmmdet-tunnel args` on this host, once it is ready.
+    pub fn tunnel(&self, args: &[&str]) -> Proc {
+        let p = self.spawn(&tunnel_bin(), args);
+        p.wait_stderr("ready:", 30.0);
+        p
+    }
+
+    /// `gmmdet serve` of `model` as `service` on this host, once it is ready.
+    pub fn serve(&self, model: &Path, service: &str, extra: &[&str]) -> Proc {
+        let mut args = vec![
+            "serve",
+            "--model",
+            model.to_str().unwrap(),
+            "--service",
+            service,
+        ];
+        args.extend_from_slice(extra);
+        let p = self.gmmdet(&args);
+        let first = p
+            .stdout
+            .recv_timeout(Duration::from_secs(30))
+            .unwrap_or_else(|_| panic!("serve printed nothing: {}", p.stderr()));
+        assert!(first.starts_with("ready:"), "{first}");
+        p
+    }
+
+    /// `gmmdet tail` of `service` on this host, once subscribed.
+    pub fn tail(&self, service: &str, extra: &[&str]) -> Proc {
+        let mut args = vec!["tail", "--service", service];
+        args.extend_from_slice(extra);
+        let p = self.gmmdet(&args);
+        p.wait_stderr("ready:", 30.0);
+        p
+    }
+
+    /// The shared-memory prefix of this host's gmmdet domain (`iox2_<token>_`).
+    pub fn shm_prefix(&self) -> String {
+        let token = std::fs::read_to_string(self.run_dir.path().join("gmmdet/domain"))
+            .expect("the host's domain token (a gmmdet process has run here)");
+        format!("iox2_{}_", token.trim())
+    }
+
+    /// Runs `cmd` in this host's namespace and returns its stdout.
+    pub fn run(&self, cmd: &[&str]) -> String {
+        let out = Command::new("ip")
+            .args(["netns", "exec", &self.ns])
+            .args(cmd)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{cmd:?}: {out:?}");
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    /// Takes `eth0` down (the cable pulled) or up.
+    pub fn link(&self, up: bool) {
+        ip(&[
+            "-n",
+            &self.ns,
+            "link",
+            "set",
+            "eth0",
+            if up { "up" } else { "down" },
+        ])
+        .unwrap();
+    }
+}
+
+/// A process on a host; killed when dropped.
+pub struct Proc {
+    pub child: Child,
+    pub stdout: Receiver<String>,
+    stderr: Arc<Mutex<String>>,
+    what: String,
+}
+
+impl Proc {
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    pub fn stderr(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+
+    /// Waits until stderr holds `needle`; fails the test after `secs`.
+    pub fn wait_stderr(&self, needle: &str, secs: f64) {
+        let end = Instant::now() + Duration::from_secs_f64(secs);
+        while Instant::now() < end {
+            if self.stderr().contains(needle) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        panic!(
+            "{}: no {needle:?} in {secs} s; stderr:\n{}",
+            self.what,
+            self.stderr()
+        );
+    }
+
+    /// Sends `signal` (SIGKILL, SIGTERM, ...).
+    pub fn signal(&self, signal: rustix::process::Signal) {
+        let pid = rustix::process::Pid::from_raw(self.pid() as i32).unwrap();
+        let _ = rustix::process::kill_process(pid, signal);
+    }
+
+    /// The exit status within `secs`, or the test fails.
+    pub fn wait_exit(&mut self, secs: f64) -> std::process::ExitStatus {
+        let end = Instant::now() + Duration::from_secs_f64(secs);
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            if Instant::now() >= end {
+                panic!(
+                    "{} still running after {secs} s; stderr:\n{}",
+                    self.what,
+                    self.stderr()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// SIGTERM, then a clean exit.
+    pub fn stop(mut self) -> String {
+        self.signal(rustix::process::Signal::TERM);
+        let s = self.wait_exit(10.0);
+        assert!(s.success(), "{} exited {s}: {}", self.what, self.stderr());
+        self.stderr()
+    }
+
+    /// Every stdout line until the process exits (within `secs`).
+    pub fn lines_until_exit(&mut self, secs: f64) -> Vec<String> {
+        let s = self.wait_exit(secs);
+        assert!(s.success(), "{} exited {s}: {}", self.what, self.stderr());
+        // The reader thread ends at EOF, after the last line.
+        self.stdout.iter().collect()
+    }
+
+    /// The shared-memory files this process has mapped (`/dev/shm/...` in its maps).
+    pub fn shm_mapped(&self) -> Vec<String> {
+        let maps = std::fs::read_to_string(format!("/proc/{}/maps", self.pid())).unwrap();
+        let mut files: Vec<String> = maps
+            .lines()
+            .filter_map(|l| l.split_whitespace().nth(5))
+            .filter(|p| p.starts_with("/dev/shm/"))
+            .map(str::to_string)
+            .collect();
+        files.sort();
+        files.dedup();
+        files
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Known classes of the tests' synthetic detector (`gmmdet synthetic-detector --classes`).
+pub const CLASSES: usize = 6;
+
+/// A model of [`CLASSES`] classes (D = 7) thresholded at the median score of the detector's
+/// detections, so about half are rejected.
+pub fn model(dir: &Path) -> PathBuf {
+    use gmmdet::synthetic::{random_model, World};
+    let mut world = World::new(CLASSES, 1000);
+    let mut m = random_model(CLASSES, 3, 5);
+    let mut scores: Vec<f64> = (0..40)
+        .flat_map(|_| world.frame(10))
+        .map(|d| {
+            let x: Vec<f64> = d.logits.iter().map(|&v| v as f64).collect();
+            m.max_log_likelihood(&x).0
+        })
+        .collect();
+    scores.sort_by(f64::total_cmp);
+    m.set_threshold(Some(scores[scores.len() / 2])).unwrap();
+    let p = dir.join("m.safetensors");
+    m.save(&p).unwrap();
+    p
+}
+
+/// `gmmdet synthetic-detector` on `host`: `frames` frames of `detections` at `rate` Hz.
+pub fn detector(host: &Host, service: &str, frames: u64, detections: usize, rate: f64) -> Proc {
+    host.gmmdet(&[
+        "synthetic-detector",
+        "--service",
+        service,
+        "--classes",
+        &CLASSES.to_string(),
+        "--detections",
+        &detections.to_string(),
+        "--frames",
+        &frames.to_string(),
+        "--rate",
+        &rate.to_string(),
+        "--seed",
+        &SEED.to_string(),
+    ])
+}
+
+/// The synthetic detector's seed: [`expected`] regenerates its frames.
+pub const SEED: u64 = 5;
+
+/// `gmmdet score`'s output for each of the detector's first `frames` frames: per frame the
+/// JSON arrays `valid`, `accept`, `max_log_likelihood`, `best_class` of its rows.
+pub fn expected(dir: &Path, model: &Path, frames: u64, detections: usize) -> Vec<Expected> {
+    use gmmdet::synthetic::{FrameArrays, World};
+    let mut world = World::new(CLASSES, SEED);
+    let d = world.dim();
+    let rows: Vec<Vec<f64>> = (0..frames)
+        .flat_map(|_| {
+            let f = FrameArrays::new(&world.frame(detections));
+            f.logits
+                .chunks(d)
+                .map(|r| r.iter().map(|&v| v as f64).collect::<Vec<f64>>())
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let input = dir.join("score-in.json");
+    let out = dir.join("score-out.json");
+    std::fs::write(&input, serde_json::json!({ "logits": rows }).to_string()).unwrap();
+    let run = Command::new(gmmdet_bin())
+        .args(["score", "--model", model.to_str().unwrap()])
+        .args([
+            "--input",
+            input.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "gmmdet score: {run:?}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let column = |k: &str| v[k].as_array().unwrap().clone();
+    let (valid, accept, ll, best) = (
+        column("valid"),
+        column("accept"),
+        column("max_log_likelihood"),
+        column("best_class"),
+    );
+    (0..frames as usize)
+        .map(|f| {
+            let r = f * detections..(f + 1) * detections;
+            Expected {
+                accept: accept[r.clone()]
+                    .iter()
+                    .map(|a| a.as_bool().unwrap())
+                    .collect(),
+                valid: valid[r.clone()]
+                    .iter()
+                    .map(|a| a.as_bool().unwrap())
+                    .collect(),
+                ll: ll[r.clone()]
+                    .iter()
+                    .map(|x| x.as_f64().map(|x| x as f32))
+                    .collect(),
+                best_class: best[r].iter().map(|x| x.as_u64().unwrap() as u32).collect(),
+            }
+        })
+        .collect()
+}
+
+/// One frame's rows as `gmmdet score` gives them.
+#[derive(Debug)]
+pub struct Expected {
+    pub valid: Vec<bool>,
+    pub accept: Vec<bool>,
+    pub ll: Vec<Option<f32>>,
+    pub best_class: Vec<u32>,
+}
+
+/// One line of `gmmdet tail`.
+pub fn batch(line: &str) -> serde_json::Value {
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"))
+}
+
+/// Asserts that a `gmmdet tail` batch holds `gmmdet score`'s values for its frame: the same
+/// accept, validity and best class, and the log-likelihood to 1e-6 relative (`gmmdet score`
+/// scores all frames as one batch, whose kernel path may round the last bit otherwise than the
+/// scorer's per-frame batches; tests/control.rs compares the same way). Bit equality is checked
+/// against a local subscriber where the test has one.
+pub fn assert_scored(b: &serde_json::Value, want: &Expected) {
+    let frame = b["frame_id"].as_u64().unwrap();
+    let v = b["verdicts"].as_array().unwrap();
+    assert_eq!(v.len(), want.valid.len(), "frame {frame}");
+    for (i, r) in v.iter().enumerate() {
+        const ACCEPT: u64 = gmmdet::verdict::ACCEPT as u64;
+        let flags = r["flags"].as_u64().unwrap();
+        assert_eq!(
+            flags & ACCEPT != 0,
+            want.accept[i],
+            "frame {frame} row {i}: accept"
+        );
+        let ll = r["max_log_likelihood"].as_f64().map(|x| x as f32);
+        assert_eq!(ll.is_some(), want.valid[i], "frame {frame} row {i}: valid");
+        if let (Some(got), Some(want_ll)) = (ll, want.ll[i]) {
+            assert!(
+                (got - want_ll).abs() <= 1e-6 * want_ll.abs().max(1.0),
+                "frame {frame} row {i}: {got} against {want_ll}"
+            );
+            assert_eq!(r["best_class"].as_u64().unwrap() as u32, want.best_class[i]);
+        }
+    }
+}
+
+/// Checks the sequence numbers of `gmmdet tail` batches: increasing, and the subscriber's own
+/// loss count (its last line's) equal to the gaps between them. Returns that count.
+pub fn counted_losses(batches: &[serde_json::Value]) -> u64 {
+    let seq: Vec<u64> = batches
+        .iter()
+        .map(|b| b["sequence"].as_u64().unwrap())
+        .collect();
+    assert!(
+        seq.windows(2).all(|w| w[0] < w[1]),
+        "out of order or repeated: {seq:?}"
+    );
+    let gaps: u64 = seq.windows(2).map(|w| w[1] - w[0] - 1).sum();
+    let lost = batches
+        .last()
+        .map_or(0, |b| b["lost_batches"].as_u64().unwrap());
+    assert_eq!(
+        lost, gaps,
+        "the subscriber's count against the gaps in {seq:?}"
+    );
+    lost
+}
