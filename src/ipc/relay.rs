@@ -10,8 +10,6 @@
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::PortFactory;
-use iceoryx2::service::service_hash::ServiceHash;
 
 use super::qos::{EventService, LogitService, VerdictService};
 use super::{iox, service_name, IpcError, Qos};
@@ -46,7 +44,7 @@ pub fn relay_node(name: &str) -> Result<Node<ipc::Service>, IpcError> {
 
 /// A leg held open: while it lives the leg exists with gmmdet's settings.
 pub struct HeldLeg {
-    service: Held,
+    _service: Held,
     event: EventService,
 }
 
@@ -75,22 +73,13 @@ impl Qos {
             }
         };
         Ok(HeldLeg {
-            service,
+            _service: service,
             event,
         })
     }
 }
 
 impl HeldLeg {
-    /// The iceoryx2 hash of the leg's publish-subscribe service (what a tunnel's bridges are
-    /// keyed by).
-    pub fn service_hash(&self) -> ServiceHash {
-        match &self.service {
-            Held::Logits(s) => *s.service_hash(),
-            Held::Verdicts(s) => *s.service_hash(),
-        }
-    }
-
     /// A listener on the leg's event service, notified after every batch sent on it.
     pub fn listener(&self) -> Result<Listener<ipc::Service>, IpcError> {
         self.event

@@ -45,10 +45,9 @@ pub struct TunnelTotals {
 
 /// A leg this tunnel carries.
 struct Carried {
-    name: String,
     // Declared before `held`: a port is dropped before its service.
     listener: Listener<ipc::Service>,
-    held: HeldLeg,
+    _held: HeldLeg,
 }
 
 /// The tunnel of one service.
@@ -63,6 +62,8 @@ pub struct GmmdetTunnel {
     _legs_node: Node<ipc::Service>,
     wake: Listener<WakeService>,
     link: ZenohLink,
+    /// The carrier's session, asked which peers are connected.
+    session: zenoh::Session,
     discovery: Duration,
     totals: TunnelTotals,
 }
@@ -77,7 +78,7 @@ impl GmmdetTunnel {
         let session = zenoh::open(o.network.zenoh_config()?)
             .wait()
             .map_err(|e| TunnelError::Session(e.to_string()))?;
-        let carrier = ZenohCarrier::open(session).map_err(|e| TunnelError::Link {
+        let carrier = ZenohCarrier::open(session.clone()).map_err(|e| TunnelError::Link {
             what: "creating the Zenoh carrier",
             cause: e.to_string(),
         })?;
@@ -101,6 +102,7 @@ impl GmmdetTunnel {
             _legs_node: legs_node,
             wake,
             link,
+            session,
             discovery: o.discovery,
             totals: TunnelTotals::default(),
         })
@@ -114,6 +116,7 @@ impl GmmdetTunnel {
             wake,
             link,
             _legs_node: _,
+            session,
             discovery,
             totals,
         } = self;
@@ -128,7 +131,7 @@ impl GmmdetTunnel {
             .map(|c| waitset.attach_notification(&c.listener))
             .collect::<Result<Vec<_>, _>>()
             .map_err(link_err("attaching a leg's listener"))?;
-        let mut bridged = vec![false; legs.len()];
+        let mut peers = Vec::new();
         let mut faults = Faults::default();
         let mut next_discovery = Instant::now();
         loop {
@@ -138,7 +141,7 @@ impl GmmdetTunnel {
                     totals.discovery_failures += 1;
                     faults.discovery.seen(now, &e.to_string());
                 }
-                report_bridges(link, legs, &mut bridged);
+                report_peers(session, &mut peers);
                 next_discovery = now + *discovery;
             }
             if let Err(e) = link.propagate() {
@@ -161,19 +164,18 @@ impl GmmdetTunnel {
     }
 }
 
-/// Logs each leg as its bridge opens and closes (a remote peer came or went).
-fn report_bridges(link: &ZenohLink, legs: &[Carried], bridged: &mut [bool]) {
-    for (c, was) in legs.iter().zip(bridged) {
-        let now = link.bridges().contains(&c.held.service_hash());
-        if now != *was {
-            if now {
-                tracing::info!("bridged {}", c.name);
-            } else {
-                tracing::info!("unbridged {}", c.name);
-            }
-            *was = now;
-        }
+/// Logs each peer as it connects and disconnects (its Zenoh id): what an operator looks for
+/// first when verdicts do not arrive.
+fn report_peers(session: &zenoh::Session, known: &mut Vec<zenoh::session::ZenohId>) {
+    let mut now: Vec<_> = session.info().peers_zid().wait().collect();
+    now.sort_unstable();
+    for p in now.iter().filter(|p| !known.contains(p)) {
+        tracing::info!("peer connected: {p}");
     }
+    for p in known.iter().filter(|p| !now.contains(p)) {
+        tracing::info!("peer disconnected: {p}");
+    }
+    *known = now;
 }
 
 /// Consumes a listener's pending notifications, so the next wait sleeps until a new one.
@@ -196,9 +198,8 @@ fn carry(
 ) -> Result<Carried, TunnelError> {
     let held = qos.hold(node, service, leg)?;
     Ok(Carried {
-        name: leg.service_name(service)?.to_string(),
         listener: held.listener()?,
-        held,
+        _held: held,
     })
 }
 

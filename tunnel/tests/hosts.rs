@@ -3,7 +3,10 @@
 
 mod common;
 
-use common::{assert_scored, batch, counted_losses, detector, expected, model, Net, Proc};
+use common::{
+    assert_scored, batch, batches, counted_losses, detector, expected, missing, model, through,
+    Net, Proc, PROBE,
+};
 use rustix::process::Signal;
 
 /// A service name unique to the test (each host has its own domain, so this only helps logs).
@@ -13,46 +16,6 @@ fn service(tag: &str) -> String {
 
 fn listen_on(ip: &str) -> String {
     format!("tcp/{ip}:7447")
-}
-
-/// Detector id of the probe that shows the path open end to end ([`through`]).
-const PROBE: u64 = 99;
-
-/// Publishes probe frames on `host` until every tail has received one: from then on the path
-/// from the scorer to each tail is open (Zenoh learns of a remote subscriber a little after it
-/// is declared, and a batch sent before that reaches no one, as one sent before a local
-/// subscriber exists does).
-fn through(host: &common::Host, service: &str, tails: &mut [&mut Proc]) {
-    let probe = host.gmmdet(&[
-        "synthetic-detector",
-        "--service",
-        service,
-        "--classes",
-        "6",
-        "--detections",
-        "1",
-        "--rate",
-        "20",
-        "--detector-id",
-        &PROBE.to_string(),
-    ]);
-    for t in tails.iter_mut() {
-        t.stdout
-            .recv_timeout(std::time::Duration::from_secs(30))
-            .unwrap_or_else(|_| panic!("no probe batch came through; {}", t.stderr()));
-    }
-    probe.stop();
-    // The probe's last batches are on their way; they are told apart by detector id.
-    std::thread::sleep(std::time::Duration::from_millis(300));
-}
-
-/// Every batch of detector 1 a `gmmdet tail` printed until it stopped on its own, as JSON.
-fn batches(tail: &mut Proc, secs: f64) -> Vec<serde_json::Value> {
-    tail.lines_until_exit(secs)
-        .iter()
-        .map(|l| batch(l))
-        .filter(|b| b["detector_id"] != PROBE)
-        .collect()
 }
 
 #[test]
@@ -68,12 +31,19 @@ fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_scor
     let _serve = a.serve(&model, &s, &[]);
     let _ta = a.tunnel(&["--service", &s, "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
-    tb.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
+    tb.wait_stderr("peer connected", 30.0);
     let mut remote = b.tail(&s, &["--idle", "3"]);
     let mut local = a.tail(&s, &["--idle", "3"]);
     through(a, &s, &mut [&mut remote, &mut local]);
     separate_shared_memory(&net, &[&tb, &remote]);
     nothing_listens(b);
+    // A listens where --listen says, on that one address.
+    let listening = a.run(&["ss", "-H", "-l", "-t", "-u", "-n"]);
+    let sockets: Vec<&str> = listening
+        .lines()
+        .map(|l| l.split_whitespace().nth(4).unwrap())
+        .collect();
+    assert_eq!(sockets, [format!("{}:7447", a.ip)], "{listening}");
     let mut det = detector(a, &s, FRAMES, DETECTIONS, 200.0);
 
     let remote_batches = batches(&mut remote, 60.0);
@@ -107,15 +77,6 @@ fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_scor
         }
         assert!(r["received_ns"].as_u64() >= r["publish_ns"].as_u64());
     }
-}
-
-/// Frame ids of detector 1 below `frames` that no batch holds.
-fn missing(batches: &[serde_json::Value], frames: u64) -> Vec<u64> {
-    let got: std::collections::BTreeSet<u64> = batches
-        .iter()
-        .map(|b| b["frame_id"].as_u64().unwrap())
-        .collect();
-    (0..frames).filter(|f| !got.contains(f)).collect()
 }
 
 fn common_listen(h: &common::Host) -> String {
@@ -166,7 +127,7 @@ fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
     let tc = c.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
     for t in [&tb, &tc] {
-        t.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
+        t.wait_stderr("peer connected", 30.0);
     }
     let mut on_b = b.tail(&s, &["--idle", "3"]);
     let mut on_c = c.tail(&s, &["--idle", "3"]);
@@ -264,7 +225,7 @@ fn a_link_cut_for_two_seconds_loses_only_counted_batches_then_goes_on() {
     let _serve = a.serve(&model, &s, &[]);
     let _ta = a.tunnel(&["--service", &s, "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
-    tb.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
+    tb.wait_stderr("peer connected", 30.0);
     let mut tail = b.tail(&s, &["--idle", "10"]);
     through(a, &s, &mut [&mut tail]);
     let (received, lost) = stream_with(a, &s, dir.path(), &model, &mut tail, || {
@@ -287,7 +248,7 @@ fn tunnels_killed_and_restarted_lose_only_counted_batches() {
     let _serve = a.serve(&model, &s, &[]);
     let ta = a.tunnel(&["--service", &s, "--listen", &listen]);
     let tb = b.tunnel(&["--service", &s, "--connect", &listen]);
-    tb.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
+    tb.wait_stderr("peer connected", 30.0);
     let mut tail = b.tail(&s, &["--idle", "10"]);
     through(a, &s, &mut [&mut tail]);
     let mut restarted = Vec::new();
@@ -300,7 +261,7 @@ fn tunnels_killed_and_restarted_lose_only_counted_batches() {
         tb.signal(Signal::KILL);
         std::thread::sleep(std::time::Duration::from_millis(500));
         let again = b.tunnel(&["--service", &s, "--connect", &listen]);
-        again.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
+        again.wait_stderr("peer connected", 30.0);
         restarted.push(again);
     });
     assert!(
@@ -323,8 +284,8 @@ fn a_scorer_on_another_host_than_its_detector() {
     let ta = a.tunnel(&["--service", &s, "--logits", "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--logits", "--connect", &common_listen(a)]);
     let mut serve = b.serve(&model, &s, &[]);
-    ta.wait_stderr(&format!("bridged {s}/verdicts"), 30.0);
-    tb.wait_stderr(&format!("bridged {s}/logits"), 30.0);
+    ta.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", 30.0);
     let mut tail = a.tail(&s, &["--idle", "3"]);
     through(a, &s, &mut [&mut tail]);
     let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);

@@ -543,3 +543,52 @@ pub fn counted_losses(batches: &[serde_json::Value]) -> u64 {
     );
     lost
 }
+
+/// Detector id of the probe that shows the path open end to end ([`through`]).
+pub const PROBE: u64 = 99;
+
+/// Publishes probe frames on `host` until every tail has received one: from then on the path
+/// from the scorer to each tail is open (Zenoh learns of a remote subscriber a little after it
+/// is declared, and a batch sent before that reaches no one, as one sent before a local
+/// subscriber exists does).
+pub fn through(host: &Host, service: &str, tails: &mut [&mut Proc]) {
+    let probe = host.gmmdet(&[
+        "synthetic-detector",
+        "--service",
+        service,
+        "--classes",
+        "6",
+        "--detections",
+        "1",
+        "--rate",
+        "20",
+        "--detector-id",
+        &PROBE.to_string(),
+    ]);
+    for t in tails.iter_mut() {
+        t.stdout
+            .recv_timeout(std::time::Duration::from_secs(30))
+            .unwrap_or_else(|_| panic!("no probe batch came through; {}", t.stderr()));
+    }
+    probe.stop();
+    // The probe's last batches are on their way; they are told apart by detector id.
+    std::thread::sleep(std::time::Duration::from_millis(300));
+}
+
+/// Every batch of detector 1 a `gmmdet tail` printed until it stopped on its own, as JSON.
+pub fn batches(tail: &mut Proc, secs: f64) -> Vec<serde_json::Value> {
+    tail.lines_until_exit(secs)
+        .iter()
+        .map(|l| batch(l))
+        .filter(|b| b["detector_id"] != PROBE)
+        .collect()
+}
+
+/// Frame ids of detector 1 below `frames` that no batch holds.
+pub fn missing(batches: &[serde_json::Value], frames: u64) -> Vec<u64> {
+    let got: std::collections::BTreeSet<u64> = batches
+        .iter()
+        .map(|b| b["frame_id"].as_u64().unwrap())
+        .collect();
+    (0..frames).filter(|f| !got.contains(f)).collect()
+}
