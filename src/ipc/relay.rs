@@ -48,6 +48,8 @@ pub struct HeldLeg {
     event: EventService,
 }
 
+/// Held for its lifetime only: dropping it closes the service's last port factory here.
+#[allow(dead_code)]
 enum Held {
     Logits(LogitService),
     Verdicts(VerdictService),
