@@ -44,7 +44,7 @@ fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_scor
         .map(|l| l.split_whitespace().nth(4).unwrap())
         .collect();
     assert_eq!(sockets, [format!("{}:7447", a.ip)], "{listening}");
-    let mut det = detector(a, &s, FRAMES, DETECTIONS, 200.0);
+    let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);
 
     let remote_batches = batches(&mut remote, 60.0);
     let local_batches = batches(&mut local, 60.0);
@@ -132,7 +132,7 @@ fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
     let mut on_b = b.tail(&s, &["--idle", "3"]);
     let mut on_c = c.tail(&s, &["--idle", "3"]);
     through(a, &s, &mut [&mut on_b, &mut on_c]);
-    let mut det = detector(a, &s, FRAMES, DETECTIONS, 200.0);
+    let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);
     let want = expected(dir.path(), &model, FRAMES, DETECTIONS);
     for tail in [&mut on_b, &mut on_c] {
         let got = batches(tail, 60.0);

@@ -40,7 +40,12 @@ pub fn gmmdet_bin() -> PathBuf {
 pub struct Net {
     pub hosts: Vec<Host>,
     switch: String,
+    /// One set of hosts at a time per test process: each runs half a dozen processes, and on
+    /// two cores several sets at once would measure the machine's contention, not the tunnel.
+    _turn: std::sync::MutexGuard<'static, ()>,
 }
+
+static TURN: Mutex<()> = Mutex::new(());
 
 /// One host: a network namespace and a runtime directory.
 pub struct Host {
@@ -87,11 +92,14 @@ impl Net {
             std::process::id(),
             NEXT.fetch_add(1, Ordering::SeqCst)
         );
+        // A test that failed holding the turn poisons it; the next one may still go.
+        let turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
         let switch = format!("{tag}-sw");
         ip(&["netns", "add", &switch])?;
         let mut net = Net {
             hosts: Vec::new(),
             switch,
+            _turn: turn,
         };
         ip(&["-n", &net.switch, "link", "add", "br0", "type", "bridge"])?;
         ip(&["-n", &net.switch, "link", "set", "br0", "up"])?;
