@@ -37,7 +37,7 @@ pub struct TunnelOptions {
 /// What a run did, for its last log line.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct TunnelTotals {
-    /// Wake-ups that moved what was pending.
+    /// Rounds of propagation: one per wake-up.
     pub propagations: u64,
     pub discovery_failures: u64,
     pub propagation_failures: u64,
