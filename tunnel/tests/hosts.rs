@@ -18,13 +18,48 @@ fn listen_on(ip: &str) -> String {
     format!("tcp/{ip}:7447")
 }
 
-#[test]
-fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_score() {
-    let Some(net) = Net::new(2) else { return };
-    let (a, b) = (net.host(0), net.host(1));
+/// `n` hosts, a model in a directory of the test's, and the service's name.
+struct Scene {
+    net: Net,
+    dir: tempfile::TempDir,
+    model: std::path::PathBuf,
+    s: String,
+}
+
+fn scene(n: usize, tag: &str) -> Option<Scene> {
+    let net = Net::new(n)?;
     let dir = tempfile::tempdir().unwrap();
     let model = model(dir.path());
-    let s = service("one");
+    Some(Scene {
+        net,
+        dir,
+        model,
+        s: service(tag),
+    })
+}
+
+/// Every frame of `want` in `got`, in order, none lost, each with `gmmdet score`'s values.
+fn every_frame_in_order(got: &[serde_json::Value], want: &[common::Expected]) {
+    let frames = want.len() as u64;
+    assert_eq!(
+        got.len() as u64,
+        frames,
+        "missing {:?}",
+        missing(got, frames)
+    );
+    assert_eq!(counted_losses(got), 0);
+    for (i, bt) in got.iter().enumerate() {
+        assert_eq!(bt["frame_id"].as_u64(), Some(i as u64));
+        assert_scored(bt, &want[i]);
+    }
+}
+
+#[test]
+fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_score() {
+    let Some(Scene { net, dir, model, s }) = scene(2, "one") else {
+        return;
+    };
+    let (a, b) = (net.host(0), net.host(1));
     const FRAMES: u64 = 200;
     const DETECTIONS: usize = 20;
 
@@ -114,11 +149,10 @@ fn nothing_listens(h: &common::Host) {
 
 #[test]
 fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
-    let Some(net) = Net::new(3) else { return };
+    let Some(Scene { net, dir, model, s }) = scene(3, "two") else {
+        return;
+    };
     let (a, b, c) = (net.host(0), net.host(1), net.host(2));
-    let dir = tempfile::tempdir().unwrap();
-    let model = model(dir.path());
-    let s = service("two");
     const FRAMES: u64 = 150;
     const DETECTIONS: usize = 10;
 
@@ -135,18 +169,7 @@ fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
     let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);
     let want = expected(dir.path(), &model, FRAMES, DETECTIONS);
     for tail in [&mut on_b, &mut on_c] {
-        let got = batches(tail, 60.0);
-        assert_eq!(
-            got.len() as u64,
-            FRAMES,
-            "missing {:?}",
-            missing(&got, FRAMES)
-        );
-        assert_eq!(counted_losses(&got), 0);
-        for (i, bt) in got.iter().enumerate() {
-            assert_eq!(bt["frame_id"].as_u64(), Some(i as u64));
-            assert_scored(bt, &want[i]);
-        }
+        every_frame_in_order(&batches(tail, 60.0), &want);
     }
     assert!(det.wait_exit(30.0).success());
 }
@@ -217,11 +240,10 @@ fn stream_with(
 
 #[test]
 fn a_link_cut_for_two_seconds_loses_only_counted_batches_then_goes_on() {
-    let Some(net) = Net::new(2) else { return };
+    let Some(Scene { net, dir, model, s }) = scene(2, "cut") else {
+        return;
+    };
     let (a, b) = (net.host(0), net.host(1));
-    let dir = tempfile::tempdir().unwrap();
-    let model = model(dir.path());
-    let s = service("cut");
     let _serve = a.serve(&model, &s, &[]);
     let _ta = a.tunnel(&["--service", &s, "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
@@ -239,11 +261,10 @@ fn a_link_cut_for_two_seconds_loses_only_counted_batches_then_goes_on() {
 
 #[test]
 fn tunnels_killed_and_restarted_lose_only_counted_batches() {
-    let Some(net) = Net::new(2) else { return };
+    let Some(Scene { net, dir, model, s }) = scene(2, "kill") else {
+        return;
+    };
     let (a, b) = (net.host(0), net.host(1));
-    let dir = tempfile::tempdir().unwrap();
-    let model = model(dir.path());
-    let s = service("kill");
     let listen = common_listen(a);
     let _serve = a.serve(&model, &s, &[]);
     let ta = a.tunnel(&["--service", &s, "--listen", &listen]);
@@ -273,11 +294,10 @@ fn tunnels_killed_and_restarted_lose_only_counted_batches() {
 
 #[test]
 fn a_scorer_on_another_host_than_its_detector() {
-    let Some(net) = Net::new(2) else { return };
+    let Some(Scene { net, dir, model, s }) = scene(2, "logits") else {
+        return;
+    };
     let (a, b) = (net.host(0), net.host(1));
-    let dir = tempfile::tempdir().unwrap();
-    let model = model(dir.path());
-    let s = service("logits");
     const FRAMES: u64 = 150;
     const DETECTIONS: usize = 20;
     // Detector and subscriber on A; the scorer on B.
@@ -291,18 +311,7 @@ fn a_scorer_on_another_host_than_its_detector() {
     let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);
     let got = batches(&mut tail, 60.0);
     assert!(det.wait_exit(30.0).success());
-    assert_eq!(
-        got.len() as u64,
-        FRAMES,
-        "missing {:?}",
-        missing(&got, FRAMES)
-    );
-    assert_eq!(counted_losses(&got), 0);
-    let want = expected(dir.path(), &model, FRAMES, DETECTIONS);
-    for (i, bt) in got.iter().enumerate() {
-        assert_eq!(bt["frame_id"].as_u64(), Some(i as u64));
-        assert_scored(bt, &want[i]);
-    }
+    every_frame_in_order(&got, &expected(dir.path(), &model, FRAMES, DETECTIONS));
     // The scorer on B saw every logit batch: no gap in any detector's frame ids.
     serve.signal(Signal::TERM);
     let out = serve.lines_until_exit(10.0);
