@@ -43,6 +43,13 @@ pub enum TunnelError {
     Session(String),
     #[error("tunnel: {what}: {cause}")]
     Link { what: &'static str, cause: String },
+    #[error("service {service:?} already has a tunnel on this host ({}); one per host and service, or every batch would cross twice (lock {})",
+        pid.map_or("pid unknown".to_string(), |p| format!("pid {p}")), lock.display())]
+    TunnelLive {
+        service: String,
+        pid: Option<u32>,
+        lock: std::path::PathBuf,
+    },
     #[error(transparent)]
     Ipc(#[from] gmmdet::ipc::IpcError),
 }

@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use gmmdet::ipc::relay::{relay_node, HeldLeg, Leg};
-use gmmdet::ipc::{Domain, Qos};
+use gmmdet::ipc::{Domain, IpcError, Qos, ScorerLock};
 use gmmdet::signals::Signals;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -66,6 +66,8 @@ pub struct GmmdetTunnel {
     session: zenoh::Session,
     discovery: Duration,
     totals: TunnelTotals,
+    /// One tunnel per host and service; released last, after every port is gone.
+    _lock: ScorerLock,
 }
 
 /// A failure of one kind is logged when first seen and then once a minute with its count, so a
@@ -75,6 +77,8 @@ const REPEAT_LOG: Duration = Duration::from_secs(60);
 impl GmmdetTunnel {
     /// Opens the Zenoh session, the link on a node of gmmdet's domain, and the legs.
     pub fn open(o: &TunnelOptions) -> Result<Self, TunnelError> {
+        // First, so that a second instance neither listens nor joins the link.
+        let lock = lock(&o.service)?;
         let session = zenoh::open(o.network.zenoh_config()?)
             .wait()
             .map_err(|e| TunnelError::Session(e.to_string()))?;
@@ -105,6 +109,7 @@ impl GmmdetTunnel {
             session,
             discovery: o.discovery,
             totals: TunnelTotals::default(),
+            _lock: lock,
         })
     }
 
@@ -119,6 +124,7 @@ impl GmmdetTunnel {
             session,
             discovery,
             totals,
+            _lock: _,
         } = self;
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
@@ -181,6 +187,19 @@ fn report_peers(session: &zenoh::Session, known: &mut Vec<zenoh::session::ZenohI
 /// Consumes a listener's pending notifications, so the next wait sleeps until a new one.
 fn drain<S: iceoryx2::service::Service>(listener: &Listener<S>) {
     let _ = listener.try_wait(|_| {});
+}
+
+/// The host's tunnel lock of `service`: the scorer's lock mechanism (`ScorerLock`, an flock
+/// in the domain's root) under a name of its own, `NAME/tunnel`, so it never meets the scorer's.
+fn lock(service: &str) -> Result<ScorerLock, TunnelError> {
+    ScorerLock::acquire(&format!("{service}/tunnel")).map_err(|e| match e {
+        IpcError::ScorerLive { pid, lock, .. } => TunnelError::TunnelLive {
+            service: service.to_string(),
+            pid,
+            lock,
+        },
+        other => other.into(),
+    })
 }
 
 fn leg_names(service: &str, legs: &[Leg]) -> Result<Vec<ServiceName>, TunnelError> {

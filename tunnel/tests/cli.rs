@@ -114,3 +114,53 @@ fn sigterm_and_sigint_stop_it_cleanly_and_sighup_does_not() {
         assert!(err.contains("ready:") && err.contains("stopped:"), "{err}");
     }
 }
+
+#[test]
+fn a_second_tunnel_of_a_service_on_one_host_is_refused_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let start = || {
+        Command::new(common::tunnel_bin())
+            .args(["--service", "twice"])
+            .env("XDG_RUNTIME_DIR", dir.path())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let first = start();
+    let pid = first.id();
+    std::thread::sleep(Duration::from_millis(1500));
+    let second = start().wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!("already has a tunnel on this host (pid {pid})")),
+        "{err}"
+    );
+    // Another service on the same host is not refused, and once the first stops its lock is free.
+    let other = Command::new(common::tunnel_bin())
+        .args(["--service", "other"])
+        .env("XDG_RUNTIME_DIR", dir.path())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    for c in [first, other] {
+        let p = rustix::process::Pid::from_child(&c);
+        std::thread::sleep(Duration::from_millis(500));
+        rustix::process::kill_process(p, Signal::TERM).unwrap();
+        let out = c.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let mut again = start();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        again.try_wait().unwrap().is_none(),
+        "refused after the first stopped"
+    );
+    let p = rustix::process::Pid::from_child(&again);
+    rustix::process::kill_process(p, Signal::TERM).unwrap();
+    assert!(again.wait().unwrap().success());
+}
