@@ -351,6 +351,10 @@ fn a_closed_stdout_does_not_lose_the_totals() {
     out.read_line(&mut first).unwrap();
     assert!(first.starts_with("ready:"), "{first}");
     drop(out); // `serve | head -1`
+    // Another test thread forking at this moment holds a copy of the read end until its child
+    // execs (pipes are close-on-exec, not close-on-fork); a write then still succeeds. Such copies
+    // last well under a millisecond: after this pause the pipe is closed for certain.
+    std::thread::sleep(Duration::from_millis(300));
     signal(&child, Signal::TERM);
     let done = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&done.stderr);
