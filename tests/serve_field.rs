@@ -350,10 +350,10 @@ fn a_closed_stdout_does_not_lose_the_totals() {
     let mut first = String::new();
     out.read_line(&mut first).unwrap();
     assert!(first.starts_with("ready:"), "{first}");
-    drop(out); // `serve | head -1`
-    // Another test thread forking at this moment holds a copy of the read end until its child
-    // execs (pipes are close-on-exec, not close-on-fork); a write then still succeeds. Such copies
-    // last well under a millisecond: after this pause the pipe is closed for certain.
+    // `serve | head -1`. Another test thread forking at this moment holds a copy of the read end
+    // until its child execs (pipes are close-on-exec, not close-on-fork), and a write then still
+    // succeeds. Such copies last well under a millisecond: after the pause the pipe is closed.
+    drop(out);
     std::thread::sleep(Duration::from_millis(300));
     signal(&child, Signal::TERM);
     let done = child.wait_with_output().unwrap();
