@@ -304,6 +304,90 @@ def test_torchvision_fastrcnn_drop_in_restores_on_error():
     assert roi_heads.fastrcnn_loss is original
 
 
+def _small_fcos(num_classes):
+    from torch import nn
+    from torchvision.models.detection import FCOS
+    from torchvision.models.detection.anchor_utils import AnchorGenerator
+
+    backbone = nn.Sequential(nn.Conv2d(3, 32, 3, 4, 1), nn.ReLU(), nn.Conv2d(32, 32, 3, 2, 1))
+    backbone.out_channels = 32
+    return FCOS(
+        backbone, num_classes, min_size=96, max_size=96, anchor_generator=AnchorGenerator(((8,),), ((1.0,),))
+    ).train()
+
+
+FCOS_TARGETS = [
+    {"boxes": torch.tensor([[10.0, 10, 50, 60], [40, 30, 90, 90]]), "labels": torch.tensor([1, 3])},
+    {"boxes": torch.tensor([[20.0, 20, 70, 80]]), "labels": torch.tensor([2])},
+]
+
+
+@pytest.mark.parametrize("background_index", [0, None])
+def test_torchvision_fcos_drop_in(background_index):
+    from torchvision.models.detection.fcos import FCOSHead
+
+    from gmmdet.torchvision_loss import fcos_anchor_loss
+
+    torch.manual_seed(0)
+    num_classes = 4
+    model = _small_fcos(num_classes)
+    images = [torch.rand(3, 96, 96), torch.rand(3, 96, 96)]
+    targets = FCOS_TARGETS if background_index == 0 else [{**t, "labels": t["labels"] - 1} for t in FCOS_TARGETS]
+    seen = {}
+    original = FCOSHead.compute_loss
+
+    def spy(head, targets, head_outputs, anchors, matched_idxs):
+        seen["logits"] = head_outputs["cls_logits"].detach().double()
+        seen["matched"] = [m.clone() for m in matched_idxs]
+        return original(head, targets, head_outputs, anchors, matched_idxs)
+
+    FCOSHead.compute_loss = spy
+    try:
+        plain = model(images, targets)
+        with fcos_anchor_loss(lam=0.1, background_index=background_index):
+            assert FCOSHead.compute_loss is not spy
+            anchored = model(images, targets)
+    finally:
+        FCOSHead.compute_loss = original
+    # Independently: the foreground locations' rows, the background column left out.
+    rows, labels = [], []
+    for logits, t, m in zip(seen["logits"].numpy(), targets, seen["matched"], strict=True):
+        fg = (m >= 0).numpy()
+        rows.append(logits[fg])
+        labels.append(t["labels"].numpy()[m.numpy()[fg]])
+    x, y = np.concatenate(rows), np.concatenate(labels)
+    assert len(y) > 0
+    if background_index == 0:
+        x, y = x[:, 1:], y - 1
+    d, _ = np_anchor_dist(x, y)
+    want = plain["classification"].item() + 0.1 * d.mean()
+    assert anchored["classification"].item() == pytest.approx(want, rel=1e-5)
+    for k in ("bbox_regression", "bbox_ctrness"):
+        assert anchored[k].item() == pytest.approx(plain[k].item(), rel=1e-6)
+    anchored["classification"].backward()  # trains
+
+
+def test_torchvision_fcos_drop_in_restores_on_error_and_needs_no_foreground():
+    from torchvision.models.detection.fcos import FCOSHead
+
+    from gmmdet.torchvision_loss import fcos_anchor_loss
+
+    original = FCOSHead.compute_loss
+    with pytest.raises(RuntimeError):
+        with fcos_anchor_loss():
+            assert FCOSHead.compute_loss is not original
+            raise RuntimeError("boom")
+    assert FCOSHead.compute_loss is original
+    # Images without objects: no foreground location, the anchor term is 0, the loss finite.
+    torch.manual_seed(0)
+    model = _small_fcos(4)
+    empty = [{"boxes": torch.zeros((0, 4)), "labels": torch.zeros((0,), dtype=torch.int64)}]
+    with fcos_anchor_loss():
+        losses = model([torch.rand(3, 96, 96)], empty)
+    assert torch.isfinite(losses["classification"])
+    losses["classification"].backward()
+
+
 # ---- mmdetection's registry ----
 
 

@@ -1,0 +1,97 @@
+"""The open-set scene benchmark's mini version, end to end (bench/openset_scenes.py --mini).
+
+Tiny scenes and a short training: the figures mean little, so the bounds are loose; what is
+checked is that the whole chain runs (scenes, `gmmdet dataset split`, two detectors trained with
+and without the Anchor loss, export, `associate`, `fit`, `calibrate`, `eval`, a real `gmmdet
+serve`) and that its results are complete and sane, with the served verdicts equal to `gmmdet
+score`'s.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DETECTORS = ("faster_rcnn", "faster_rcnn+anchor", "fcos", "fcos+anchor")
+sys.path.insert(0, str(ROOT / "bench/openset"))
+import scenes  # noqa: E402
+
+
+def test_scenes_are_a_function_of_their_seed_and_pools_never_share_a_scan():
+    train_pool, test_pool = scenes.digit_pools(seed=3)
+    assert len(train_pool.labels) + len(test_pool.labels) == 1797
+    # No scan of one pool in the other (scans are 8x8 in 17 grey levels: compared whole).
+    assert not {s.tobytes() for s in train_pool.scans} & {s.tobytes() for s in test_pool.scans}
+    assert set(test_pool.labels) == set(range(10))
+    spec = scenes.Spec(images=6, size=64, min_side=12, max_side=24)
+    a, objs_a = scenes.make_scenes(spec, train_pool, seed=7)
+    b, objs_b = scenes.make_scenes(spec, train_pool, seed=7)
+    c, _ = scenes.make_scenes(spec, train_pool, seed=8)
+    assert a.tobytes() == b.tobytes() and objs_a == objs_b
+    assert a.tobytes() != c.tobytes()
+    for objs in objs_a:
+        assert 1 <= len(objs) <= spec.max_digits
+        for o in objs:
+            x, y, w, h = o["bbox"]
+            assert 0 <= x and 0 <= y and x + w <= 64 and y + h <= 64 and w > 0 and h > 0
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory, gmmdet_bin_path):
+    out, work = tmp_path_factory.mktemp("results"), tmp_path_factory.mktemp("work")
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(out), "--work", str(work),
+         "--gmmdet", gmmdet_bin_path],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-4000:]
+    print(p.stdout)
+    return out, json.loads((out / "openset_scenes.json").read_text())
+
+
+def test_every_detector_goes_through_the_whole_chain(mini):
+    _, s = mini
+    assert list(s["table1"]) == list(DETECTORS)
+    run = s["runs"][0]
+    assert run["split"]["kept_images"] < run["split"]["images"]  # scenes with unknown digits dropped
+    for name in DETECTORS:
+        d = run["detectors"][name]
+        assert d["detections"]["train"] > 0 and d["detections"]["test"] > 0
+        assert d["loss_curve"][-1] < d["loss_curve"][0], f"{name} did not learn: {d['loss_curve']}"
+
+
+def test_table_one_and_three_are_complete_and_within_bounds(mini):
+    _, s = mini
+    for name in DETECTORS:
+        rows = s["table1"][name]
+        assert set(rows) == {"gmm", "score", "entropy", "simple", "energy", "max-logit"}
+        for m, r in rows.items():
+            assert 0.0 <= r["auroc"]["mean"] <= 1.0, (name, m)
+            for osr in ("0.05", "0.1", "0.2"):
+                assert 0.0 <= r[f"tpr_at_{osr}"]["mean"] <= 1.0, (name, m, osr)
+            assert r["positives"]["mean"] > 0 and r["negatives"]["mean"] > 0, (name, m)
+        for k, v in s["table3"][name].items():
+            assert 0.0 <= v["mean"] <= 1.0, (name, k)
+        assert s["table3"][name]["closed_set"]["mean"] > 0.0, f"{name} detects nothing"
+
+
+def test_served_verdicts_equal_the_offline_scores(mini):
+    _, s = mini
+    for name in DETECTORS:
+        r = s["serve"][name]
+        assert r["frames"] == s["config"]["test"]
+        assert r["lost"] == 0 and r["verdicts_differ"] == 0
+        assert r["max_rel_diff"] < 1e-5
+
+
+def test_results_and_figures_are_written(mini):
+    out, _ = mini
+    md = (out / "openset_scenes.md").read_text()
+    assert "Table I" in md and "Table III" in md and "fused" in md
+    for name in DETECTORS:
+        for png in ("roc.png", "accepted.png"):
+            f = out / "openset_scenes" / f"{name.replace('+', '_')}_{png}"
+            assert f.stat().st_size > 1000 and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
