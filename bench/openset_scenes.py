@@ -109,7 +109,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--out", default=None, help="results directory (default bench/results; mini: target/openset-mini)")
     p.add_argument("--work", default=None, help="scratch directory (default target/openset[-mini])")
     p.add_argument("--gmmdet", default=str(ROOT / "target/release/gmmdet"), help="the gmmdet binary")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads")
     p.add_argument("--render", metavar="JSON", help="only rewrite the markdown beside a results JSON from it")
     a = p.parse_args()
     suffix = "-mini" if a.mini else ""
@@ -129,6 +129,16 @@ def seed_list(text: str) -> list[int]:
     if any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"{text!r}: seeds must be distinct and at least 0")
     return seeds
+
+
+def positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not an integer") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
+    return n
 
 
 # ---- one seed ----

@@ -39,6 +39,24 @@ def test_scenes_are_a_function_of_their_seed_and_pools_never_share_a_scan():
             assert 0 <= x and 0 <= y and x + w <= 64 and y + h <= 64 and w > 0 and h > 0
 
 
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--seeds", "1,1"], "seeds must be distinct"),
+        (["--seeds", "a"], "not a comma-separated list of integers"),
+        (["--threads", "0"], "must be at least 1"),
+        (["--gmmdet", "/nonexistent/gmmdet"], "not an executable"),
+    ],
+)
+def test_a_bad_flag_is_named_and_nothing_runs(flags, message, tmp_path):
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(tmp_path), *flags],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.fixture(scope="module")
 def mini(tmp_path_factory, gmmdet_bin_path):
     out, work = tmp_path_factory.mktemp("results"), tmp_path_factory.mktemp("work")
