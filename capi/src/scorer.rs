@@ -6,7 +6,7 @@ use std::cell::UnsafeCell;
 use std::ffi::c_char;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
-use gmmdet::ipc::batch::head_code;
+use gmmdet::ipc::schema::head_code;
 use gmmdet::{Model, Scorer, Verdict};
 
 use crate::args::{self, span};

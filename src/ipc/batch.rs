@@ -7,7 +7,7 @@
 
 use super::schema::*;
 use crate::kernel::{KernelError, CHUNK};
-use crate::model::{Head, Model};
+use crate::model::Model;
 use crate::scorer::Scorer;
 
 /// Batch flags under which the detections are not scored.
@@ -15,14 +15,6 @@ const UNSCORED: u32 =
     BATCH_DIM_MISMATCH | BATCH_HEAD_MISMATCH | BATCH_MALFORMED | BATCH_VERSION_MISMATCH;
 /// Batch flags under which the header cannot be trusted for a detection count: no records.
 const NO_RECORDS: u32 = BATCH_MALFORMED | BATCH_VERSION_MISMATCH;
-
-/// The wire code of a head ([`HEAD_SOFTMAX`] or [`HEAD_SIGMOID`]) in `LogitBatchHeader::head`.
-pub fn head_code(head: Head) -> u32 {
-    match head {
-        Head::Softmax => HEAD_SOFTMAX,
-        Head::Sigmoid => HEAD_SIGMOID,
-    }
-}
 
 /// What a logit batch's header allows: its flags and the shape of the verdict payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -10,7 +10,6 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
-use super::batch::head_code;
 use super::detectors::DetectorTable;
 use super::qos::{EventService, LogitService, VerdictService};
 use super::schema::*;

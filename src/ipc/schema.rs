@@ -12,6 +12,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+use crate::model::Head;
+
 pub use crate::verdict::{Verdict, ACCEPT, CLASS_DISAGREES, DIM_MISMATCH, INVALID_INPUT};
 
 /// Bumped on any change of layout or meaning; a reader refuses other versions.
@@ -21,6 +23,14 @@ pub const SCHEMA_VERSION: u32 = 1;
 pub const HEAD_SOFTMAX: u32 = 0;
 /// `LogitBatchHeader::head`: sigmoid head (D = N).
 pub const HEAD_SIGMOID: u32 = 1;
+
+/// The wire code of a head ([`HEAD_SOFTMAX`] or [`HEAD_SIGMOID`]) in `LogitBatchHeader::head`.
+pub fn head_code(head: Head) -> u32 {
+    match head {
+        Head::Softmax => HEAD_SOFTMAX,
+        Head::Sigmoid => HEAD_SIGMOID,
+    }
+}
 
 /// Batch flag: logit dimension differs from the model's; every record has [`DIM_MISMATCH`].
 pub const BATCH_DIM_MISMATCH: u32 = 1 << 0;

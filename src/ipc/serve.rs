@@ -266,14 +266,33 @@ impl Server {
     }
 
     fn run_event(&mut self, listener: &Listener<ipc::Service>) -> Result<(), IpcError> {
+        let sleep = self.opts.report_every.min(SIGNAL_POLL);
+        self.run_waitset(listener, |_| sleep)
+    }
+
+    /// Event mode that, for a detector at a steady rate, is awake and spinning when its next
+    /// batch arrives: sleep, in the WaitSet, until a little before the batch is due; then warm
+    /// the kernel and spin until it comes or the grace time passes.
+    fn run_adaptive(&mut self, listener: &Listener<ipc::Service>) -> Result<(), IpcError> {
+        let longest = self.opts.report_every.min(SIGNAL_POLL);
+        self.run_waitset(listener, |s| s.adaptive_sleep(longest))
+    }
+
+    /// The WaitSet loop of both sleeping modes: sleep for what `next_sleep` says (at most
+    /// until the next logit event), then score what is queued, until a stop.
+    fn run_waitset(
+        &mut self,
+        listener: &Listener<ipc::Service>,
+        mut next_sleep: impl FnMut(&mut Self) -> Duration,
+    ) -> Result<(), IpcError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
             .map_err(iox("creating the WaitSet"))?;
         let _guard = waitset
             .attach_notification(listener)
             .map_err(iox("attaching the listener"))?;
-        let sleep = self.opts.report_every.min(SIGNAL_POLL);
         loop {
+            let sleep = next_sleep(self);
             // An Interrupt result is any signal iceoryx2 saw; only our flags say which.
             let r = waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, sleep)
@@ -289,37 +308,16 @@ impl Server {
         }
     }
 
-    /// Event mode that, for a detector at a steady rate, is awake and spinning when its next
-    /// batch arrives: sleep, in the WaitSet, until a little before the batch is due; then warm
-    /// the kernel and spin until it comes or the grace time passes.
-    fn run_adaptive(&mut self, listener: &Listener<ipc::Service>) -> Result<(), IpcError> {
-        let waitset = WaitSetBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(iox("creating the WaitSet"))?;
-        let _guard = waitset
-            .attach_notification(listener)
-            .map_err(iox("attaching the listener"))?;
-        let longest = self.opts.report_every.min(SIGNAL_POLL);
-        loop {
-            let sleep = match self.pacing.plan(monotonic_ns(), longest) {
-                Wake::SpinUntil(give_up_ns) => {
-                    self.spin_for_batch(give_up_ns);
-                    Duration::ZERO // a look at the WaitSet: the batch's event, and signals
-                }
-                Wake::Sleep(d) => d,
-                Wake::OnEvent => longest,
-            };
-            // An Interrupt result is any signal iceoryx2 saw; only our flags say which.
-            let r = waitset
-                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, sleep)
-                .map_err(iox("waiting"))?;
-            // As in run_event: the events first, so no batch sent before the drain waits.
-            let _ = listener.try_wait(|_| {});
-            self.process_pending();
-            self.between_batches();
-            if self.signals.stop_requested() || matches!(r, WaitSetRunResult::TerminationRequest) {
-                return Ok(());
+    /// How long adaptive mode sleeps next: not at all when a batch is due (after spinning for
+    /// it), until a little before it is due, or until the next event when no period is steady.
+    fn adaptive_sleep(&mut self, longest: Duration) -> Duration {
+        match self.pacing.plan(monotonic_ns(), longest) {
+            Wake::SpinUntil(give_up_ns) => {
+                self.spin_for_batch(give_up_ns);
+                Duration::ZERO // a look at the WaitSet: the batch's event, and signals
             }
+            Wake::Sleep(d) => d,
+            Wake::OnEvent => longest,
         }
     }
 
