@@ -291,17 +291,23 @@ def test_torchvision_fastrcnn_drop_in():
     anchored["loss_classifier"].backward()  # trains
 
 
-def test_torchvision_fastrcnn_drop_in_restores_on_error():
+@pytest.mark.parametrize("drop_in", ["fastrcnn", "fcos"])
+def test_torchvision_drop_in_restores_on_error(drop_in):
     from torchvision.models.detection import roi_heads
+    from torchvision.models.detection.fcos import FCOSHead
 
-    from gmmdet.torchvision_loss import fastrcnn_anchor_loss
+    from gmmdet.torchvision_loss import fastrcnn_anchor_loss, fcos_anchor_loss
 
-    original = roi_heads.fastrcnn_loss
+    owner, name, swap = {
+        "fastrcnn": (roi_heads, "fastrcnn_loss", fastrcnn_anchor_loss),
+        "fcos": (FCOSHead, "compute_loss", fcos_anchor_loss),
+    }[drop_in]
+    original = getattr(owner, name)
     with pytest.raises(RuntimeError):
-        with fastrcnn_anchor_loss():
-            assert roi_heads.fastrcnn_loss is not original
+        with swap():
+            assert getattr(owner, name) is not original
             raise RuntimeError("boom")
-    assert roi_heads.fastrcnn_loss is original
+    assert getattr(owner, name) is original
 
 
 def _small_fcos(num_classes):
@@ -367,17 +373,9 @@ def test_torchvision_fcos_drop_in(background_index):
     anchored["classification"].backward()  # trains
 
 
-def test_torchvision_fcos_drop_in_restores_on_error_and_needs_no_foreground():
-    from torchvision.models.detection.fcos import FCOSHead
-
+def test_torchvision_fcos_drop_in_needs_no_foreground():
     from gmmdet.torchvision_loss import fcos_anchor_loss
 
-    original = FCOSHead.compute_loss
-    with pytest.raises(RuntimeError):
-        with fcos_anchor_loss():
-            assert FCOSHead.compute_loss is not original
-            raise RuntimeError("boom")
-    assert FCOSHead.compute_loss is original
     # Images without objects: no foreground location, the anchor term is 0, the loss finite.
     torch.manual_seed(0)
     model = _small_fcos(4)
