@@ -84,9 +84,7 @@ CONFIGS = {
 def main() -> int:
     a = parse_args()
     if a.render:
-        summary = json.loads(Path(a.render).read_text())
-        atomic_write(Path(a.render).with_suffix(".md"), render_markdown(summary))
-        return 0
+        return render_only(Path(a.render))
     configure_logging()
     torch.set_num_threads(a.threads)
     torch.use_deterministic_algorithms(True)
@@ -94,8 +92,12 @@ def main() -> int:
     work = Path(a.work)
     runs = []
     started = time.perf_counter()
-    for seed in a.seeds:
-        runs.append(run_seed(cfg, seed, work / f"seed{seed}", a.gmmdet))
+    try:
+        for seed in a.seeds:
+            runs.append(run_seed(cfg, seed, work / f"seed{seed}", a.gmmdet))
+    except RuntimeError as e:  # a gmmdet command failed: its command line and stderr
+        print(f"openset_scenes.py: {e}", file=sys.stderr)
+        return 1
     summary = summarise(cfg, a, runs, time.perf_counter() - started)
     write_results(summary, Path(a.out), work / f"seed{a.seeds[0]}")
     print(render_markdown(summary))
@@ -116,9 +118,23 @@ def parse_args() -> argparse.Namespace:
     a.seeds = a.seeds or ([0] if a.mini else [0, 1, 2])
     a.out = a.out or str(ROOT / ("target/openset-mini" if a.mini else "bench/results"))
     a.work = a.work or str(ROOT / f"target/openset{suffix}")
-    if not os.access(a.gmmdet, os.X_OK):
+    if not a.render and not os.access(a.gmmdet, os.X_OK):
         p.error(f"--gmmdet {a.gmmdet}: not an executable (cargo build --release)")
     return a
+
+
+def render_only(path: Path) -> int:
+    """Rewrites the markdown beside a results JSON (PATH.md for PATH.json) from it."""
+    if path.suffix != ".json":
+        print(f"openset_scenes.py: --render {path}: not a .json (the markdown is written beside it)", file=sys.stderr)
+        return 2
+    try:
+        text = render_markdown(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"openset_scenes.py: --render {path}: not a results JSON of this benchmark ({e!r})", file=sys.stderr)
+        return 2
+    atomic_write(path.with_suffix(".md"), text)
+    return 0
 
 
 def seed_list(text: str) -> list[int]:

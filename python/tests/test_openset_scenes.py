@@ -17,6 +17,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 DETECTORS = ("faster_rcnn", "faster_rcnn+anchor", "fcos", "fcos+anchor")
 sys.path.insert(0, str(ROOT / "bench/openset"))
+sys.path.insert(0, str(ROOT / "bench"))
+import openset_scenes  # noqa: E402
 import scenes  # noqa: E402
 
 
@@ -48,13 +50,33 @@ def test_scenes_are_a_function_of_their_seed_and_pools_never_share_a_scan():
         (["--gmmdet", "/nonexistent/gmmdet"], "not an executable"),
     ],
 )
-def test_a_bad_flag_is_named_and_nothing_runs(flags, message, tmp_path):
-    p = subprocess.run(
-        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(tmp_path), *flags],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+def test_a_bad_flag_is_named_and_nothing_runs(flags, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["openset_scenes.py", "--mini", "--out", str(tmp_path), *flags])
+    with pytest.raises(SystemExit) as raised:
+        openset_scenes.main()
+    assert raised.value.code == 2 and message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("results.md", "# mine", "not a .json"),
+        ("results.json", "{not json", "not a results JSON"),
+        ("results.json", '{"config": {}}', "not a results JSON"),
+        ("missing.json", None, "not a results JSON"),
+    ],
+)
+def test_render_refuses_what_is_not_its_json_and_never_writes_over_an_input(
+    name, text, message, tmp_path, monkeypatch, capsys
+):
+    f = tmp_path / name
+    if text is not None:
+        f.write_text(text)
+    monkeypatch.setattr(sys, "argv", ["openset_scenes.py", "--render", str(f)])
+    assert openset_scenes.main() == 2 and message in capsys.readouterr().err
+    assert (f.read_text() if text is not None else None) == text
+    assert sorted(x.name for x in tmp_path.iterdir()) == ([name] if text is not None else [])
 
 
 @pytest.fixture(scope="module")
