@@ -58,6 +58,16 @@ def test_a_bad_flag_is_named_and_nothing_runs(flags, message, tmp_path, monkeypa
     assert not any(tmp_path.iterdir())
 
 
+def test_a_failing_gmmdet_command_is_reported_and_no_results_are_written(tmp_path, monkeypatch, capsys):
+    out, work = tmp_path / "out", tmp_path / "work"
+    argv = ["openset_scenes.py", "--mini", "--out", str(out), "--work", str(work), "--gmmdet", "/bin/false"]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert openset_scenes.main() == 1
+    err = capsys.readouterr().err
+    assert "/bin/false dataset split" in err and "exit 1" in err, err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     ("name", "text", "message"),
     [
