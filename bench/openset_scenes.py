@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
@@ -95,11 +96,11 @@ def main() -> int:
     try:
         for seed in a.seeds:
             runs.append(run_seed(cfg, seed, work / f"seed{seed}", a.gmmdet))
-    except RuntimeError as e:  # a gmmdet command failed: its command line and stderr
+        summary = summarise(cfg, a, runs, time.perf_counter() - started)
+        write_results(summary, Path(a.out), work / f"seed{a.seeds[0]}")
+    except (RuntimeError, OSError) as e:  # a gmmdet command failed (its command line and stderr), or a file
         print(f"openset_scenes.py: {e}", file=sys.stderr)
         return 1
-    summary = summarise(cfg, a, runs, time.perf_counter() - started)
-    write_results(summary, Path(a.out), work / f"seed{a.seeds[0]}")
     print(render_markdown(summary))
     return 0
 
@@ -130,7 +131,7 @@ def render_only(path: Path) -> int:
         return 2
     try:
         text = render_markdown(json.loads(path.read_text()))
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
         print(f"openset_scenes.py: --render {path}: not a results JSON of this benchmark ({e!r})", file=sys.stderr)
         return 2
     atomic_write(path.with_suffix(".md"), text)
@@ -176,11 +177,12 @@ def make_data(cfg: Config, seed: int, d: Path, gmmdet: str) -> dict:
     """Trainval and test scenes from disjoint handwriting, and the paper's split of trainval into
     train and val (images with an unknown digit dropped) by `gmmdet dataset split`."""
     pool_tv, pool_test = scenes.digit_pools(seed=seed)
-    spec = scenes.Spec(images=cfg.trainval, size=cfg.size, min_side=cfg.min_side, max_side=cfg.max_side)
-    tv_images, tv_objects = scenes.make_scenes(spec, pool_tv, seed=1000 + seed)
-    test_images, test_objects = scenes.make_scenes(
-        scenes.Spec(**{**asdict(spec), "images": cfg.test}), pool_test, seed=2000 + seed
+    spec = scenes.Spec(
+        images=cfg.trainval, size=cfg.size, min_side=cfg.min_side, max_side=cfg.max_side, fragment_digits=KNOWN
     )
+    tv_images, tv_objects = scenes.make_scenes(spec, pool_tv, seed=1000 + seed)
+    test_spec = scenes.Spec(**{**asdict(spec), "images": cfg.test, "fragment_digits": 10})
+    test_images, test_objects = scenes.make_scenes(test_spec, pool_test, seed=2000 + seed)
     tv_json = scenes.write_set(tv_images, tv_objects, str(d), "trainval")
     test_json = scenes.write_set(test_images, test_objects, str(d), "test")
     split = run(
@@ -212,6 +214,7 @@ def run_detector(cfg: Config, data: dict, kind: str, anchor: bool, seed: int, d:
         "--components", cfg.components, "--conf-thresh", str(cfg.conf_thresh), "--seed", str(seed),
         "--out", str(gmm),
     )  # fmt: skip
+    fitted = fit_summary(json.loads(run(gmmdet, "inspect", "--json", str(gmm))))
     calibration = run(gmmdet, "calibrate", "--model", str(gmm), "--val", assoc["val"], "--target-osr", "0.2")
     report = d / "eval.json"
     run(
@@ -222,10 +225,22 @@ def run_detector(cfg: Config, data: dict, kind: str, anchor: bool, seed: int, d:
         "train_seconds": train_s,
         "loss_curve": losses,
         "detections": {k: v["count"] for k, v in sets.items()},
+        "fit": fitted,
         "calibration": calibration.strip().splitlines()[-1],
         "eval": json.loads(report.read_text()),
         "fused": fused_score(gmmdet, gmm, assoc, d),
         "serve": stream_through_serve(gmmdet, gmm, det, data["test_images"], d),
+    }
+
+
+def fit_summary(meta: dict) -> dict:
+    """What `fit` chose and fitted on, from the model's metadata: k, and per class the correct
+    training detections and those the GMM was fitted on (theta_iou and theta_conf passed)."""
+    classes = meta["classes"]
+    return {
+        "k": meta.get("components"),
+        "n_correct": [c.get("n_correct") for c in classes],
+        "n_fit": [c.get("n_fit") for c in classes],
     }
 
 
@@ -318,13 +333,33 @@ def stream_through_serve(gmmdet: str, gmm: Path, det: LogitDetector, images: np.
         text=True,
     )
     try:
-        ready = serve.stdout.readline()
-        if not ready.startswith("ready:"):
-            raise RuntimeError(f"gmmdet serve did not start: {ready}{serve.stderr.read()}")
-        return compare_verdicts(gmmdet, gmm, det, images, service, d)
+        wait_ready(serve, timeout=60)
+        result = compare_verdicts(gmmdet, gmm, det, images, service, d)
     finally:
+        code = stop(serve)
+    if code != 0:
+        raise RuntimeError(f"gmmdet serve exited {code} after the stream:\n{serve.stderr.read()}")
+    return result
+
+
+def wait_ready(serve: subprocess.Popen, timeout: float) -> None:
+    """Until serve prints its "ready:" line; an error if it exits or is silent for `timeout`."""
+    readable, _, _ = select.select([serve.stdout], [], [], timeout)
+    ready = serve.stdout.readline() if readable else ""
+    if not ready.startswith("ready:"):
+        raise RuntimeError(f"gmmdet serve did not start within {timeout:.0f} s: {ready!r}")
+
+
+def stop(serve: subprocess.Popen) -> int:
+    """SIGTERM, as a supervisor stops it; SIGKILL if it has not exited 30 s later. Its exit code."""
+    if serve.poll() is None:
         serve.send_signal(signal.SIGTERM)
-        serve.wait(timeout=30)
+    try:
+        return serve.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        serve.kill()
+        serve.wait()
+        return -signal.SIGKILL
 
 
 def compare_verdicts(gmmdet: str, gmm: Path, det: LogitDetector, images: np.ndarray, service: str, d: Path) -> dict:
@@ -342,8 +377,8 @@ def compare_verdicts(gmmdet: str, gmm: Path, det: LogitDetector, images: np.ndar
     got_ll, got_accept, batches = [], [], 0
     for frame_id, f in enumerate(frames):
         pub.publish_frame(frame_id, f)
-        batch = None
-        while batch is None and time.monotonic() < deadline + 30:
+        batch, deadline = None, time.monotonic() + 30
+        while batch is None and time.monotonic() < deadline:
             batch = sub.wait(0.1)
         if batch is None:
             raise RuntimeError(f"no verdict for frame {frame_id}")
@@ -424,6 +459,30 @@ def machine() -> str:
     return f"unknown CPU, {os.cpu_count()} CPUs"
 
 
+def fit_lines(s: dict) -> list[str]:
+    """Per detector and seed: the k `fit` chose, the detections each class GMM was fitted on
+    (fewest..most over the classes), and the detections exported per test scene."""
+    lines = [
+        "",
+        "## What the GMMs were fitted on",
+        "",
+        "| detector | seed | k | fitted per class (fewest..most) | correct per class (fewest..most) | "
+        "test detections per scene |",
+        "|---|---|---|---|---|---|",
+    ]
+    per_scene = s["config"]["test"]
+    for det in s["table1"]:
+        for run in s["runs"]:
+            d = run["detectors"][det]
+            f = d["fit"]
+            fitted, correct = [n or 0 for n in f["n_fit"]], [n or 0 for n in f["n_correct"]]
+            lines.append(
+                f"| {det} | {run['seed']} | {f['k']} | {min(fitted)}..{max(fitted)} | {min(correct)}..{max(correct)} "
+                f"| {d['detections']['test'] / per_scene:.1f} |"
+            )
+    return lines
+
+
 def render_markdown(s: dict) -> str:
     c = s["config"]
     pm = (
@@ -468,6 +527,7 @@ def render_markdown(s: dict) -> str:
             f"| {det} | {pm(r['closed_set'])} | {pm(r['open_set'])} | {pm(r['open_set_after_rejection'])} "
             f"| {secs:.0f} |"
         )
+    lines += fit_lines(s)
     lines += [
         "",
         "## Beyond the paper: a fused score (AUROC, test scenes)",
@@ -515,10 +575,12 @@ def write_results(summary: dict, out: Path, first_seed: Path) -> None:
     for name in summary["table1"]:
         for png in ("roc.png", "accepted.png"):
             src = first_seed / name / "plots" / png
-            if src.exists():
-                dst = figures / f"{name.replace('+', '_')}_{png}"
-                shutil.copyfile(src, dst.with_name(dst.name + ".partial"))
-                os.replace(dst.with_name(dst.name + ".partial"), dst)
+            if not src.is_file():
+                raise RuntimeError(f"{src}: gmmdet eval --plots wrote no such figure")
+            dst = figures / f"{name.replace('+', '_')}_{png}"
+            tmp = dst.with_name(f"{dst.name}.{os.getpid()}.partial")
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
     atomic_write(out / "openset_scenes.json", json.dumps(without_curves(summary), indent=1))
     atomic_write(out / "openset_scenes.md", render_markdown(summary))
 
@@ -536,7 +598,7 @@ def without_curves(summary: dict) -> dict:
 
 
 def atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".partial")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
     tmp.write_text(text)
     os.replace(tmp, path)
 

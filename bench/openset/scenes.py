@@ -39,6 +39,9 @@ class Spec:
     min_side: int = 20  # a digit's side in pixels, before aspect jitter
     max_side: int = 44
     near_misses: int = 2  # at most, per scene
+    # Near-misses are halves of the scans of digits below this: the known digits' in trainval
+    # scenes, so that no part of an unknown digit is seen in training (the paper's protocol).
+    fragment_digits: int = 10
     occluders: int = 2  # at most, per scene
 
 
@@ -111,8 +114,9 @@ def write_set(images: np.ndarray, objects: list[list[dict]], out_dir: str, name:
 def _scene(spec: Spec, pool: Pool, rng: np.random.Generator) -> tuple[np.ndarray, list[dict]]:
     s = spec.size
     img = _background(s, rng)
+    fragment_scans = pool.scans[pool.labels < spec.fragment_digits]
     for _ in range(rng.integers(0, spec.near_misses + 1)):
-        fragment = _fragment(pool.scans[rng.integers(len(pool.labels))], rng)
+        fragment = _fragment(fragment_scans[rng.integers(len(fragment_scans))], rng)
         _paint(img, fragment, _ink(rng), _place(fragment.shape, [], rng, s))
     objs = []
     for _ in range(rng.integers(1, spec.max_digits + 1)):

@@ -379,10 +379,13 @@ def test_torchvision_fcos_drop_in_needs_no_foreground():
     # Images without objects: no foreground location, the anchor term is 0, the loss finite.
     torch.manual_seed(0)
     model = _small_fcos(4)
+    image = [torch.rand(3, 96, 96)]
     empty = [{"boxes": torch.zeros((0, 4)), "labels": torch.zeros((0,), dtype=torch.int64)}]
+    plain = model(image, empty)
     with fcos_anchor_loss():
-        losses = model([torch.rand(3, 96, 96)], empty)
+        losses = model(image, empty)
     assert torch.isfinite(losses["classification"])
+    assert losses["classification"].item() == plain["classification"].item()
     losses["classification"].backward()
 
 

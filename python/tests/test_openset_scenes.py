@@ -41,6 +41,22 @@ def test_scenes_are_a_function_of_their_seed_and_pools_never_share_a_scan():
             assert 0 <= x and 0 <= y and x + w <= 64 and y + h <= 64 and w > 0 and h > 0
 
 
+def test_no_part_of_an_unknown_digit_is_drawn_in_a_trainval_scene(monkeypatch):
+    train_pool, test_pool = scenes.digit_pools(seed=0)
+    label_of = {s.tobytes(): int(y) for s, y in zip(train_pool.scans, train_pool.labels, strict=True)}
+    drawn = []
+    fragment = scenes._fragment
+    monkeypatch.setattr(scenes, "_fragment", lambda scan, rng: (drawn.append(scan), fragment(scan, rng))[1])
+    spec = scenes.Spec(images=40, size=64, min_side=12, max_side=24, fragment_digits=6)
+    _, objects = scenes.make_scenes(spec, train_pool, seed=1)
+    assert drawn and {label_of[x.tobytes()] for x in drawn} <= set(range(6))
+    # The whole digits are of every class: the split, not the generator, keeps unknowns out.
+    assert {o["digit"] for objs in objects for o in objs} - set(range(6))
+    drawn.clear()
+    scenes.make_scenes(scenes.Spec(images=40, size=64, min_side=12, max_side=24), train_pool, seed=1)
+    assert {label_of[x.tobytes()] for x in drawn} - set(range(6))  # without the bound, any digit's
+
+
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
@@ -99,7 +115,9 @@ def mini(tmp_path_factory, gmmdet_bin_path):
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-4000:]
     print(p.stdout)
-    return out, json.loads((out / "openset_scenes.json").read_text())
+    summary = json.loads((out / "openset_scenes.json").read_text())
+    assert summary["seconds"] < 180, "the CI version must take at most 3 minutes"
+    return out, summary
 
 
 def test_every_detector_goes_through_the_whole_chain(mini):
@@ -125,7 +143,11 @@ def test_table_one_and_three_are_complete_and_within_bounds(mini):
             assert r["positives"]["mean"] > 0 and r["negatives"]["mean"] > 0, (name, m)
         for k, v in s["table3"][name].items():
             assert 0.0 <= v["mean"] <= 1.0, (name, k)
-        assert s["table3"][name]["closed_set"]["mean"] > 0.0, f"{name} detects nothing"
+        # Loose sanity bounds for a detector trained 80 iterations: it finds some known digits
+        # (a wrong label or category mapping gives an mAP near 0), and some measure separates
+        # its correct detections from its open-set errors better than chance.
+        assert s["table3"][name]["closed_set"]["mean"] > 0.02, f"{name} detects almost nothing"
+        assert max(r["auroc"]["mean"] for r in rows.values()) > 0.6, f"{name}: no measure beats chance"
 
 
 def test_served_verdicts_equal_the_offline_scores(mini):
