@@ -535,12 +535,15 @@ def render_markdown(s: dict) -> str:
         "A logistic regression on (GMM max log-likelihood, detector score), fitted on validation",
         "(correct detections against misclassified and background ones).",
         "",
-        "| detector | fused | GMM alone | score alone |",
-        "|---|---|---|---|",
+        "| detector | fused | GMM alone | score alone | fused minus score, per seed |",
+        "|---|---|---|---|---|",
     ]
     for det, r in s["fused"].items():
         if r:
-            lines.append(f"| {det} | {pm(r['fused'])} | {pm(r['gmm'])} | {pm(r['score'])} |")
+            paired = [run["detectors"][det]["fused"] for run in s["runs"]]
+            gains = [f["auroc"]["fused"] - f["auroc"]["score"] for f in paired if f["fitted"]]
+            diffs = ", ".join(f"{100 * g:+.1f}" for g in gains)
+            lines.append(f"| {det} | {pm(r['fused'])} | {pm(r['gmm'])} | {pm(r['score'])} | {diffs} |")
     lines += [
         "",
         "## Through the service",
