@@ -42,7 +42,7 @@ def test_scenes_are_a_function_of_their_seed_and_pools_never_share_a_scan():
 
 
 def test_no_part_of_an_unknown_digit_is_drawn_in_a_trainval_scene(monkeypatch):
-    train_pool, test_pool = scenes.digit_pools(seed=0)
+    train_pool, _ = scenes.digit_pools(seed=0)
     label_of = {s.tobytes(): int(y) for s, y in zip(train_pool.scans, train_pool.labels, strict=True)}
     drawn = []
     fragment = scenes._fragment
