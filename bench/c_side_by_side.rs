@@ -14,14 +14,16 @@
 //! [--frames N] [--rounds R] [--calls C] [--smoke] [--out DIR]` prints the markdown table and
 //! writes c_side_by_side.{json,md} to DIR (default bench/results).
 
-use std::io::BufRead;
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use common::{hist, start_serve, stop, us, Frames};
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
 use gmmdet::model::Head;
-use gmmdet::synthetic::{random_model, World};
+use gmmdet::synthetic::random_model;
 use gmmdet::{Model, Scorer, Verdict};
 use hdrhistogram::Histogram;
 use serde_json::json;
@@ -74,42 +76,6 @@ fn options() -> Options {
     }
 }
 
-fn hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
-}
-
-fn q(h: &Histogram<u64>, p: f64) -> f64 {
-    h.value_at_quantile(p) as f64 / 1000.0
-}
-
-/// bench/roundtrip.rs's frames: 64 frames of 100 detections from the synthetic world.
-struct Frames {
-    d: usize,
-    pool: Vec<Vec<f32>>,
-    boxes: Vec<[f32; 4]>,
-    scores: Vec<f32>,
-    labels: Vec<u32>,
-}
-
-fn frames(classes: usize) -> Frames {
-    let mut w = World::new(classes, 5);
-    let pool = (0..64)
-        .map(|_| {
-            w.frame(BATCH)
-                .iter()
-                .flat_map(|d| d.logits.clone())
-                .collect()
-        })
-        .collect();
-    Frames {
-        d: classes + 1,
-        pool,
-        boxes: vec![[0.0, 0.0, 10.0, 10.0]; BATCH],
-        scores: vec![0.9; BATCH],
-        labels: vec![0; BATCH],
-    }
-}
-
 /// The pool as the C, C++ and Python programs read it: little-endian f32, frame after frame.
 fn write_pool(path: &Path, f: &Frames) {
     let bytes: Vec<u8> = f
@@ -127,31 +93,6 @@ fn read_ns(path: &Path) -> Vec<u64> {
         .chunks_exact(8)
         .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
         .collect()
-}
-
-fn start_serve(model: &Path, service: &str, extra: &[&str]) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["serve", "--model", model.to_str().expect("utf-8")])
-        .args(["--service", service])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting gmmdet serve");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready line");
-    assert!(line.starts_with("ready"), "{line}");
-    child
-}
-
-fn stop(mut child: Child) {
-    let _ = rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    );
-    let _ = child.wait();
 }
 
 /// bench/roundtrip.rs's client (`over_iceoryx`), against a `serve` already running.
@@ -271,7 +212,7 @@ fn round_trips(
 ) -> (Vec<Histogram<u64>>, Vec<Vec<f64>>) {
     let service = format!("gmmdet-cbench-{}-{}", std::process::id(), monotonic_ns());
     let extra: &[&str] = if spin { &["--wait", "spin"] } else { &[] };
-    let serve = start_serve(model, &service, extra);
+    let (serve, _) = start_serve(model, &service, extra);
     let mut hs: Vec<Histogram<u64>> = CLIENTS.iter().map(|_| hist()).collect();
     let mut p50s = Vec::with_capacity(o.rounds);
     for round in 0..o.rounds {
@@ -300,7 +241,7 @@ fn round_trips(
 fn median_us(ns: impl IntoIterator<Item = u64>) -> f64 {
     let mut h = hist();
     ns.into_iter().for_each(|v| h.saturating_record(v.max(1)));
-    q(&h, 0.5)
+    us(&h, 0.5)
 }
 
 /// The Rust kernel's per-frame times: `calls` after the warm-up, as kernel.c times them.
@@ -366,19 +307,23 @@ fn measure(
     let model = random_model(classes, 5, 1);
     let path = dir.join(format!("{classes}.safetensors"));
     model.save(&path).expect("model");
-    let f = frames(classes);
+    let f = Frames::new(classes, BATCH);
     let pool = dir.join(format!("{classes}.pool"));
     write_pool(&pool, &f);
     let mut rows = Vec::new();
     for (wait, spin) in [("spin", true), ("event", false)] {
         let (hs, p50s) = round_trips(o, &path, &pool, &f, spin);
-        let rust_p50 = q(&hs[0], 0.5);
+        let rust_p50 = us(&hs[0], 0.5);
         for (c, (client, h)) in CLIENTS.iter().zip(&hs).enumerate() {
             if h.is_empty() {
                 continue;
             }
-            let (p50, p99, p999, max) =
-                (q(h, 0.5), q(h, 0.99), q(h, 0.999), h.max() as f64 / 1000.0);
+            let (p50, p99, p999, max) = (
+                us(h, 0.5),
+                us(h, 0.99),
+                us(h, 0.999),
+                h.max() as f64 / 1000.0,
+            );
             let paired: Vec<f64> = p50s.iter().map(|r| r[c] - r[0]).collect();
             let (lo, hi) = paired
                 .iter()

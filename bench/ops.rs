@@ -13,18 +13,20 @@
 //! `cargo bench --bench ops [-- --smoke] [--rounds R] [--frames N] [--out DIR]` writes ops.json and
 //! ops.md to DIR (default bench/results).
 
-use std::io::{BufRead, Read, Write};
+mod common;
+
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use gmmdet::ipc::{control, monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
+use common::{hist, start_serve, stop, us, Frames};
+use gmmdet::ipc::{control, monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
 use gmmdet::model::Head;
-use gmmdet::synthetic::{random_model, World};
-use hdrhistogram::Histogram;
+use gmmdet::synthetic::random_model;
 use serde_json::json;
 
 const BATCH: usize = 100;
@@ -58,78 +60,6 @@ fn options() -> Options {
         reloads: if smoke { 4 } else { 20 },
         out: value("--out").map_or_else(|| PathBuf::from("bench/results"), PathBuf::from),
     }
-}
-
-fn hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
-}
-
-fn us(h: &Histogram<u64>, q: f64) -> f64 {
-    h.value_at_quantile(q) as f64 / 1000.0
-}
-
-/// 64 frames of 100 detections from the synthetic world, reused round-robin.
-struct Frames {
-    pool: Vec<Vec<f32>>,
-    boxes: Vec<[f32; 4]>,
-    scores: Vec<f32>,
-    labels: Vec<u32>,
-}
-
-impl Frames {
-    fn new() -> Self {
-        let mut w = World::new(CLASSES, 5);
-        Self {
-            pool: (0..64)
-                .map(|_| {
-                    w.frame(BATCH)
-                        .iter()
-                        .flat_map(|d| d.logits.clone())
-                        .collect()
-                })
-                .collect(),
-            boxes: vec![[0.0, 0.0, 10.0, 10.0]; BATCH],
-            scores: vec![0.9; BATCH],
-            labels: vec![0; BATCH],
-        }
-    }
-
-    fn frame(&self, i: u64) -> Frame<'_> {
-        Frame {
-            frame_id: i,
-            capture_ns: monotonic_ns(),
-            boxes: &self.boxes,
-            scores: &self.scores,
-            labels: &self.labels,
-            logits: &self.pool[i as usize % self.pool.len()],
-        }
-    }
-}
-
-/// A `gmmdet serve` child and its `ready:` line.
-fn start_serve(model: &Path, service: &str, extra: &[&str]) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["serve", "--model", model.to_str().expect("utf-8")])
-        .args(["--service", service])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting gmmdet serve");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready line");
-    assert!(line.starts_with("ready"), "{line}");
-    (child, line)
-}
-
-fn stop(mut child: Child) {
-    let _ = rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    );
-    let _ = child.wait();
 }
 
 /// A publisher and a subscriber on `service`, once a scorer serves it.
@@ -407,7 +337,7 @@ fn main() {
     gmmdet::ipc::quiet_iceoryx_logs();
     let o = options();
     let dir = tempfile::tempdir().expect("temp dir");
-    let f = Frames::new();
+    let f = Frames::new(CLASSES, BATCH);
     eprintln!("reload under load");
     let r = reload_under_load(&o, dir.path(), &f);
     eprintln!("round trip with and without a metrics scrape");

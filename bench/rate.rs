@@ -18,24 +18,22 @@
 //! 2 s of them), after warm-up frames at the same rate (the adaptive predictor needs eight
 //! periods).
 
-use std::io::BufRead;
+mod common;
+
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
+use common::{hist, start_serve, stop, us, Frames};
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
 use gmmdet::model::Head;
-use gmmdet::synthetic::{random_model, World};
+use gmmdet::synthetic::random_model;
 use hdrhistogram::Histogram;
 use serde_json::json;
 
 const DETECTIONS: usize = 20;
 const CLASSES: usize = 15;
 const MODES: [&str; 3] = ["event", "spin", "adaptive"];
-
-fn hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
-}
 
 /// The detector's pace: frames per second, or `None` for back to back.
 #[derive(Clone, Copy)]
@@ -55,55 +53,6 @@ impl Rate {
             (None, _) => 200,
         }
     }
-}
-
-struct Frames {
-    pool: Vec<Vec<f32>>,
-    boxes: Vec<[f32; 4]>,
-    scores: Vec<f32>,
-    labels: Vec<u32>,
-}
-
-fn frame_pool() -> Frames {
-    let mut w = World::new(CLASSES, 5);
-    let pool = (0..64)
-        .map(|_| {
-            w.frame(DETECTIONS)
-                .iter()
-                .flat_map(|d| d.logits.clone())
-                .collect()
-        })
-        .collect();
-    Frames {
-        pool,
-        boxes: vec![[0.0, 0.0, 10.0, 10.0]; DETECTIONS],
-        scores: vec![0.9; DETECTIONS],
-        labels: vec![0; DETECTIONS],
-    }
-}
-
-fn start_serve(model: &Path, service: &str, wait: &str) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["serve", "--model", model.to_str().expect("utf-8")])
-        .args(["--service", service, "--wait", wait])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting gmmdet serve");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready line");
-    assert!(line.starts_with("ready"), "{line}");
-    child
-}
-
-fn stop(mut child: Child) {
-    let _ = rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    );
-    let _ = child.wait();
 }
 
 /// A process's CPU time so far: all threads (ns, its CPU-time clock), its main thread, the
@@ -238,7 +187,7 @@ fn measure(
     smoke: bool,
 ) -> Run {
     let service = format!("gmmdet-rate-{}-{}", std::process::id(), monotonic_ns());
-    let child = start_serve(model, &service, mode);
+    let (child, _) = start_serve(model, &service, &["--wait", mode]);
     let affinity = (placement == Placement::Apart).then(|| pin_apart(&child));
     let det = DetectorPublisher::new(
         &service,
@@ -341,10 +290,6 @@ impl Run {
     fn other_shown(&self) -> f64 {
         self.cpu_other.max(0.0)
     }
-}
-
-fn us(h: &Histogram<u64>, q: f64) -> f64 {
-    h.value_at_quantile(q) as f64 / 1000.0
 }
 
 /// `--frames N` (default 300, 30 with `--smoke`), `--out DIR` (default bench/results).
@@ -509,7 +454,7 @@ fn main() {
     random_model(CLASSES, 5, 1)
         .save(&model_path)
         .expect("model");
-    let f = frame_pool();
+    let f = Frames::new(CLASSES, DETECTIONS);
     let load_start = loadavg();
     let rows = measure_all(&model_path, &f, frames, smoke);
     let load_end = loadavg();

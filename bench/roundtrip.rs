@@ -13,15 +13,18 @@
 //! `cargo bench --bench roundtrip [-- --frames N | --quick] [--out DIR]` writes roundtrip.json,
 //! roundtrip.md and roundtrip.png (latency CDFs) to DIR (default bench/results).
 
+mod common;
+
 use std::io::{BufRead, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use common::{hist, start_serve, stop, us, Frames};
 use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
 use gmmdet::model::Head;
-use gmmdet::synthetic::{random_model, World};
+use gmmdet::synthetic::random_model;
 use gmmdet::{Model, Scorer, Verdict};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
@@ -43,67 +46,6 @@ struct WireVerdict {
     flags: u32,
 }
 
-fn hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
-}
-
-struct Frames {
-    d: usize,
-    pool: Vec<Vec<f32>>,
-    boxes: Vec<[f32; 4]>,
-    scores: Vec<f32>,
-    labels: Vec<u32>,
-}
-
-fn frames(classes: usize) -> Frames {
-    let mut w = World::new(classes, 5);
-    let pool = (0..64)
-        .map(|_| {
-            w.frame(BATCH)
-                .iter()
-                .flat_map(|d| d.logits.clone())
-                .collect()
-        })
-        .collect();
-    Frames {
-        d: classes + 1,
-        pool,
-        boxes: vec![[0.0, 0.0, 10.0, 10.0]; BATCH],
-        scores: vec![0.9; BATCH],
-        labels: vec![0; BATCH],
-    }
-}
-
-fn start_serve(model: &Path, service: &str, extra: &[&str]) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "serve",
-            "--model",
-            model.to_str().expect("utf-8"),
-            "--service",
-            service,
-        ])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting gmmdet serve");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready line");
-    assert!(line.starts_with("ready"), "{line}");
-    child
-}
-
-fn stop(mut child: Child) {
-    let _ = rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    );
-    let _ = child.wait();
-}
-
 /// Round trips through `gmmdet serve`; the client busy-polls (`spin`) or sleeps on the event.
 fn over_iceoryx(
     model: &Path,
@@ -113,7 +55,7 @@ fn over_iceoryx(
     spin: bool,
 ) -> Histogram<u64> {
     let service = format!("gmmdet-bench-{}-{}", std::process::id(), monotonic_ns());
-    let child = start_serve(model, &service, serve_args);
+    let (child, _) = start_serve(model, &service, serve_args);
     let det = DetectorPublisher::new(&service, 1, Head::Softmax, f.d as u32, Qos::default())
         .expect("publisher");
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).expect("subscriber");
@@ -389,10 +331,6 @@ fn measure_model(
     (runs, kernel)
 }
 
-fn q(h: &Histogram<u64>, p: f64) -> f64 {
-    h.value_at_quantile(p) as f64 / 1000.0
-}
-
 /// The model's differences of medians (spin over floor and kernel, event over spin, UDS over
 /// spin), as JSON and as the line printed.
 fn summarise(
@@ -405,7 +343,7 @@ fn summarise(
             .iter()
             .find(|r| r.0 == label)
             .expect("a row of this run");
-        q(h, 0.5)
+        us(h, 0.5)
     };
     let (floor, spin, event, uds, event_one) = (
         p50("transport floor, spin"),
@@ -437,17 +375,17 @@ fn main() {
         let model = random_model(classes, 5, 1);
         let path = dir.path().join(format!("{classes}.safetensors"));
         model.save(&path).expect("model");
-        let f = frames(classes);
+        let f = Frames::new(classes, BATCH);
         let (runs, kernel) = measure_model(&path, &model, &f, n);
         for (label, h) in &runs {
             md += &format!(
                 "| {name} | {label} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
-                q(h, 0.5),
-                q(h, 0.99),
-                q(h, 0.999),
+                us(h, 0.5),
+                us(h, 0.99),
+                us(h, 0.999),
                 h.max() as f64 / 1000.0
             );
-            rows.push(json!({"model": name, "path": label, "p50_us": q(h, 0.5), "p99_us": q(h, 0.99), "p999_us": q(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
+            rows.push(json!({"model": name, "path": label, "p50_us": us(h, 0.5), "p99_us": us(h, 0.99), "p999_us": us(h, 0.999), "max_us": h.max() as f64 / 1000.0, "frames": h.len()}));
             curves.push((format!("{name}: {label}"), h.clone()));
         }
         let (s, line) = summarise(name, &runs, kernel);
