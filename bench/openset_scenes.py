@@ -101,6 +101,9 @@ def main() -> int:
     except (RuntimeError, OSError) as e:  # a gmmdet command failed (its command line and stderr), or a file
         print(f"openset_scenes.py: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # Ctrl-C: any serve child has been stopped on the way out
+        print("openset_scenes.py: interrupted; no results written", file=sys.stderr)
+        return 130
     print(render_markdown(summary))
     return 0
 
@@ -326,28 +329,38 @@ def stream_through_serve(gmmdet: str, gmm: Path, det: LogitDetector, images: np.
     """Every test scene's frame through a real `gmmdet serve`; each verdict batch against
     `gmmdet score` on the same logits (max log-likelihood, to 1e-5 relative, and the verdict)."""
     service = f"gmmdet-openset-{os.getpid()}-{d.name.replace('+', '-')}"
-    serve = subprocess.Popen(
-        [gmmdet, "serve", "--model", str(gmm), "--service", service],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    log = d / "serve.log"
+    serve = start_serve(gmmdet, gmm, service, log)
     try:
-        wait_ready(serve, timeout=60)
         result = compare_verdicts(gmmdet, gmm, det, images, service, d)
     finally:
         code = stop(serve)
     if code != 0:
-        raise RuntimeError(f"gmmdet serve exited {code} after the stream:\n{serve.stderr.read()}")
+        raise RuntimeError(f"gmmdet serve exited {code} after the stream; its log ({log}):\n{tail(log)}")
     return result
 
 
-def wait_ready(serve: subprocess.Popen, timeout: float) -> None:
-    """Until serve prints its "ready:" line; an error if it exits or is silent for `timeout`."""
-    readable, _, _ = select.select([serve.stdout], [], [], timeout)
+def start_serve(gmmdet: str, gmm: Path, service: str, log: Path) -> subprocess.Popen:
+    """A `gmmdet serve` child once it has printed its "ready:" line, its log in `log` (a file,
+    so that a chatty scorer never blocks on a full pipe); an error quoting the log if it does
+    not get there within a minute."""
+    with open(log, "w") as err:
+        serve = subprocess.Popen(
+            [gmmdet, "serve", "--model", str(gmm), "--service", service],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+        )
+    readable, _, _ = select.select([serve.stdout], [], [], 60)
     ready = serve.stdout.readline() if readable else ""
     if not ready.startswith("ready:"):
-        raise RuntimeError(f"gmmdet serve did not start within {timeout:.0f} s: {ready!r}")
+        code = stop(serve)
+        raise RuntimeError(f"gmmdet serve did not start (exit {code}, stdout {ready!r}); its log:\n{tail(log)}")
+    return serve
+
+
+def tail(log: Path, lines: int = 20) -> str:
+    return "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
 
 
 def stop(serve: subprocess.Popen) -> int:

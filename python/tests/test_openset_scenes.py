@@ -8,6 +8,7 @@ score`'s.
 """
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -81,6 +82,29 @@ def test_a_failing_gmmdet_command_is_reported_and_no_results_are_written(tmp_pat
     assert openset_scenes.main() == 1
     err = capsys.readouterr().err
     assert "/bin/false dataset split" in err and "exit 1" in err, err
+    assert not out.exists()
+
+
+def test_a_scorer_that_does_not_start_is_reported_with_its_log(tmp_path, gmmdet_bin_path):
+    log = tmp_path / "serve.log"
+    with pytest.raises(RuntimeError) as raised:
+        openset_scenes.start_serve(gmmdet_bin_path, tmp_path / "missing.safetensors", "openset-no-model", log)
+    message = str(raised.value)
+    assert "did not start (exit 1" in message and "missing.safetensors" in message, message
+
+
+def test_ctrl_c_stops_the_benchmark_cleanly(tmp_path, gmmdet_bin_path):
+    out = tmp_path / "out"
+    p = subprocess.Popen(
+        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(out),
+         "--work", str(tmp_path / "work"), "--gmmdet", gmmdet_bin_path],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    first = p.stderr.readline()  # "seed 0: faster_rcnn": the scenes are made, training starts
+    assert first.startswith("seed 0:"), first
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "interrupted; no results written" in err and "Traceback" not in err, err
     assert not out.exists()
 
 
