@@ -14,11 +14,27 @@ fn main() -> ExitCode {
             ExitCode::from(e.downcast_ref::<cli::ExitWith>().map_or(1, |x| x.0))
         }
         Err(e) => {
-            // One line: the cause chain joined by ": ".
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The cause chain joined by ": " on one line, each cause said once: many errors already
+/// carry their cause's text in their own message (an I/O error under its path), and the
+/// chain would repeat it.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain().map(|c| c.to_string()) {
+        if line.contains(&cause) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&cause);
+    }
+    line
 }
 
 /// A panic is a bug: say so in one line with where it happened, instead of Rust's default

@@ -4,19 +4,24 @@
 //! The server is a thread of its own that reads the hot loop's atomics ([`LiveStats`]) at each
 //! scrape and encodes them with prometheus-client; the hot loop never waits for it, and nothing
 //! listens unless `--metrics` is given. Its HTTP is the least a scraper needs, one request per
-//! connection, written here rather than taken from an HTTP crate for one property: every client
-//! socket has read and write timeouts ([`CLIENT_TIMEOUT`]), so a client that sends slowly or
-//! never reads holds one of at most [`RESPONDERS`] answering threads for at most that long, never
-//! the server or the scorer's exit. (tiny_http, tried first, writes without a timeout, and
-//! answers a connection's pipelined requests in order: one client that never read stalled
-//! every scrape and the exit.)
+//! connection, written here rather than taken from an HTTP crate for one property: no client
+//! can hold the server. It is one thread that polls every connection without blocking on any,
+//! and each connection has one deadline for its whole request and answer ([`CLIENT_DEADLINE`]),
+//! however slowly its bytes come; at most [`MAX_CONNECTIONS`] are open, and a new one closes the
+//! oldest. So a scrape is answered as soon as its request has arrived, whoever else is
+//! connected. (tiny_http, tried first, writes without a timeout, and answers a connection's
+//! pipelined requests in order: one client that never read stalled every scrape and the exit.
+//! Threads with per-read timeouts, tried next, let a client that sends a byte a second hold
+//! one for ever.)
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+use rustix::event::{PollFd, PollFlags};
 
 use prometheus_client::collector::Collector;
 use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric, NoLabelSet};
@@ -36,12 +41,12 @@ pub enum MetricsError {
     Thread(String),
 }
 
-/// How often the server looks for a connection (and at its stop flag).
-const ACCEPT_POLL: Duration = Duration::from_millis(20);
-/// Connections answered at once; one beyond them is closed unanswered.
-pub const RESPONDERS: usize = 4;
-/// Longest a client may take to send its request or to take its answer.
-const CLIENT_TIMEOUT: Duration = Duration::from_secs(2);
+/// Longest the server sleeps between looks at its stop flag.
+const STOP_POLL: Duration = Duration::from_millis(20);
+/// Connections open at once; a new one beyond them closes the oldest.
+pub const MAX_CONNECTIONS: usize = 64;
+/// Longest a client may take from connecting to having taken its whole answer.
+pub const CLIENT_DEADLINE: Duration = Duration::from_secs(2);
 /// Most bytes of a request's head read.
 const MAX_HEAD: usize = 8 << 10;
 /// The Prometheus text format, version 0.0.4.
@@ -75,7 +80,9 @@ fn help(name: &str) -> &'static str {
             "Harvested detections lost because a segment could not be written."
         }
         "segments_written" => "Harvest segment files written.",
-        "segments_rotated_out" => "Harvest segments deleted to stay under --record-max-mb.",
+        "segments_rotated_out" => {
+            "Harvest segments deleted to stay under --record-max-mb or to make room on a full disk."
+        }
         _ => "",
     }
 }
@@ -177,7 +184,7 @@ impl MetricsServer {
         let handle = std::thread::Builder::new()
             .name("gmmdet-metrics".into())
             .spawn(move || {
-                accept_loop(&listener, &live, &service, &flag);
+                serve_loop(&listener, &live, &service, &flag);
                 let _ = done_tx.send(());
             })
             .map_err(|e| MetricsError::Thread(e.to_string()))?;
@@ -206,58 +213,150 @@ impl Drop for MetricsServer {
     }
 }
 
-fn accept_loop(
-    listener: &TcpListener,
-    live: &Arc<LiveStats>,
-    service: &Arc<str>,
-    stop: &AtomicBool,
-) {
-    let busy = Arc::new(AtomicUsize::new(0));
+/// One connection: its request as it arrives, then its answer as it leaves.
+struct Conn {
+    stream: TcpStream,
+    deadline: Instant,
+    head: Vec<u8>,
+    /// The answer and how much of it is sent, once the request is in.
+    answer: Option<(Vec<u8>, usize)>,
+}
+
+/// What a connection needs next.
+enum Step {
+    Wait,
+    Close,
+}
+
+/// Polls the listener and every connection, accepting, reading, answering and closing, until
+/// stopped.
+fn serve_loop(listener: &TcpListener, live: &Arc<LiveStats>, service: &str, stop: &AtomicBool) {
+    let mut conns: Vec<Conn> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
+        let ready = wait_for_events(listener, &conns);
+        let now = Instant::now();
+        let mut i = 0;
+        while i < conns.len() {
+            let step = if now >= conns[i].deadline {
+                Step::Close
+            } else if ready.get(i + 1).copied().unwrap_or(false) {
+                advance(&mut conns[i], live, service)
+            } else {
+                Step::Wait
+            };
+            match step {
+                Step::Close => drop(conns.swap_remove(i)),
+                Step::Wait => i += 1,
+            }
+        }
+        if ready.first().copied().unwrap_or(false) {
+            accept_all(listener, &mut conns);
+        }
+    }
+}
+
+/// Sleeps in poll(2) until the listener or a connection is ready, the nearest deadline passes
+/// or [`STOP_POLL`] is up; returns which are ready (the listener first).
+fn wait_for_events(listener: &TcpListener, conns: &[Conn]) -> Vec<bool> {
+    let mut fds = Vec::with_capacity(conns.len() + 1);
+    fds.push(PollFd::new(listener, PollFlags::IN));
+    for c in conns {
+        let want = if c.answer.is_some() {
+            PollFlags::OUT
+        } else {
+            PollFlags::IN
+        };
+        fds.push(PollFd::new(&c.stream, want));
+    }
+    let now = Instant::now();
+    let wait = conns
+        .iter()
+        .map(|c| c.deadline.saturating_duration_since(now))
+        .fold(STOP_POLL, Duration::min);
+    let timeout = rustix::time::Timespec {
+        tv_sec: wait.as_secs() as _,
+        tv_nsec: wait.subsec_nanos() as _,
+    };
+    match rustix::event::poll(&mut fds, Some(&timeout)) {
+        Ok(_) => fds.iter().map(|f| !f.revents().is_empty()).collect(),
+        Err(rustix::io::Errno::INTR) => vec![false; fds.len()],
+        Err(e) => {
+            tracing::warn!("metrics server: poll: {e}");
+            std::thread::sleep(STOP_POLL);
+            vec![false; fds.len()]
+        }
+    }
+}
+
+/// Takes every waiting connection; beyond [`MAX_CONNECTIONS`] the oldest open one is closed.
+fn accept_all(listener: &TcpListener, conns: &mut Vec<Conn>) {
+    loop {
         match listener.accept() {
-            Ok((stream, _)) => answer_in_thread(stream, live, service, &busy),
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(ACCEPT_POLL),
+            Ok((stream, _)) => {
+                if stream.set_nonblocking(true).is_err() {
+                    continue;
+                }
+                if conns.len() >= MAX_CONNECTIONS {
+                    let oldest = (0..conns.len()).min_by_key(|&i| conns[i].deadline);
+                    if let Some(i) = oldest {
+                        drop(conns.swap_remove(i));
+                    }
+                }
+                conns.push(Conn {
+                    stream,
+                    deadline: Instant::now() + CLIENT_DEADLINE,
+                    head: Vec::with_capacity(512),
+                    answer: None,
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return,
             Err(e) => {
-                tracing::warn!("metrics server: accepting: {e}");
-                std::thread::sleep(ACCEPT_POLL);
+                tracing::debug!("metrics server: accepting: {e}");
+                return;
             }
         }
     }
 }
 
-/// Answers one connection on a thread of its own, unless [`RESPONDERS`] are busy (then the
-/// connection is closed at once).
-fn answer_in_thread(
-    stream: TcpStream,
-    live: &Arc<LiveStats>,
-    service: &Arc<str>,
-    busy: &Arc<AtomicUsize>,
-) {
-    if busy.fetch_add(1, Ordering::AcqRel) >= RESPONDERS {
-        busy.fetch_sub(1, Ordering::AcqRel);
-        return;
-    }
-    let (live, service, done) = (Arc::clone(live), Arc::clone(service), Arc::clone(busy));
-    let spawned = std::thread::Builder::new()
-        .name("gmmdet-metrics-answer".into())
-        .spawn(move || {
-            if let Err(e) = answer(stream, &live, &service) {
-                tracing::debug!("metrics server: a client: {e}");
+/// Reads what has arrived or sends what the client takes, without blocking.
+fn advance(c: &mut Conn, live: &Arc<LiveStats>, service: &str) -> Step {
+    if let Some((out, sent)) = &mut c.answer {
+        return match c.stream.write(&out[*sent..]) {
+            Ok(n) => {
+                *sent += n;
+                if *sent == out.len() {
+                    Step::Close
+                } else {
+                    Step::Wait
+                }
             }
-            done.fetch_sub(1, Ordering::AcqRel);
-        });
-    if spawned.is_err() {
-        busy.fetch_sub(1, Ordering::AcqRel);
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => Step::Wait,
+            Err(_) => Step::Close,
+        };
     }
+    let mut buf = [0u8; 1024];
+    let ended = match c.stream.read(&mut buf) {
+        Ok(0) if c.head.is_empty() => return Step::Close,
+        Ok(0) => true,
+        Ok(n) => {
+            c.head.extend_from_slice(&buf[..n]);
+            false
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Step::Wait,
+        Err(_) => return Step::Close,
+    };
+    let complete = c.head.windows(4).any(|w| w == b"\r\n\r\n");
+    if complete || ended || c.head.len() >= MAX_HEAD {
+        c.answer = Some((answer(&c.head, live, service), 0));
+        return advance(c, live, service);
+    }
+    Step::Wait
 }
 
-/// One request per connection (`Connection: close`): `GET /metrics` (or `HEAD`) gets the
+/// The answer to one request (`Connection: close`): `GET /metrics` (or `HEAD`) gets the
 /// exposition, another path 404, another method 405, anything unreadable 400.
-fn answer(mut stream: TcpStream, live: &Arc<LiveStats>, service: &str) -> std::io::Result<()> {
-    stream.set_nonblocking(false)?;
-    stream.set_read_timeout(Some(CLIENT_TIMEOUT))?;
-    stream.set_write_timeout(Some(CLIENT_TIMEOUT))?;
-    let head = read_head(&mut stream)?;
+fn answer(head: &[u8], live: &Arc<LiveStats>, service: &str) -> Vec<u8> {
+    let head = String::from_utf8_lossy(head);
     let line = head.lines().next().unwrap_or("");
     let mut parts = line.split(' ');
     let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
@@ -284,21 +383,5 @@ fn answer(mut stream: TcpStream, live: &Arc<LiveStats>, service: &str) -> std::i
     if method != "HEAD" {
         out.extend_from_slice(body.as_bytes());
     }
-    stream.write_all(&out)?;
-    stream.flush()
-}
-
-/// The request's head, up to the blank line (at most [`MAX_HEAD`] bytes; what follows is
-/// ignored).
-fn read_head(stream: &mut TcpStream) -> std::io::Result<String> {
-    let mut head = Vec::with_capacity(512);
-    let mut buf = [0u8; 1024];
-    while !head.windows(4).any(|w| w == b"\r\n\r\n") && head.len() < MAX_HEAD {
-        let n = stream.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        head.extend_from_slice(&buf[..n]);
-    }
-    Ok(String::from_utf8_lossy(&head).into_owned())
+    out
 }

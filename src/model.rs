@@ -179,13 +179,15 @@ fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
         });
     }
     let mut bytes = Vec::new();
-    let header_len = read_safetensors_header(&mut file, len, &mut bytes).map_err(|message| {
-        ModelError::Container {
-            file: path.to_owned(),
-            message,
-        }
-    })?;
+    let (header_len, header) =
+        read_safetensors_header(&mut file, len, &mut bytes).map_err(|message| {
+            ModelError::Container {
+                file: path.to_owned(),
+                message,
+            }
+        })?;
     debug_assert_eq!(bytes.len() as u64, 8 + header_len);
+    check_model_header(&header, path)?;
     bytes.reserve_exact((len - bytes.len() as u64) as usize);
     file.take(len - bytes.len() as u64)
         .read_to_end(&mut bytes)
@@ -197,12 +199,12 @@ fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
 const MAX_HEADER_BYTES: u64 = 64 << 20;
 
 /// Reads the 8-byte header length and the JSON header into `bytes`, and checks that the file's
-/// `len` is exactly what the header's tensors need; returns the header's length.
+/// `len` is exactly what the header's tensors need; returns the header's length and JSON.
 fn read_safetensors_header(
     file: &mut std::fs::File,
     len: u64,
     bytes: &mut Vec<u8>,
-) -> Result<u64, String> {
+) -> Result<(u64, serde_json::Value), String> {
     use std::io::Read;
     let mut n = [0u8; 8];
     file.read_exact(&mut n)
@@ -233,7 +235,32 @@ fn read_safetensors_header(
             8 + header_len + data_end
         ));
     }
-    Ok(header_len)
+    Ok((header_len, header))
+}
+
+/// What a model's header must say before its tensors are read, so that another safetensors
+/// file (a detector checkpoint of gigabytes) is refused after its header alone: our metadata
+/// and only the tensors of its classes.
+fn check_model_header(header: &serde_json::Value, file: &Path) -> Result<(), ModelError> {
+    let metadata: Option<HashMap<String, String>> = header
+        .get("__metadata__")
+        .map(|m| serde_json::from_value(m.clone()))
+        .transpose()
+        .map_err(|e| ModelError::Container {
+            file: file.to_owned(),
+            message: format!("metadata: {e}"),
+        })?;
+    let (meta_json, _) = metadata_entries(&metadata, file)?;
+    let meta = parse_meta(meta_json, file)?;
+    let expected = expected_tensors(&meta);
+    let names = header.as_object().into_iter().flat_map(|o| o.keys());
+    if let Some(extra) = names
+        .filter(|n| n.as_str() != "__metadata__")
+        .find(|n| !expected.contains(n))
+    {
+        return Err(invalid(file, format!("unexpected tensor \"{extra}\"")));
+    }
+    Ok(())
 }
 
 /// One tensor as the content hash sees it: name, dtype, shape, little-endian bytes.
@@ -624,16 +651,21 @@ fn read_f64_tensor(
     Ok((t.shape().to_vec(), values))
 }
 
+/// The tensors a model holds: the three of each class with a GMM.
+fn expected_tensors(meta: &ModelMeta) -> Vec<String> {
+    (0..meta.num_classes)
+        .filter(|&i| meta.classes[i].has_gmm)
+        .flat_map(|i| ["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")))
+        .collect()
+}
+
 /// Refuses any tensor other than the three of each class with a GMM.
 fn reject_unexpected_tensors(
     tensors: &SafeTensors,
     meta: &ModelMeta,
     file: &Path,
 ) -> Result<(), ModelError> {
-    let expected: Vec<String> = (0..meta.num_classes)
-        .filter(|&i| meta.classes[i].has_gmm)
-        .flat_map(|i| ["weights", "means", "precisions_cholesky"].map(|s| format!("class_{i}.{s}")))
-        .collect();
+    let expected = expected_tensors(meta);
     match tensors
         .names()
         .into_iter()

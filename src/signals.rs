@@ -10,7 +10,17 @@
 //! SIGHUP reloads the model: `gmmdet serve` calls [`Signals::catch_hangup`], and its control
 //! thread takes the flag and re-reads the model file, so a closed terminal or a supervisor's
 //! reload never ends it. Library clients leave SIGHUP to the application.
+//!
+//! A service must not die of a stray signal either, so `gmmdet serve` (and the tunnel) also
+//! ignore every other signal whose default action would end them ([`Signals::ignore_the_rest`]):
+//! timers (SIGALRM, SIGVTALRM, SIGPROF), SIGPWR, SIGQUIT, SIGUSR1/2, SIGIO, SIGSTKFLT, the
+//! real-time signals, and SIGPIPE; SIGXFSZ, so a write over the file-size limit fails with EFBIG
+//! and is counted like any failed write; SIGXCPU, so a soft CPU limit only warns (the hard limit
+//! kills with SIGKILL, which a supervisor sees); SIGSYS and SIGTRAP as sent by `kill` (the kernel
+//! still delivers a real trap or a seccomp violation with the default action). Faults (SIGSEGV,
+//! SIGBUS, SIGFPE, SIGILL, SIGABRT) stay fatal: after one, going on would be wrong.
 
+use std::os::raw::c_int;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
@@ -69,6 +79,16 @@ impl Signals {
             .clone()
     }
 
+    /// Ignores every signal of [`IGNORED`] and the real-time ones that still have their
+    /// default action (a handler installed by iceoryx2 or the application is left alone).
+    pub fn ignore_the_rest(&self) -> Result<(), SignalError> {
+        IGNORED
+            .iter()
+            .copied()
+            .chain(libc::SIGRTMIN()..=libc::SIGRTMAX())
+            .try_for_each(ignore_if_default)
+    }
+
     /// True once SIGINT or SIGTERM arrived; stays true.
     pub fn stop_requested(&self) -> bool {
         self.stop.load(Ordering::Relaxed)
@@ -78,4 +98,45 @@ impl Signals {
     pub fn take_hangup(&self) -> bool {
         self.hangup.swap(false, Ordering::Relaxed)
     }
+}
+
+/// The signals that would end a service by default and mean nothing to it (the module doc says
+/// why each).
+pub const IGNORED: &[c_int] = &[
+    libc::SIGALRM,
+    libc::SIGVTALRM,
+    libc::SIGPROF,
+    libc::SIGPWR,
+    libc::SIGQUIT,
+    libc::SIGUSR1,
+    libc::SIGUSR2,
+    libc::SIGIO,
+    libc::SIGSTKFLT,
+    libc::SIGPIPE,
+    libc::SIGXFSZ,
+    libc::SIGXCPU,
+    libc::SIGSYS,
+    libc::SIGTRAP,
+];
+
+/// Sets `sig` to SIG_IGN if it has its default action.
+fn ignore_if_default(sig: c_int) -> Result<(), SignalError> {
+    let failed = || SignalError(format!("signal {sig}: {}", std::io::Error::last_os_error()));
+    // SAFETY: an all-zero sigaction is a valid value (no handler, empty mask, no flags).
+    let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+    // SAFETY: a null new action only reads the current one into `old`, which is valid.
+    if unsafe { libc::sigaction(sig, std::ptr::null(), &mut old) } != 0 {
+        return Err(failed());
+    }
+    if old.sa_sigaction != libc::SIG_DFL {
+        return Ok(());
+    }
+    // SAFETY: as above, a valid all-zero sigaction.
+    let mut ignore: libc::sigaction = unsafe { std::mem::zeroed() };
+    ignore.sa_sigaction = libc::SIG_IGN;
+    // SAFETY: installs SIG_IGN, so no handler code ever runs for it; `ignore` is valid.
+    if unsafe { libc::sigaction(sig, &ignore, std::ptr::null_mut()) } != 0 {
+        return Err(failed());
+    }
+    Ok(())
 }

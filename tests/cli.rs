@@ -350,6 +350,12 @@ fn ill_conditioned_class_names_class_and_k_and_suggests_reg_covar() {
         "0",
     ]);
     assert_error(&r, &["class 1, k = 2", "--reg-covar"]);
+    assert_eq!(
+        r.stderr.matches("not positive definite").count(),
+        1,
+        "the cause said once: {}",
+        r.stderr
+    );
     assert!(!out.exists(), "no model written on failure");
     let r = gmmdet(&[
         "fit",
@@ -695,4 +701,75 @@ fn a_bad_gmmdet_isa_is_an_error_in_fit_and_score() {
         assert!(stderr.contains(&named), "{stderr}");
         assert!(!scores.exists(), "no scores written");
     }
+}
+
+/// Logits finite even as f32 but so large (1e30) that the f32 scorer's log-likelihood is not
+/// finite: calibrate names the file and the row, as every input error does.
+#[test]
+fn calibrate_names_the_row_whose_log_likelihood_overflows() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut v: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("val.json")).unwrap()).unwrap();
+    let row = v["type"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .position(|t| t == 0)
+        .expect("a correct detection");
+    let d = v["logits"][row].as_array().unwrap().len();
+    v["logits"][row] = serde_json::json!(vec![1e30; d]);
+    let val = write(dir.path(), "val.json", &v.to_string());
+    for target in [["--target-tpr", "0.95"], ["--target-osr", "0.2"]] {
+        let r = gmmdet(&[
+            "calibrate",
+            "--model",
+            s(&fixture("sk_k5.safetensors")),
+            "--val",
+            s(&val),
+            target[0],
+            target[1],
+            "--out",
+            s(&dir.path().join("c")),
+        ]);
+        assert_error(
+            &r,
+            &["val.json", &format!("row {row} (type 0)"), "log-likelihood"],
+        );
+    }
+}
+
+/// An output on a full file system: the error says "No space left on device" once.
+#[test]
+fn a_full_disk_is_said_once() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("SKIPPED: mounting a tmpfs needs root (CI runs as root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("full");
+    std::fs::create_dir(&mnt).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=16k", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .unwrap();
+    assert!(mounted.success());
+    let r = gmmdet(&[
+        "score",
+        "--model",
+        s(&fixture("sk_k5.safetensors")),
+        "--input",
+        s(&fixture("test.json")),
+        "--per-class",
+        "--out",
+        s(&mnt.join("scores.json")),
+    ]);
+    let _ = std::process::Command::new("umount").arg(&mnt).status();
+    assert_error(&r, &["scores.json", "No space left on device"]);
+    assert_eq!(
+        r.stderr.matches("No space left on device").count(),
+        1,
+        "{}",
+        r.stderr
+    );
 }

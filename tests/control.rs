@@ -442,3 +442,173 @@ fn a_garbage_control_request_gets_an_error_not_a_crash() {
     assert_eq!(json_line(&status(&service, "2"))["up"], true);
     serve.stop();
 }
+
+/// The scorer's peak resident memory, kB (VmHWM).
+fn peak_rss_kb(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap()
+}
+
+/// A safetensors file of `data_bytes` (sparse) with this header: a header's worth of disk.
+fn safetensors_file(path: &Path, header: &Value, data_bytes: u64) {
+    use std::io::Write;
+    let h = serde_json::to_vec(header).unwrap();
+    let mut f = std::fs::File::create(path).unwrap();
+    f.write_all(&(h.len() as u64).to_le_bytes()).unwrap();
+    f.write_all(&h).unwrap();
+    f.set_len(8 + h.len() as u64 + data_bytes).unwrap();
+}
+
+/// A detector checkpoint given to reload by mistake is refused after its header alone, in no
+/// time and without reading it; a large model-looking file is read on a thread of its own, and
+/// status answers meanwhile (a health check must not call a reloading scorer down).
+#[test]
+fn a_wrong_or_large_reload_never_stops_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let service = unique_service("big-reload");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    let pid = serve.child.id();
+    // 3 GiB of "weights", no gmmdet metadata.
+    let checkpoint = dir.path().join("detector.safetensors");
+    let n: u64 = 3 << 30;
+    safetensors_file(
+        &checkpoint,
+        &serde_json::json!({"backbone.w": {"dtype": "F32", "shape": [n / 4], "data_offsets": [0, n]}}),
+        n,
+    );
+    let before = peak_rss_kb(pid);
+    let t0 = Instant::now();
+    let o = reload(&service, Some(&checkpoint));
+    let took = t0.elapsed();
+    assert_eq!(o.status.code(), Some(1), "{o:?}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no \"gmmdet\" metadata"), "{err}");
+    assert!(took < Duration::from_secs(3), "{took:?}");
+    let grew = peak_rss_kb(pid).saturating_sub(before);
+    assert!(grew < 64 << 10, "the scorer's peak RSS grew by {grew} kB");
+    // A file with a model's header and 1 GiB of tensors: read whole (then refused: its hash
+    // does not match), while status answers.
+    let header = Model::load(&a).unwrap();
+    let meta = serde_json::to_string(header.meta()).unwrap();
+    let k: u64 = 1 << 21;
+    let d = 7u64;
+    let (w, m, p) = (8 * k, 8 * k * d, 8 * k * d * d);
+    let big = dir.path().join("big.safetensors");
+    safetensors_file(
+        &big,
+        &serde_json::json!({
+            "__metadata__": {"gmmdet": meta},
+            "class_0.weights": {"dtype": "F64", "shape": [k], "data_offsets": [0, w]},
+            "class_0.means": {"dtype": "F64", "shape": [k, d], "data_offsets": [w, w + m]},
+            "class_0.precisions_cholesky": {"dtype": "F64", "shape": [k, d, d],
+                "data_offsets": [w + m, w + m + p]},
+        }),
+        w + m + p,
+    );
+    let (svc, path) = (service.clone(), big.clone());
+    let reloading = std::thread::spawn(move || {
+        let o = reload(&svc, Some(&path));
+        (o, Instant::now())
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let o = status(&service, "2");
+    let answered = Instant::now();
+    assert!(o.status.success(), "status during a reload: {o:?}");
+    assert_eq!(json_line(&o)["up"], true);
+    let (o, reloaded) = reloading.join().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{o:?}");
+    assert!(
+        answered < reloaded,
+        "status was answered while the reload was still being read"
+    );
+    let totals = serve.stop();
+    assert!(totals.contains("reloads 0 "), "{totals}");
+}
+
+/// A hostile client sends a 128 MiB control request: it gets an error reply, and the scorer's
+/// memory does not grow by the request or an echo of it.
+#[test]
+fn an_oversized_control_request_gets_a_bounded_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let service = unique_service("oversized");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    let before = peak_rss_kb(serve.child.id());
+    let path = "x".repeat(128 << 20);
+    let request = format!("{{\"op\":\"reload\",\"model\":\"{path}\"}}");
+    let reply = gmmdet::ipc::control::ask_raw(
+        &service,
+        &Qos::default(),
+        request.as_bytes(),
+        Duration::from_secs(20),
+    )
+    .unwrap()
+    .expect("an answer");
+    assert!(reply.len() < 4096, "a reply of {} bytes", reply.len());
+    let v: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!(v["ok"], false);
+    assert!(v["error"].as_str().unwrap().contains("larger than"), "{v}");
+    let grew = peak_rss_kb(serve.child.id()).saturating_sub(before);
+    assert!(grew < 32 << 10, "the scorer's peak RSS grew by {grew} kB");
+    // gmmdet's own client refuses such a request before sending it.
+    let e = gmmdet::ipc::control::reload(
+        &service,
+        &Qos::default(),
+        Some(Path::new(&path)),
+        Duration::from_secs(5),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("larger than"), "{e}");
+    assert_eq!(json_line(&status(&service, "2"))["up"], true);
+    serve.stop();
+}
+
+/// Every client slot of the control service taken (16 held by another process): `status`
+/// waits for one until its timeout, then answers; with the slots held throughout it exits 3
+/// at the timeout, not 1 at once.
+#[test]
+fn status_waits_for_a_free_client_slot() {
+    use iceoryx2::prelude::*;
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let service = unique_service("slots");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    let config = gmmdet::ipc::Domain::get().unwrap().config().clone();
+    let node = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .unwrap();
+    let name = ServiceName::new(&format!("{service}/control")).unwrap();
+    let control = node
+        .service_builder(&name)
+        .request_response::<[u8], [u8]>()
+        .open()
+        .unwrap();
+    let mut held = vec![];
+    while let Ok(c) = control.client_builder().create() {
+        held.push(c);
+        assert!(held.len() <= 64, "no client limit");
+    }
+    assert!(!held.is_empty());
+    let t0 = Instant::now();
+    let o = status(&service, "1");
+    assert_eq!(o.status.code(), Some(3), "{o:?}");
+    assert!(
+        t0.elapsed() >= Duration::from_millis(900),
+        "{:?}",
+        t0.elapsed()
+    );
+    let (svc, t0) = (service.clone(), Instant::now());
+    let asking = std::thread::spawn(move || status(&svc, "10"));
+    std::thread::sleep(Duration::from_millis(1000));
+    drop(held);
+    let o = asking.join().unwrap();
+    assert!(o.status.success(), "{o:?}");
+    assert!(t0.elapsed() >= Duration::from_millis(1000));
+    assert_eq!(json_line(&o)["up"], true);
+    serve.stop();
+}

@@ -369,3 +369,122 @@ fn bad_record_flags_are_clear_errors() {
         assert!(err.contains(says), "{args:?}: {err}");
     }
 }
+
+/// The segment files in `dir`, by name.
+fn segment_names(dir: &Path) -> std::collections::BTreeSet<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| gmmdet::harvest::segment::is_segment_name(n))
+        .collect()
+}
+
+/// Waits until the writer has dealt with every record handed to it; returns the totals.
+fn settled(service: &str) -> Value {
+    let mut t = Value::Null;
+    assert!(wait_until(20.0, || {
+        t = status_totals(service);
+        let n = |k: &str| t[k].as_u64().unwrap();
+        n("records_written") + n("records_lost_writing") == n("recorded")
+    }));
+    t
+}
+
+/// Another program fills the disk: the harvest deletes an earlier segment only when that
+/// makes the room a newer one needs, counts every deletion, and never touches a user's file
+/// beside the segments (a relabelled copy, as the relabelling workflow makes).
+#[test]
+fn a_disk_filled_by_another_program_loses_no_data_for_nothing() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("SKIPPED: mounting a tmpfs needs root (CI runs as root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let mnt = dir.path().join("disk");
+    let _fs = Tmpfs::mount(&mnt, "2m").expect("mount a tmpfs (root)");
+    let rec = mnt.join("rec");
+    let service = unique_service("harvest-filled");
+    let serve = ServeProcess::start(
+        &model,
+        &service,
+        &["--record", rec.to_str().unwrap(), "--record-all"],
+    );
+    // A few small segments first (a segment closes 2 s after its first record).
+    for _ in 0..3 {
+        publish_paced(&service, 10, 20);
+        std::thread::sleep(Duration::from_millis(2300));
+    }
+    let t = settled(&service);
+    assert!(t["segments_written"].as_u64().unwrap() >= 3, "{t}");
+    let first = segment_names(&rec);
+    let labelled = rec.join(
+        first
+            .iter()
+            .next()
+            .unwrap()
+            .replace(".npz", "-labelled.npz"),
+    );
+    std::fs::copy(rec.join(first.iter().next().unwrap()), &labelled).unwrap();
+    // Another program takes every free byte.
+    let filled = Command::new("sh")
+        .arg("-c")
+        .arg(format!("cat /dev/zero > {}/filler", mnt.display()))
+        .status()
+        .unwrap();
+    assert!(!filled.success(), "the filler ran into a full disk");
+    let before = settled(&service);
+    let n = |t: &Value, k: &str| t[k].as_u64().unwrap();
+    // Far more than the earlier segments: deleting them cannot make room for all of it.
+    publish_paced(&service, 200, 40);
+    let after = settled(&service);
+    let now = segment_names(&rec);
+    let made = n(&after, "segments_written") - n(&before, "segments_written");
+    let gone = first.len() as u64 + made - now.len() as u64;
+    let rotated = n(&after, "segments_rotated_out") - n(&before, "segments_rotated_out");
+    assert_eq!(gone, rotated, "every deletion is counted: {after}");
+    if rotated > 0 {
+        assert!(
+            n(&after, "records_written") > n(&before, "records_written"),
+            "a segment was deleted and nothing written in its room: {after}"
+        );
+    }
+    assert!(labelled.exists(), "the user's labelled copy is left alone");
+    let out = serve.stop();
+    assert!(out.contains("batches 230 "), "{out}");
+}
+
+/// An empty 1 MiB file system and the default cap: segments shrink to the room there is, so
+/// the newest records are kept instead of none.
+#[test]
+fn segments_fit_a_small_disk() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("SKIPPED: mounting a tmpfs needs root (CI runs as root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("tiny");
+    let _fs = Tmpfs::mount(&rec, "1m").expect("mount a tmpfs (root)");
+    let service = unique_service("harvest-tiny");
+    let serve = ServeProcess::start(
+        &model,
+        &service,
+        &["--record", rec.to_str().unwrap(), "--record-all"],
+    );
+    let seen = publish_paced(&service, 1500, 100);
+    assert_eq!(seen.len(), 150_000);
+    let t = settled(&service);
+    let n = |k: &str| t[k].as_u64().unwrap();
+    assert_eq!(n("recorded") + n("records_dropped"), 150_000, "{t}");
+    assert!(n("records_written") >= 20_000, "{t}");
+    serve.stop();
+    assert_only_segments(&rec);
+    let kept = read_segments(&rec);
+    let rows = kept["frame_id"].as_array().unwrap();
+    assert!(rows.len() >= 2_000, "the disk holds {} records", rows.len());
+    // The newest are what is kept.
+    let newest = rows.iter().filter_map(Value::as_u64).max().unwrap();
+    assert!(newest >= 1400, "the newest kept is frame {newest}");
+}

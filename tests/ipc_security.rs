@@ -19,9 +19,22 @@ struct OtherUser {
 
 impl OtherUser {
     fn create() -> Self {
-        let name = format!("gmmdet-t{}", std::process::id());
+        Self::add("", &["-M"])
+    }
+
+    /// With a home directory (`/home/NAME`, removed with the user).
+    fn create_with_home(tag: &str) -> Self {
+        Self::add(tag, &["-m"])
+    }
+
+    fn add(tag: &str, home: &[&str]) -> Self {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static N: AtomicU32 = AtomicU32::new(0);
+        let n = N.fetch_add(1, Ordering::SeqCst);
+        let name = format!("gmmdet-t{}{tag}{n}", std::process::id());
         let ok = Command::new("useradd")
-            .args(["-M", "-N", "-s", "/bin/sh", &name])
+            .args(home)
+            .args(["-N", "-s", "/bin/sh", &name])
             .status()
             .unwrap()
             .success();
@@ -43,8 +56,14 @@ impl OtherUser {
 
 impl Drop for OtherUser {
     fn drop(&mut self) {
-        let _ = Command::new("userdel").arg(&self.name).status();
+        let _ = Command::new("userdel").args(["-r", &self.name]).output();
         let _ = std::fs::remove_dir_all(format!("/tmp/gmmdet-{}", self.uid));
+        let fallback = format!("gmmdet-{}-", self.uid);
+        for e in std::fs::read_dir("/tmp").into_iter().flatten().flatten() {
+            if e.file_name().to_string_lossy().starts_with(&fallback) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
         for e in std::fs::read_dir("/dev/shm")
             .into_iter()
             .flatten()
@@ -140,4 +159,300 @@ fn another_user_can_neither_read_nor_write_nor_deny_the_service() {
     }
     let totals = serve.stop();
     assert!(totals.contains("batches 10 "), "{totals}");
+}
+
+/// A private `XDG_RUNTIME_DIR` for one gmmdet process: a fresh domain, removed with its shared
+/// memory afterwards.
+struct FreshDomain {
+    dir: tempfile::TempDir,
+}
+
+impl FreshDomain {
+    fn new() -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::set_permissions(
+            dir.path(),
+            std::os::unix::fs::PermissionsExt::from_mode(0o700),
+        )
+        .unwrap();
+        Self { dir }
+    }
+
+    /// `gmmdet ARGS` in this domain.
+    fn gmmdet(&self, args: &[&str]) -> Output {
+        Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+            .args(args)
+            .env("XDG_RUNTIME_DIR", self.dir.path())
+            .env_remove("GMMDET_IPC_DOMAIN")
+            .output()
+            .unwrap()
+    }
+
+    /// The node counter iceoryx2 made, once a process has made the domain: the one
+    /// `*.global_mgmt` file of its prefix in /dev/shm, which must be the one gmmdet names.
+    fn node_counter(&self) -> std::path::PathBuf {
+        let token = std::fs::read_to_string(self.dir.path().join("gmmdet/domain")).unwrap();
+        let prefix = format!("iox2_{}_", token.trim());
+        let found: Vec<_> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                let n = p.file_name().unwrap().to_string_lossy();
+                n.starts_with(&prefix) && n.ends_with(".global_mgmt")
+            })
+            .collect();
+        assert_eq!(found.len(), 1, "one node counter: {found:?}");
+        let named = gmmdet::ipc::domain::node_counter_path(&prefix);
+        assert_eq!(found[0], named, "gmmdet names the file iceoryx2 uses");
+        named
+    }
+}
+
+impl Drop for FreshDomain {
+    fn drop(&mut self) {
+        let Ok(token) = std::fs::read_to_string(self.dir.path().join("gmmdet/domain")) else {
+            return;
+        };
+        let prefix = format!("iox2_{}_", token.trim());
+        for e in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// Another user watches /dev/shm with inotify and opens every node counter for writing the
+/// moment it appears or changes mode: it never gets one of a gmmdet domain, which creates the
+/// counter 0600 from birth (iceoryx2 alone makes it 0666 first; a chmod after that is a race).
+#[test]
+fn another_user_watching_dev_shm_never_opens_a_node_counter() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("skipped: needs root to create a second user (useradd) and act as it");
+        return;
+    }
+    const WATCHER: &str = r#"
+#include <fcntl.h>
+#include <poll.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/inotify.h>
+#include <time.h>
+#include <unistd.h>
+int main(int argc, char **argv) {
+  int in = inotify_init1(0);
+  if (in < 0 || inotify_add_watch(in, "/dev/shm", IN_CREATE | IN_ATTRIB | IN_MOVED_TO) < 0) {
+    perror("inotify");
+    return 2;
+  }
+  time_t end = time(0) + atoi(argv[1]);
+  char buf[1 << 16];
+  int opened = 0, seen = 0;
+  printf("watching\n");
+  fflush(stdout);
+  while (time(0) < end) {
+    struct pollfd p = {in, POLLIN, 0};
+    if (poll(&p, 1, 100) <= 0) continue;
+    ssize_t n = read(in, buf, sizeof buf);
+    for (char *q = buf; n > 0 && q < buf + n;) {
+      struct inotify_event *e = (struct inotify_event *)q;
+      if (e->len && strstr(e->name, "global_mgmt")) {
+        char path[600];
+        snprintf(path, sizeof path, "/dev/shm/%s", e->name);
+        seen++;
+        if (open(path, O_RDWR) >= 0) { /* kept open, as an attacker would */
+          printf("opened %s\n", path);
+          opened++;
+        }
+      }
+      q += sizeof *e + e->len;
+    }
+  }
+  printf("seen %d opened %d\n", seen, opened);
+  return 0;
+}
+"#;
+    let work = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(
+        work.path(),
+        std::os::unix::fs::PermissionsExt::from_mode(0o755),
+    )
+    .unwrap();
+    let src = work.path().join("watch.c");
+    std::fs::write(&src, WATCHER).unwrap();
+    let exe = work.path().join("watch");
+    let cc = Command::new("cc")
+        .arg(&src)
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .unwrap();
+    assert!(cc.status.success(), "cc: {}", text(&cc));
+    let other = OtherUser::create();
+    let mut watcher = Command::new("runuser")
+        .args(["-u", &other.name, "--"])
+        .arg(&exe)
+        .arg("8")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(watcher.stdout.take().unwrap());
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut out, &mut first).unwrap();
+    assert_eq!(first.trim(), "watching");
+    // Twenty brand-new domains (each a new token, so a new counter file), each made by a
+    // gmmdet process whose first node creates the counter.
+    let domains: Vec<FreshDomain> = (0..20).map(|_| FreshDomain::new()).collect();
+    for d in &domains {
+        let o = d.gmmdet(&["status", "--service", "watched", "--timeout", "0.01"]);
+        assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+        let mode = std::fs::metadata(d.node_counter()).unwrap().mode() & 0o777;
+        assert_eq!(mode, 0o600, "{}", d.node_counter().display());
+    }
+    let status = watcher.wait().unwrap();
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut out, &mut rest).unwrap();
+    assert!(status.success(), "{rest}");
+    assert!(rest.contains(" opened 0\n"), "{rest}");
+    // It did see them come: the watch was real.
+    let seen: usize = rest
+        .split_whitespace()
+        .skip_while(|w| *w != "seen")
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(seen >= 20, "{rest}");
+}
+
+/// A node counter overwritten with garbage makes every new node of the domain fail: gmmdet says
+/// which file, and what to do, instead of iceoryx2's `UnableToGenerateUniqueNodeId`.
+#[test]
+fn a_damaged_node_counter_is_an_error_naming_it() {
+    let d = FreshDomain::new();
+    let o = d.gmmdet(&["status", "--service", "damaged", "--timeout", "0.01"]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    let counter = d.node_counter();
+    let mut garbage = [0u8; 16];
+    garbage
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, b)| *b = 0xa5 ^ i as u8);
+    std::fs::write(&counter, garbage).unwrap();
+    let o = d.gmmdet(&["status", "--service", "damaged", "--timeout", "0.01"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = text(&o);
+    assert!(
+        err.contains(&counter.display().to_string()) && err.contains("damaged"),
+        "{err}"
+    );
+    assert!(err.contains("remove the file"), "says what to do: {err}");
+    assert_eq!(
+        err.matches("iceoryx2 domain:").count(),
+        1,
+        "said once: {err}"
+    );
+}
+
+/// Another user's `mkdir -m 777 /tmp/gmmdet-<uid>` (which its victim cannot remove from the
+/// sticky /tmp) does not stop the victim: without XDG_RUNTIME_DIR its gmmdet processes move to a
+/// fallback no one could have guessed, all of them the same one, and say so.
+#[test]
+fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("skipped: needs root to create two users (useradd) and act as them");
+        return;
+    }
+    let victim = OtherUser::create_with_home("v");
+    let attacker = OtherUser::create_with_home("a");
+    let squatted = format!("/tmp/gmmdet-{}", victim.uid);
+    let r = attacker.sh(&format!("mkdir -m 777 {squatted}"));
+    assert!(r.status.success(), "{}", text(&r));
+    // A copy the victim may read (the fixture is its maker's alone).
+    let shared = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(
+        shared.path(),
+        std::os::unix::fs::PermissionsExt::from_mode(0o755),
+    )
+    .unwrap();
+    let model = shared.path().join("m.safetensors");
+    std::fs::copy(sklearn_fixtures().join("sk_k5.safetensors"), &model).unwrap();
+    std::fs::set_permissions(&model, std::os::unix::fs::PermissionsExt::from_mode(0o644)).unwrap();
+    let bin = env!("CARGO_BIN_EXE_gmmdet");
+    let service = unique_service("squatted");
+    let home = format!("/home/{}", victim.name);
+    let as_victim = |args: &str| {
+        let mut c = Command::new("runuser");
+        c.args(["-u", &victim.name, "--", "env", "-i", "PATH=/usr/bin:/bin"])
+            .arg(format!("HOME={home}"))
+            .args(["sh", "-c", &format!("{bin} {args}")])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped());
+        c
+    };
+    let mut serve = as_victim(&format!(
+        "serve --model {} --service {service}",
+        model.display()
+    ))
+    .spawn()
+    .unwrap();
+    let mut serve_out = std::io::BufReader::new(serve.stdout.take().unwrap());
+    let mut ready = String::new();
+    std::io::BufRead::read_line(&mut serve_out, &mut ready).unwrap();
+    if !ready.starts_with("ready:") {
+        let mut err = String::new();
+        let _ = std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut err);
+        panic!("serve said {ready:?}: {err}");
+    }
+    let det = as_victim(&format!(
+        "synthetic-detector --service {service} --classes 6 --frames 30 --rate 1000"
+    ))
+    .output()
+    .unwrap();
+    assert!(det.status.success(), "{}", text(&det));
+    let said = text(&det);
+    assert!(
+        said.contains(&format!(
+            "{squatted}: not usable (owned by uid {}",
+            attacker.uid
+        )) && said.contains(".cache/gmmdet/tmp-domain"),
+        "the detector is told: {said}"
+    );
+    let mut status = String::new();
+    assert!(wait_until(10.0, || {
+        let o = as_victim(&format!("status --service {service} --json"))
+            .output()
+            .unwrap();
+        status = String::from_utf8_lossy(&o.stdout).into_owned();
+        status.contains("\"batches\":30")
+    }));
+    let pid: serde_json::Value = serde_json::from_str(&status).unwrap();
+    let pid = pid["pid"].as_i64().unwrap() as i32;
+    rustix::process::kill_process(
+        rustix::process::Pid::from_raw(pid).unwrap(),
+        rustix::process::Signal::TERM,
+    )
+    .unwrap();
+    assert!(serve.wait().unwrap().success());
+    // The fallback: the name in the victim's pointer file, a private directory of the victim's.
+    let pointer = std::fs::read_to_string(format!("{home}/.cache/gmmdet/tmp-domain")).unwrap();
+    let fallback = std::path::Path::new(pointer.trim());
+    assert!(
+        fallback
+            .to_string_lossy()
+            .starts_with(&format!("{squatted}-")),
+        "{pointer}"
+    );
+    let meta = std::fs::metadata(fallback).unwrap();
+    assert_eq!((meta.uid(), meta.mode() & 0o777), (victim.uid, 0o700));
+    // The squatter's directory is as it left it.
+    let meta = std::fs::metadata(&squatted).unwrap();
+    assert_eq!((meta.uid(), meta.mode() & 0o777), (attacker.uid, 0o777));
+    let _ = std::fs::remove_dir_all(fallback);
+    let _ = std::fs::remove_dir(&squatted);
 }

@@ -293,3 +293,59 @@ fn a_client_that_never_reads_stalls_neither_scrapes_nor_exit() {
     );
     drop(hog);
 }
+
+/// Slow clients (a byte every 200 ms, for ever: the slowloris attack any local user can make on
+/// 127.0.0.1) are each closed at their request's deadline, and every scrape meanwhile is
+/// answered at once.
+#[test]
+fn slow_clients_neither_hold_the_server_nor_delay_a_scrape() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.safetensors");
+    random_model(6, 3, 1).save(&model).unwrap();
+    let serve = ServeProcess::start(
+        &model,
+        &unique_service("metrics-slowloris"),
+        &["--metrics", "127.0.0.1:0"],
+    );
+    let addr = metrics_addr(&serve.ready);
+    let slow: Vec<_> = (0..8)
+        .map(|_| {
+            let addr = addr.clone();
+            std::thread::spawn(move || {
+                let mut s = TcpStream::connect(&addr).unwrap();
+                let t = std::time::Instant::now();
+                for b in b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: "
+                    .iter()
+                    .cycle()
+                {
+                    if s.write_all(&[*b]).is_err() || t.elapsed() > Duration::from_secs(8) {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                t.elapsed()
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    for i in 0..23 {
+        let t = std::time::Instant::now();
+        let (code, _, body) = get(&addr, "/metrics");
+        assert_eq!(code, 200, "scrape {i}");
+        assert!(body.contains("gmmdet_batches_total"));
+        assert!(
+            t.elapsed() < Duration::from_secs(1),
+            "scrape {i} waited {:?}",
+            t.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    for s in slow {
+        let held = s.join().unwrap();
+        assert!(
+            held < Duration::from_secs(5),
+            "a slow client was held {held:?} (the deadline is 2 s)"
+        );
+    }
+    serve.stop();
+}

@@ -24,6 +24,13 @@ fn signal(child: &Child, sig: Signal) {
     kill_process(Pid::from_child(child), sig).unwrap();
 }
 
+/// A signal by number (rustix names no real-time signal).
+fn raw_signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) with a child's pid and a signal number has no memory effects here.
+    let r = unsafe { libc::kill(child.id() as i32, sig) };
+    assert_eq!(r, 0, "kill {sig}: {}", std::io::Error::last_os_error());
+}
+
 /// A `gmmdet serve` child whose first line is not necessarily `ready:` (a standby).
 fn spawn_serve(service: &str, extra: &[&str]) -> (Child, Receiver<String>) {
     Command::new(env!("CARGO_BIN_EXE_gmmdet"))
@@ -96,6 +103,32 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_every_wait_mode() {
             assert!(
                 round_trip(&det, &mut sub, frame),
                 "{wait}: serving after {signals:?}"
+            );
+            frame += 1;
+        }
+        // Every other signal whose default action would end it (src/signals.rs says why each
+        // is ignored), the real-time ones too.
+        let raw = [
+            libc::SIGALRM,
+            libc::SIGVTALRM,
+            libc::SIGPWR,
+            libc::SIGXCPU,
+            libc::SIGXFSZ,
+            libc::SIGSYS,
+            libc::SIGTRAP,
+            libc::SIGSTKFLT,
+            libc::SIGIO,
+            libc::SIGPIPE,
+            libc::SIGRTMIN(),
+            libc::SIGRTMIN() + 7,
+            libc::SIGRTMAX(),
+        ];
+        for sig in raw {
+            raw_signal(&serve.child, sig);
+            std::thread::sleep(Duration::from_millis(30));
+            assert!(
+                round_trip(&det, &mut sub, frame),
+                "{wait}: serving after signal {sig}"
             );
             frame += 1;
         }
@@ -599,4 +632,155 @@ fn every_command_survives_a_closed_stdout() {
         "the report went to stderr: {stderr}"
     );
     assert!(!stderr.contains("internal error"), "{stderr}");
+}
+
+/// The scorer lock file of `service` in this process's domain.
+fn lock_file(service: &str) -> std::path::PathBuf {
+    let domain = gmmdet::ipc::Domain::get().unwrap();
+    let readable: String = service
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    let found = std::fs::read_dir(domain.root())
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.contains(&format!("gmmdet_{readable}_")) && n.ends_with(".scorer.lock")
+        });
+    found.expect("the scorer's lock file")
+}
+
+/// Verdict batches received within `quiet` of the last one.
+fn drain(sub: &mut VerdictSubscriber, quiet: Duration) -> Vec<u64> {
+    let mut frames = vec![];
+    while let Some(b) = sub.wait(quiet).unwrap() {
+        frames.push(b.header().frame_id);
+    }
+    frames
+}
+
+/// A tmp cleaner (or a logout) removes the live scorer's lock file: neither a waiting standby
+/// nor a new scorer goes live beside it (one verdict batch per frame), the live one makes its
+/// file again, and the standby still takes over when it dies.
+#[test]
+fn a_removed_lock_file_never_gives_a_service_two_scorers() {
+    let service = unique_service("unlocked");
+    let first = ServeProcess::start(&model(), &service, &[]);
+    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
+    assert!(next_line(&out).starts_with("standby:"));
+    let lock = lock_file(&service);
+    std::fs::remove_file(&lock).unwrap();
+    std::thread::sleep(Duration::from_millis(1500)); // the standby polls every 50 ms
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    for f in 0..10 {
+        assert!(round_trip(&det, &mut sub, f));
+    }
+    assert!(
+        drain(&mut sub, Duration::from_millis(300)).is_empty(),
+        "one answer per frame"
+    );
+    assert_eq!(sub.scorers(), 1);
+    assert!(
+        out.try_recv().is_err(),
+        "the standby did not go live beside the scorer"
+    );
+    // A new scorer without --standby is refused too.
+    let third = gmmdet(&[
+        "serve",
+        "--model",
+        model().to_str().unwrap(),
+        "--service",
+        &service,
+    ]);
+    assert_eq!(third.code, 1, "{}", third.stderr);
+    assert!(
+        third.stderr.contains("already has a live scorer"),
+        "{}",
+        third.stderr
+    );
+    assert!(lock.exists(), "the lock file is there again");
+    // The live one dies: the standby takes over, alone.
+    signal(&first.child, Signal::KILL);
+    assert!(next_line(&out).starts_with("ready:"));
+    let mut f = 10;
+    assert!(
+        (0..50).any(|_| {
+            f += 1;
+            round_trip(&det, &mut sub, f)
+        }),
+        "the standby answers"
+    );
+    assert_eq!(sub.scorers(), 1);
+    signal(&standby, Signal::TERM);
+    assert!(standby.wait().unwrap().success());
+}
+
+/// After `gmmdet reload --model m2` the primary is killed: the standby, started with m1, takes
+/// over serving m2, the model the primary served, and says so.
+#[test]
+fn a_standby_takes_over_with_the_model_the_primary_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let m1 = dir.path().join("m1.safetensors");
+    let m2 = dir.path().join("m2.safetensors");
+    gmmdet::synthetic::random_model(6, 3, 1).save(&m1).unwrap();
+    gmmdet::synthetic::random_model(6, 3, 2).save(&m2).unwrap();
+    let id = |p: &std::path::Path| gmmdet::ipc::schema::fnv1a(&std::fs::read(p).unwrap());
+    let service = unique_service("failover-model");
+    let first = ServeProcess::start(&m1, &service, &[]);
+    let (mut standby, out) = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "serve",
+            "--model",
+            m1.to_str().unwrap(),
+            "--service",
+            &service,
+        ])
+        .arg("--standby")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+        .pipe_lines();
+    assert!(next_line(&out).starts_with("standby:"));
+    let r = gmmdet(&[
+        "reload",
+        "--service",
+        &service,
+        "--model",
+        m2.to_str().unwrap(),
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
+    let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
+    assert!(round_trip(&det, &mut sub, 0));
+    signal(&first.child, Signal::KILL);
+    let said = next_line(&out);
+    assert!(
+        said.starts_with("standby: taking over with") && said.contains("m2.safetensors"),
+        "{said}"
+    );
+    assert!(next_line(&out).starts_with("ready:"));
+    let mut f = 0;
+    let model_id = (0..50).find_map(|_| {
+        f += 1;
+        let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
+        det.publish(&gmmdet::ipc::Frame {
+            frame_id: f,
+            capture_ns: gmmdet::ipc::monotonic_ns(),
+            boxes: &[[0.0, 0.0, 1.0, 1.0]],
+            scores: &[0.9],
+            labels: &[0],
+            logits: &logits,
+        })
+        .unwrap();
+        sub.wait(Duration::from_millis(200))
+            .unwrap()
+            .map(|b| b.header().model_id)
+    });
+    assert_eq!(model_id, Some(id(&m2)), "m2 serves (m1 is {:x})", id(&m1));
+    signal(&standby, Signal::TERM);
+    assert!(standby.wait().unwrap().success());
 }

@@ -17,15 +17,29 @@ afterwards; copy what must outlive it. Element counts come from the gmmdet heade
 
 Importing this module changes nothing in the process: iceoryx2's log level is the caller's to
 set, with `configure_logging()` or iceoryx2's own functions.
+
+Every gmmdet process of a user, Rust or Python, meets in that user's private iceoryx2 domain
+(src/ipc/domain.rs, the same rules on both sides; `GMMDET_IPC_DOMAIN=iceoryx2` leaves it). What
+keeps a process out of it is a `DomainError` (or, for a directory someone else could enter, a
+PermissionError) naming the file, what is wrong with it and what to do.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import hashlib
+import importlib.metadata
+import math
+import numbers
+import operator
 import os
+import re
 import secrets
 import stat
+import struct
 import time
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
@@ -38,7 +52,15 @@ from . import schema as s
 from .frame import Frame
 from .schema import Head, HeadLike
 
-__all__ = ["DetectorPublisher", "Head", "Qos", "VerdictBatch", "VerdictSubscriber", "configure_logging"]
+__all__ = [
+    "DetectorPublisher",
+    "DomainError",
+    "Head",
+    "Qos",
+    "VerdictBatch",
+    "VerdictSubscriber",
+    "configure_logging",
+]
 
 
 def configure_logging(level: iox2.LogLevel = iox2.LogLevel.Error) -> None:
@@ -62,39 +84,59 @@ LOGIT_SUBSCRIBERS = 6
 VERDICT_PUBLISHERS = 4
 
 DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
+FALLBACK_POINTER = ".cache/gmmdet/tmp-domain"  # below $HOME: the name of a fallback base in /tmp
 _domain: tuple[Any, str | None] | None = None
+
+
+class DomainError(RuntimeError):
+    """gmmdet's private iceoryx2 domain cannot be used as it is: its message names the file or
+    directory, what is wrong with it and what to do (src/ipc/domain.rs, the same rules)."""
+
+
+def _dir_problem(path: str) -> str | None:
+    """Creates `path` 0700, or says why the one there is not a directory of ours no one else
+    can enter (None when it is one)."""
+    try:
+        os.mkdir(path, 0o700)
+        return None
+    except FileExistsError:
+        pass
+    st = os.lstat(path)
+    if not stat.S_ISDIR(st.st_mode):
+        return "not a directory"
+    if st.st_uid != os.geteuid():
+        return f"owned by uid {st.st_uid}, not {os.geteuid()}"
+    if st.st_mode & 0o077:
+        return f"mode {st.st_mode & 0o777:o} lets other users in"
+    return None
 
 
 def _private_dir(path: str) -> None:
     """Creates `path` 0700, or checks that the one there is a directory of ours no one else can
-    enter (src/ipc/domain.rs, the same rules)."""
-    try:
-        os.mkdir(path, 0o700)
-        return
-    except FileExistsError:
-        pass
-    st = os.lstat(path)
-    why = None
-    if not stat.S_ISDIR(st.st_mode):
-        why = "not a directory"
-    elif st.st_uid != os.geteuid():
-        why = f"owned by uid {st.st_uid}, not {os.geteuid()}"
-    elif st.st_mode & 0o077:
-        why = f"mode {st.st_mode & 0o777:o} lets other users in"
+    enter: a directory another user made first would let them in."""
+    why = _dir_problem(path)
     if why:
         raise PermissionError(f"{path}: {why}; remove it, or set {DOMAIN_VAR}=iceoryx2")
+
+
+def _read_small(path: str) -> str | None:
+    """A small file's text, never through a symlink; None when it does not exist."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return None
+    with os.fdopen(fd, "rb") as f:
+        return f.read(4096).decode(errors="replace")
 
 
 def _domain_token(path: str) -> str:
     """The token in `path`, or a new one linked there whole by whichever process comes first."""
 
     def read() -> str | None:
-        try:
-            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
-        except FileNotFoundError:
+        text = _read_small(path)
+        if text is None:
             return None
-        with os.fdopen(fd) as f:
-            token = f.read().strip()
+        token = text.strip()
         if len(token) != 16 or any(c not in "0123456789abcdefABCDEF" for c in token):
             raise ValueError(f"{path}: not a domain token: {token!r}")
         return token
@@ -118,9 +160,103 @@ def _domain_token(path: str) -> str:
     return token
 
 
+def _base() -> str:
+    """The base directory of this user's private domain: `$XDG_RUNTIME_DIR/gmmdet`, else
+    `/tmp/gmmdet-<uid>`, else (another user holds that name: /tmp is sticky, so its owner
+    cannot even remove it) a fallback recorded in `$HOME`, of which the user is told."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        base = os.path.join(runtime, "gmmdet")
+        _private_dir(base)
+        return base
+    tmp = f"/tmp/gmmdet-{os.geteuid()}"
+    why = _dir_problem(tmp)
+    if why is None:
+        return tmp
+    try:
+        base, pointer = _fallback_base(tmp)
+    except OSError as e:
+        raise DomainError(
+            f"{tmp}: {why}, and no fallback: {e}; set XDG_RUNTIME_DIR to a private directory of this user's"
+        ) from e
+    warnings.warn(
+        f"{tmp}: not usable ({why}): this user's gmmdet domain is {base} instead (recorded in {pointer}); "
+        "set XDG_RUNTIME_DIR to a private directory to avoid /tmp",
+        RuntimeWarning,
+        stacklevel=5,  # _base, _config, _node, the client's constructor, its caller
+    )
+    return base
+
+
+def _fallback_base(tmp: str) -> tuple[str, str]:
+    """The base named in `$HOME/.cache/gmmdet/tmp-domain`, or a new `<tmp>-<16 random hex>`
+    recorded there (a name no one can know before it exists). Returns the base and the pointer."""
+    home = os.environ.get("HOME")
+    if not home:
+        raise FileNotFoundError("HOME is not set")
+    pointer = os.path.join(home, FALLBACK_POINTER)
+    cache = os.path.dirname(pointer)
+    os.makedirs(cache, 0o700, exist_ok=True)
+    _private_dir(cache)
+    there = os.path.lexists(pointer)  # before reading: one made after this is another process's
+    base = _read_pointer(pointer, tmp)
+    if base is not None and _dir_problem(base) is None:
+        return base, pointer
+    made = _new_fallback_dir(tmp)
+    _write_pointer(pointer, made, replace=there)
+    base = _read_pointer(pointer, tmp)
+    if base is None or base == made or _dir_problem(base) is not None:
+        return made, pointer
+    os.rmdir(made)  # another process recorded its own first: the processes meet in that one
+    return base, pointer
+
+
+def _read_pointer(pointer: str, tmp: str) -> str | None:
+    """The fallback a pointer file names: None when there is none, or it names anything but
+    `<tmp>-<16 lowercase hex>`."""
+    text = _read_small(pointer)
+    if text is None:
+        return None
+    base = text.strip()
+    return base if re.fullmatch(re.escape(tmp) + "-[0-9a-f]{16}", base) else None
+
+
+def _new_fallback_dir(tmp: str) -> str:
+    """A new private `<tmp>-<16 hex>`, under a name no one could have guessed."""
+    for _ in range(16):
+        path = f"{tmp}-{secrets.token_hex(8)}"
+        try:
+            os.mkdir(path, 0o700)
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free name {tmp}-<hex> for a fallback directory after 16 tries")
+
+
+def _write_pointer(pointer: str, base: str, replace: bool) -> None:
+    """Writes the pointer file whole (a temporary beside it): linked when there is none, so the
+    first of processes racing wins and the others read its pointer back; renamed over one that
+    names no usable directory."""
+    tmp = f"{pointer}.{os.getpid()}.tmp"
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)  # left by a process of the same pid: the directory is ours alone
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(base + "\n")
+        if replace:
+            os.replace(tmp, pointer)
+        else:
+            with contextlib.suppress(FileExistsError):
+                os.link(tmp, pointer)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
 def _config() -> tuple[Any, str | None]:
-    """The iceoryx2 configuration of gmmdet's domain: a private one per user unless
-    GMMDET_IPC_DOMAIN=iceoryx2 (src/ipc/domain.rs says why and where)."""
+    """The iceoryx2 configuration of gmmdet's domain and its prefix: a private one per user
+    unless GMMDET_IPC_DOMAIN=iceoryx2 (src/ipc/domain.rs says why and where)."""
     global _domain
     if _domain is not None:
         return _domain
@@ -131,9 +267,7 @@ def _config() -> tuple[Any, str | None]:
         return _domain
     if mode:
         raise ValueError(f'{DOMAIN_VAR}={mode!r}: expected unset (a private domain per user) or "iceoryx2"')
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    base = os.path.join(runtime, "gmmdet") if runtime else f"/tmp/gmmdet-{os.geteuid()}"
-    _private_dir(base)
+    base = _base()
     root = os.path.join(base, "iceoryx2")
     _private_dir(root)
     prefix = f"iox2_{_domain_token(os.path.join(base, 'domain'))}_"
@@ -143,21 +277,130 @@ def _config() -> tuple[Any, str | None]:
     return _domain
 
 
+def _iceoryx2_version() -> tuple[int, int, int]:
+    """The iceoryx2 package's major, minor, patch: the version iceoryx2 marks its shared
+    memory with, and puts in the node counter's name."""
+    text = importlib.metadata.version("iceoryx2")
+    m = re.match(r"(\d+)\.(\d+)\.(\d+)", text)
+    if m is None:
+        raise DomainError(f"iceoryx2 version {text!r}: expected major.minor.patch")
+    return int(m[1]), int(m[2]), int(m[3])
+
+
+# The Rust type iceoryx2 0.10 keeps the node counter in: its shared memory's name carries the
+# SHA-1 of the type's name (iceoryx2-cal's dynamic_storage_configuration.rs, path_for_with_type).
+_NODE_COUNTER_TYPE = b"iceoryx2::node::global_management_segment::State"
+
+
+def _node_counter_path(prefix: str) -> str:
+    """`/dev/shm/<prefix><SHA-1 of the counter's type>_node.<major_minor_patch>.global_mgmt`:
+    where iceoryx2 keeps the domain's node counter (its GlobalManagementSegment)."""
+    major, minor, patch = _iceoryx2_version()
+    type_hash = hashlib.sha1(_NODE_COUNTER_TYPE).hexdigest()
+    return f"/dev/shm/{prefix}{type_hash}_node.{major}_{minor}_{patch}.global_mgmt"
+
+
+def _node_counter_mark() -> int:
+    """The u64 iceoryx2 writes first in its shared memory once it is initialised."""
+    major, minor, patch = _iceoryx2_version()
+    return (major << 32) | (minor << 16) | patch
+
+
+def _create_node_counter(path: str) -> None:
+    """Creates the node counter as iceoryx2 would, but never open to others (iceoryx2 makes it
+    0666, and a chmod after the fact leaves a window in which another user opens it and keeps the
+    descriptor): write-only while it is filled in (iceoryx2's openers wait for the read bit),
+    then 0600. There already: nothing."""
+    data = struct.pack("<QI4x", _node_counter_mark(), 0)  # version, node counter, padding
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o200)
+    except FileExistsError:
+        return
+    except OSError as e:
+        raise DomainError(f"{path}: creating iceoryx2's node counter: {e}") from e
+    try:
+        os.ftruncate(fd, len(data))
+        if os.pwrite(fd, data, 0) != len(data):
+            raise OSError("short write")
+        os.fchmod(fd, 0o600)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # half made, it would keep every opener waiting for its read bit
+        raise DomainError(f"{path}: creating iceoryx2's node counter: {e}") from e
+    finally:
+        os.close(fd)
+
+
+def _check_node_counter(path: str) -> None:
+    """Refuses a node counter another user owns, or whose version mark is not iceoryx2's:
+    every new node of the domain would fail, with an error that does not say why."""
+
+    def damaged(what: str) -> DomainError:
+        return DomainError(
+            f"{path}: iceoryx2's node counter is damaged ({what}); stop every gmmdet process of this "
+            "user, remove the file, and start again"
+        )
+
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(st.st_mode):
+        raise damaged("not a regular file")
+    if st.st_uid != os.geteuid():
+        raise damaged(f"owned by uid {st.st_uid}, not {os.geteuid()}")
+    if not st.st_mode & 0o400:
+        return  # being filled in by another process: iceoryx2 waits for it
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        try:
+            head = os.pread(fd, 8, 0)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        raise damaged(f"unreadable: {e}") from e
+    expected = _node_counter_mark()
+    if len(head) < 8:
+        raise damaged(f"{len(head)} bytes, expected a version mark of 8 ({expected:#x})")
+    found = struct.unpack("<Q", head)[0]
+    if found != expected:
+        raise damaged(f"version mark {found:#x}, expected {expected:#x}")
+
+
+def _close_node_counters(prefix: str) -> None:
+    """After a node starts: every node counter of the domain that is ours yet open to others
+    (made by a program other than gmmdet: iceoryx2 itself makes it 0666) is made 0600, with a
+    warning, since it was open until now."""
+    for name in os.listdir("/dev/shm"):
+        if not (name.startswith(prefix) and name.endswith(".global_mgmt")):
+            continue
+        path = os.path.join("/dev/shm", name)
+        try:
+            st = os.lstat(path)
+            if not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or not st.st_mode & 0o077:
+                continue
+            os.chmod(path, 0o600)
+        except OSError:
+            continue
+        warnings.warn(
+            f"{path}: was mode {st.st_mode & 0o777:o}, open to other users (made by a program other than "
+            "gmmdet); now 0600",
+            RuntimeWarning,
+            stacklevel=4,  # _close_node_counters, _node, the client's constructor, its caller
+        )
+
+
 def _node() -> Any:
-    """A node in gmmdet's domain; then the domain's global_mgmt files are made 0600 (iceoryx2
-    creates them writable by every user)."""
+    """A node in gmmdet's domain. In a private one the node counter is created 0600 first, and
+    one found damaged or not ours is refused (`DomainError`) before iceoryx2 trips over it."""
     cfg, prefix = _config()
+    if prefix is not None:
+        counter = _node_counter_path(prefix)
+        _create_node_counter(counter)
+        _check_node_counter(counter)
     node = iox2.NodeBuilder.new().config(cfg).create(iox2.ServiceType.Ipc)
     if prefix is not None:
-        for name in os.listdir("/dev/shm"):
-            if name.startswith(prefix) and name.endswith(".global_mgmt"):
-                path = os.path.join("/dev/shm", name)
-                try:
-                    st = os.stat(path)
-                    if st.st_uid == os.geteuid() and st.st_mode & 0o077:
-                        os.chmod(path, 0o600)
-                except OSError:
-                    pass
+        _close_node_counters(prefix)
     return node
 
 
@@ -194,6 +437,69 @@ def _bytes_at(address: int, nbytes: int) -> ctypes.Array[ctypes.c_char]:
     return (ctypes.c_char * nbytes).from_address(address)
 
 
+_U64_MAX = 2**64 - 1
+_U32_MAX = 2**32 - 1
+
+
+def _u64(name: str, value: int) -> int:
+    """`value` as an int in [0, 2**64 - 1]; else an error naming it (the header's ctypes fields
+    would wrap it silently: frame -1 would arrive as 2**64 - 1)."""
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be an integer, got {value!r}") from None
+    if not 0 <= v <= _U64_MAX:
+        raise ValueError(f"{name} must be in [0, 2**64 - 1], got {v}")
+    return v
+
+
+def _rows(name: str, value: ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
+    """`value` as float32 of exactly `shape` (an empty array too when it has no rows); a
+    reshape would silently pair one detection's numbers with another's."""
+    a = np.asarray(value, dtype=np.float32)
+    if a.shape != shape and not (shape[0] == 0 and a.size == 0):
+        want = ", ".join(["n" if i == 0 else str(d) for i, d in enumerate(shape)])
+        raise ValueError(f"{name} must be [{want}] with n = {shape[0]}, got shape {a.shape}")
+    return a.reshape(shape)
+
+
+def _labels(value: ArrayLike, n: int) -> np.ndarray:
+    """`value` as [n] uint32; else a ValueError naming the first label that is not an integer
+    in [0, 2**32 - 1] (a cast would wrap it into another class: 2**40 into class 0)."""
+    a = np.asarray(value)
+    if a.shape != (n,) and not (n == 0 and a.size == 0):
+        raise ValueError(f"labels must be [n] with n = {n}, got shape {a.shape}")
+    a = a.reshape(n)
+    kind = a.dtype.kind
+    if kind in "bu" and a.dtype.itemsize <= 4:
+        return a.astype(np.uint32, copy=False)  # every value is one (a Frame's labels, uint32)
+    if kind in "iu":
+        if not n or (a.min() >= 0 and a.max() <= _U32_MAX):
+            return a.astype(np.uint32, copy=False)
+        ok = (a >= 0) & (a <= _U32_MAX)
+    elif kind == "f":
+        f = a.astype(np.float64)  # exact for every float32 (2**32 - 1 is not one)
+        ok = (f >= 0) & (f <= _U32_MAX) & (f == np.floor(f))  # NaN fails every comparison
+    elif kind == "O":
+        ok = np.fromiter((_is_label(x) for x in a), dtype=bool, count=n)
+    else:
+        raise ValueError(f"labels must be integers in [0, 2**32 - 1], got an array of {a.dtype}")
+    if not ok.all():
+        i = int(np.argmin(ok))
+        x = a[i].item() if isinstance(a[i], np.generic) else a[i]
+        raise ValueError(f"labels[{i}] = {x!r}: a label must be an integer in [0, 2**32 - 1]")
+    return a.astype(np.uint32)
+
+
+def _is_label(x: object) -> bool:
+    """One label of an object array (Python ints beyond int64, mixed types)."""
+    if isinstance(x, (int, np.integer)):
+        return 0 <= int(x) <= _U32_MAX
+    if isinstance(x, (float, np.floating)):
+        return math.isfinite(x) and x == math.floor(x) and 0 <= x <= _U32_MAX
+    return False
+
+
 class DetectorPublisher:
     """Publishes one detector's frames to NAME/logits. `head` takes a `Head` or its older
     spellings (the wire value 0/1, "softmax"/"sigmoid"); the attribute `head` is a `Head`."""
@@ -209,7 +515,7 @@ class DetectorPublisher:
         if logit_dim <= 0:
             raise ValueError("logit_dim must be positive")
         qos = Qos() if qos is None else qos
-        self.detector_id, self.logit_dim = detector_id, logit_dim
+        self.detector_id, self.logit_dim = _u64("detector_id", detector_id), logit_dim
         self.head: Head = Head.parse(head)
         self._node = _node()
         self._ps, self._ev = _services(self._node, service, "logits", qos)
@@ -234,16 +540,22 @@ class DetectorPublisher:
         logits: ArrayLike,
         capture_ns: int | None = None,
     ) -> int:
-        """One frame: boxes [n, 4], scores [n], labels [n], logits [n, D]. Returns how many
-        subscribers received it."""
-        logits = np.asarray(logits)
-        n = len(logits)
+        """One frame: boxes [n, 4], scores [n], labels [n], logits [n, D], n at most
+        `gmmdet.schema.MAX_DETECTIONS`. Returns how many subscribers received it. Anything the
+        wire cannot carry as given (a shape, an id or a label out of its type's range) is a
+        ValueError naming it, and nothing is sent; non-finite logits are sent (the scorer flags
+        those detections INVALID_INPUT)."""
+        frame_id = _u64("frame_id", frame_id)
+        capture_ns = time.monotonic_ns() if capture_ns is None else _u64("capture_ns", capture_ns)
+        logits = np.asarray(logits, dtype=np.float32)
+        n = len(logits) if logits.ndim else 0
         if logits.shape != (n, self.logit_dim) and not (n == 0 and logits.size == 0):
             raise ValueError(f"logits must be [n, {self.logit_dim}], got {logits.shape}")
-        boxes = np.asarray(boxes, dtype=np.float32).reshape(n, 4)
-        scores, labels = np.asarray(scores), np.asarray(labels)
-        if len(scores) != n or len(labels) != n:
-            raise ValueError(f"{n} logit rows but {len(scores)} scores and {len(labels)} labels")
+        if n > s.MAX_DETECTIONS:
+            raise ValueError(f"logits has {n} rows: a frame carries at most {s.MAX_DETECTIONS} detections")
+        logits = logits.reshape(n, self.logit_dim)
+        boxes, scores = _rows("boxes", boxes, (n, 4)), _rows("scores", scores, (n,))
+        labels = _labels(labels, n)
         sample = self._publisher.loan_slice_uninit(n * (s.META_WORDS + self.logit_dim))
         if n:
             mem = _bytes_at(sample.payload_ptr, 4 * n * (s.META_WORDS + self.logit_dim))
@@ -260,7 +572,7 @@ class DetectorPublisher:
         h.head = self.head
         h.detector_id = self.detector_id
         h.frame_id = frame_id
-        h.capture_ns = time.monotonic_ns() if capture_ns is None else capture_ns
+        h.capture_ns = capture_ns
         h.publish_ns = time.monotonic_ns()
         h.num_detections = n
         h.logit_dim = self.logit_dim
@@ -394,8 +706,10 @@ class VerdictSubscriber:
 
     def wait(self, timeout_s: float) -> VerdictBatch | None:
         """The next batch, sleeping on the verdict event service; None only once `timeout_s`
-        has passed (a notification whose sample was already taken does not end the wait)."""
-        end = time.monotonic() + timeout_s
+        has passed (a notification whose sample was already taken does not end the wait).
+        `math.inf` waits until a batch comes. A signal that interrupts the sleep runs its Python
+        handler and the wait goes on, so a SIGINT is a plain KeyboardInterrupt out of `wait`."""
+        end = time.monotonic() + _timeout(timeout_s)
         while True:
             b = self.receive()
             if b is not None:
@@ -403,4 +717,39 @@ class VerdictSubscriber:
             left = end - time.monotonic()
             if left <= 0:
                 return None
-            self._listener.timed_wait(iox2.Duration.from_micros(max(1, int(left * 1e6))))
+            if not self._sleep(min(left, _WAIT_SLICE_S)):
+                _run_signal_handlers()
+
+    def _sleep(self, secs: float) -> bool:
+        """Sleeps on the event service for at most `secs`; False when a signal interrupted it.
+        The except clause calls nothing: Python runs pending signal handlers at its next call,
+        and that must come after the clause, or a handler's exception (KeyboardInterrupt) would
+        be raised while iceoryx2's error is being handled, chained to it."""
+        duration = iox2.Duration.from_micros(max(1, int(secs * 1e6)))
+        try:
+            self._listener.timed_wait(duration)
+        except iox2.ListenerWaitError as e:
+            if e.args != _INTERRUPTED:
+                raise
+            return False
+        return True
+
+
+_WAIT_SLICE_S = 3600.0  # the longest single sleep: iceoryx2's Duration cannot hold math.inf
+_INTERRUPTED = ("InterruptSignal",)  # ListenerWaitError's args when a signal ended the sleep
+
+
+def _timeout(timeout_s: float) -> float:
+    """`timeout_s` checked: a number of seconds >= 0, or math.inf for none."""
+    if not isinstance(timeout_s, numbers.Real):
+        raise TypeError(f"timeout_s must be a number of seconds, got {timeout_s!r}")
+    t = float(timeout_s)
+    if math.isnan(t) or t < 0:
+        raise ValueError(f"timeout_s must be >= 0 seconds (math.inf: no timeout), got {timeout_s!r}")
+    return t
+
+
+def _run_signal_handlers() -> None:
+    """Runs the Python handlers of the signals that arrived (in the main thread; elsewhere
+    nothing): their exceptions, KeyboardInterrupt among them, come out of here."""
+    ctypes.pythonapi.PyErr_CheckSignals()

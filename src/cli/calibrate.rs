@@ -59,6 +59,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut v = vec![Verdict::default(); val.len()];
     scorer.score(&x, &mut v, None)?;
     let lls: Vec<f64> = v.iter().map(|v| v.max_log_likelihood as f64).collect();
+    require_finite_log_likelihoods(&lls, types, &val)?;
     let pick = |t| scores_of(&lls, types, t);
     let pos = pick(DetectionType::Correct);
     let (neg, what) = match pick(DetectionType::OpenSet) {
@@ -94,8 +95,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         (None, Some(tpr)) => {
             // The target is in [0, 1] and there are positives: only a non-finite score is left.
-            threshold_for_tpr(&pos, tpr)
-                .context("--target-tpr: a correct detection's log-likelihood is not finite")?
+            threshold_for_tpr(&pos, tpr).context("--target-tpr: no finite threshold")?
         }
         (None, None) => unreachable!("clap requires one"),
     };
@@ -115,4 +115,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         out.path().display()
     );
     Ok(())
+}
+
+/// Refuses a calibration row whose best log-likelihood is not finite (finite logits so large,
+/// 1e30 say, that the f32 scorer overflows), naming the file and the row, as every input
+/// error does: a threshold cannot be placed among such scores.
+fn require_finite_log_likelihoods(
+    lls: &[f64],
+    types: &[DetectionType],
+    val: &Detections,
+) -> anyhow::Result<()> {
+    let used = [
+        DetectionType::Correct,
+        DetectionType::Misclassified,
+        DetectionType::OpenSet,
+    ];
+    match lls
+        .iter()
+        .zip(types)
+        .position(|(ll, t)| !ll.is_finite() && used.contains(t))
+    {
+        Some(row) => bail!(
+            "{}: row {row} (type {}): its log-likelihood under the model is {} (logits too large \
+             for the f32 scorer); such a detection cannot be calibrated on",
+            val.file.display(),
+            types[row] as u8,
+            lls[row]
+        ),
+        None => Ok(()),
+    }
 }

@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use gmmdet::harvest::HarvestOptions;
 use gmmdet::ipc::schema::MAX_DETECTIONS;
-use gmmdet::ipc::{IpcError, Qos, ScorerLock, ServeOptions, Server, WaitMode};
+use gmmdet::ipc::{Qos, ScorerLock, ServeOptions, Server, WaitMode};
 use gmmdet::metrics::MetricsServer;
 use gmmdet::signals::Signals;
 use gmmdet::Model;
@@ -109,26 +109,50 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // First: from here on SIGTERM means "finish and report", even while standing by.
     let signals = Signals::install()?;
     signals.catch_hangup()?;
+    signals.ignore_the_rest()?;
     // Loaded before standing by, so a bad model fails at once; and again after a wait, so a
-    // standby serves the file as it is when it takes over, not as it was when it started.
+    // standby serves the model as it is when it takes over: the one its predecessor served
+    // last (after its reloads), else the file as it is then.
     let (mut model, mut model_id) = Model::load_with_id(&a.model)?;
-    let Some((lock, waited)) = take_service(&a.service, a.standby, signals)? else {
+    let mut model_path = std::path::absolute(&a.model).unwrap_or_else(|_| a.model.clone());
+    let qos = a.qos.qos();
+    let taken = ScorerLock::take(&a.service, &qos, a.standby, signals, |pid| {
+        let pid = pid.map_or("unknown".to_string(), |p| p.to_string());
+        say(&format!(
+            "standby: {} is served by pid {pid}; taking over when it exits",
+            a.service
+        ))
+    })?;
+    let Some((lock, waited)) = taken else {
         say("stopped: before taking over the service");
         return Ok(());
     };
     if waited {
-        (model, model_id) = Model::load_with_id(&a.model)?;
+        model_path = successor_model(&lock, model_path);
+        (model, model_id) = Model::load_with_id(&model_path).with_context(|| {
+            format!(
+                "taking over {}: the model to serve, {}",
+                a.service,
+                model_path.display()
+            )
+        })?;
     }
+    // As given, unless a standby took over with another.
+    let shown = if std::path::absolute(&a.model).is_ok_and(|p| p == model_path) {
+        a.model.clone()
+    } else {
+        model_path.clone()
+    };
     let opts = ServeOptions {
         service: a.service.clone(),
-        model_path: std::path::absolute(&a.model).unwrap_or_else(|_| a.model.clone()),
+        model_path: model_path.clone(),
         wait: match a.wait {
             WaitArg::Event => WaitMode::Event,
             WaitArg::Spin => WaitMode::Spin,
             WaitArg::Adaptive => WaitMode::Adaptive,
         },
         per_class: a.per_class,
-        qos: a.qos.qos(),
+        qos,
         report_every: Duration::from_secs_f64(a.report_every),
         second_core_from: a.second_core_from,
         record: a.record.as_ref().map(|dir| HarvestOptions {
@@ -157,7 +181,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // Tests and scripts wait for this line.
     say(&format!(
         "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?}){metrics_line}",
-        a.model.display(),
+        shown.display(),
         model.dim(),
         model.num_classes(),
         model.threshold(),
@@ -182,22 +206,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The service's scorer lock: at once, or with `standby` once the live scorer exits (`None`
-/// when SIGINT or SIGTERM came first), and whether it had to wait.
-fn take_service(
-    service: &str,
-    standby: bool,
-    signals: &Signals,
-) -> anyhow::Result<Option<(ScorerLock, bool)>> {
-    match ScorerLock::acquire(service) {
-        Ok(lock) => Ok(Some((lock, false))),
-        Err(IpcError::ScorerLive { pid, .. }) if standby => {
-            let pid = pid.map_or("unknown".to_string(), |p| p.to_string());
-            say(&format!(
-                "standby: {service} is served by pid {pid}; taking over when it exits"
-            ));
-            Ok(ScorerLock::wait(service, signals)?.map(|lock| (lock, true)))
-        }
-        Err(e) => Err(e.into()),
+/// The model a standby serves when it takes over: the one its predecessor recorded serving
+/// (after a reload, not the one this standby was started with), said when it differs; else
+/// `own`.
+fn successor_model(lock: &ScorerLock, own: PathBuf) -> PathBuf {
+    let Some(prev) = lock.previous() else {
+        return own;
+    };
+    if prev.model_path != own {
+        say(&format!(
+            "standby: taking over with {} (model {}), the model the previous scorer served, \
+             not --model {}",
+            prev.model_path.display(),
+            prev.model_id,
+            own.display()
+        ));
     }
+    prev.model_path.clone()
 }

@@ -6,8 +6,10 @@
 //! dropped and counted, and the scorer never waits. A writer thread empties the ring into
 //! segments, each written to a temporary file and renamed into place
 //! (`harvest-<unix ms>-<pid>-<n>.npz`), so a reader never sees a torn file; a segment is closed
-//! when it is large or old enough, and when the scorer stops. The oldest segments are deleted
-//! when the directory's segments exceed the size cap, or when the disk is full. The files are `.npz` archives with the keys
+//! when it is large or old enough, and when the scorer stops; large is at most a quarter of the
+//! cap and of the room the disk has, so segments fit a small disk. The oldest segments are
+//! deleted when the directory's segments exceed the size cap, or when the disk is full and that
+//! makes room ([`segment::Rotation`]). The files are `.npz` archives with the keys
 //! the offline tools read (`logits`, `labels`, `scores`) and the record's context beside them
 //! ([`segment`]).
 
@@ -58,7 +60,7 @@ pub struct WriterCounts {
     /// Records of segments that could not be written (a full disk, a removed directory).
     pub lost_writing: AtomicU64,
     pub segments: AtomicU64,
-    /// Segments deleted to stay under the size cap.
+    /// Segments deleted to stay under the size cap or to make room on a full disk.
     pub rotated_out: AtomicU64,
 }
 
@@ -170,6 +172,7 @@ fn write_segments(
     let mut rotation = Rotation::new(&o.dir, o.max_bytes);
     let mut seg = Segment::new(dim);
     let mut opened = Instant::now();
+    let mut limit = segment_limit(o.max_bytes, rotation.room());
     let mut words = vec![0u32; ring::words_per_record(dim)];
     loop {
         let done = ring.is_abandoned();
@@ -180,14 +183,15 @@ fn write_segments(
             }
             seg.push(&ring::decode(&words, dim));
             took += 1;
-            if seg.bytes() >= SEGMENT_BYTES.min(o.max_bytes / 4).max(1) {
+            if seg.bytes() >= limit {
                 break;
             }
         }
-        let full = seg.bytes() >= SEGMENT_BYTES.min(o.max_bytes / 4).max(1);
+        let full = seg.bytes() >= limit;
         if !seg.is_empty() && (full || done || opened.elapsed() >= SEGMENT_AGE) {
             close_segment(&mut seg, &mut rotation, counts);
             opened = Instant::now();
+            limit = segment_limit(o.max_bytes, rotation.room());
         }
         if done && took == 0 && ring.is_empty() {
             return;
@@ -198,19 +202,22 @@ fn write_segments(
     }
 }
 
-/// Writes the segment (temporary file, then rename), counts it, and rotates the directory.
+/// The size at which a segment is closed: [`SEGMENT_BYTES`], or a quarter of the cap or of the
+/// room the directory has (free space and its segments) when that is less.
+fn segment_limit(max_bytes: u64, room: u64) -> u64 {
+    SEGMENT_BYTES.min(max_bytes / 4).min(room / 4).max(1)
+}
+
+/// Writes the segment (temporary file, then rename; in parts if the disk needs), counts what
+/// was written, deleted and lost, and rotates the directory.
 fn close_segment(seg: &mut Segment, rotation: &mut Rotation, counts: &WriterCounts) {
-    let n = seg.len() as u64;
-    match rotation.write(seg) {
-        Ok(deleted) => {
-            counts.written.fetch_add(n, Ordering::Relaxed);
-            counts.segments.fetch_add(1, Ordering::Relaxed);
-            counts.rotated_out.fetch_add(deleted, Ordering::Relaxed);
-        }
-        Err(e) => {
-            counts.lost_writing.fetch_add(n, Ordering::Relaxed);
-            tracing::warn!("harvest: {n} records not written: {e}");
-        }
+    let w = rotation.write(seg);
+    counts.written.fetch_add(w.records, Ordering::Relaxed);
+    counts.segments.fetch_add(w.files, Ordering::Relaxed);
+    counts.rotated_out.fetch_add(w.deleted, Ordering::Relaxed);
+    counts.lost_writing.fetch_add(w.lost, Ordering::Relaxed);
+    if let Some(e) = w.error {
+        tracing::warn!("harvest: {} records not written: {e}", w.lost);
     }
     seg.clear();
 }

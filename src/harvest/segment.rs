@@ -12,9 +12,13 @@
 //! | `max_log_likelihood` | `<f4` | (n,) | the verdict (NaN when not scored) |
 //! | `best_class`, `flags` | `<u4` | (n,) | the verdict (SCHEMA.md's flags) |
 //!
-//! Rotation keeps the directory's segments under a byte cap, deleting the oldest first.
+//! Rotation keeps the directory's segments under a byte cap, deleting the oldest first. It
+//! deletes only files of the segments' own naming (any scorer's; never a user's file beside
+//! them, a relabelled copy say), and on a full disk only when that makes the room a segment
+//! needs; a segment that still does not fit is written in halves, down to one record.
 
 use std::io::{Cursor, Write};
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use zip::write::FileOptions;
@@ -89,6 +93,25 @@ impl Segment {
         *self = Self::new(self.dim);
     }
 
+    /// The records in `r`, as a segment of their own.
+    pub fn part(&self, r: Range<usize>) -> Segment {
+        let rows = |v: &[f32], w: usize| v[r.start * w..r.end * w].to_vec();
+        Segment {
+            dim: self.dim,
+            logits: rows(&self.logits, self.dim),
+            labels: self.labels[r.clone()].to_vec(),
+            scores: self.scores[r.clone()].to_vec(),
+            boxes: rows(&self.boxes, 4),
+            detector_id: self.detector_id[r.clone()].to_vec(),
+            frame_id: self.frame_id[r.clone()].to_vec(),
+            capture_ns: self.capture_ns[r.clone()].to_vec(),
+            model_id: self.model_id[r.clone()].to_vec(),
+            max_ll: self.max_ll[r.clone()].to_vec(),
+            best_class: self.best_class[r.clone()].to_vec(),
+            flags: self.flags[r].to_vec(),
+        }
+    }
+
     /// The `.npz` archive's bytes.
     pub fn to_npz(&self) -> std::io::Result<Vec<u8>> {
         let n = self.len();
@@ -151,6 +174,22 @@ pub struct Rotation {
     next: u64,
 }
 
+/// What writing one segment did.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Written {
+    /// Records written, in `files` files.
+    pub records: u64,
+    pub files: u64,
+    /// Older segments deleted (to stay under the cap, or to make room on a full disk).
+    pub deleted: u64,
+    /// Records that could not be written.
+    pub lost: u64,
+    /// Why the last lost record was lost.
+    pub error: Option<String>,
+    /// The files written, which room is never made from.
+    pub paths: Vec<PathBuf>,
+}
+
 impl Rotation {
     pub fn new(dir: &Path, max_bytes: u64) -> Self {
         let ms = std::time::SystemTime::now()
@@ -164,36 +203,84 @@ impl Rotation {
         }
     }
 
-    /// Writes the segment as the next file (temporary file, then rename) and deletes the oldest
-    /// segments while all of them exceed the cap (never the one just written); returns how many
-    /// were deleted.
-    pub fn write(&mut self, seg: &Segment) -> Result<u64, String> {
+    /// Writes the segment as the next file (temporary file, then rename), in parts when the
+    /// disk cannot hold it whole, then deletes the oldest segments while all of them exceed
+    /// the cap (never the one just written).
+    pub fn write(&mut self, seg: &Segment) -> Written {
+        // A directory removed while serving is made again.
+        let _ = std::fs::create_dir_all(&self.dir);
+        let mut w = Written::default();
+        self.write_fitting(seg, &mut w);
+        w
+    }
+
+    /// Bytes the directory can take: the file system's free space and this directory's
+    /// segments (which rotation may delete).
+    pub fn room(&self) -> u64 {
+        free_bytes(&self.dir).saturating_add(segments(&self.dir).iter().map(|(_, n)| n).sum())
+    }
+
+    fn write_fitting(&mut self, seg: &Segment, w: &mut Written) {
+        let n = seg.len() as u64;
+        let bytes = match seg.to_npz() {
+            Ok(b) => b,
+            Err(e) => return lose(w, n, e.to_string()),
+        };
         // Twelve digits: name order stays age order for a segment every millisecond for 30 years.
         let path = self
             .dir
             .join(format!("{}-{:012}.npz", self.stem, self.next));
-        self.next += 1;
-        let bytes = seg.to_npz().map_err(|e| e.to_string())?;
-        // A directory removed while serving is made again.
-        let _ = std::fs::create_dir_all(&self.dir);
-        let mut deleted = 0;
         loop {
             match OutputFile::check(&path, &[]).and_then(|out| out.write_bytes(&bytes)) {
-                Ok(()) => return Ok(deleted + self.enforce_cap(&path)),
-                // A full disk: the oldest segment makes room, as the cap would.
-                Err(e) if disk_full(&e) && self.delete_oldest(&path) => deleted += 1,
-                Err(e) => return Err(e.to_string()),
+                Ok(()) => {
+                    self.next += 1;
+                    w.records += n;
+                    w.files += 1;
+                    w.deleted += self.enforce_cap(&path);
+                    w.paths.push(path);
+                    return;
+                }
+                Err(e) if disk_full(&e) => {
+                    if self.deleting_makes_room(bytes.len() as u64, &w.paths)
+                        && self.delete_oldest(&w.paths)
+                    {
+                        w.deleted += 1;
+                        continue;
+                    }
+                    if seg.len() > 1 {
+                        let half = seg.len() / 2;
+                        self.write_fitting(&seg.part(0..half), w);
+                        self.write_fitting(&seg.part(half..seg.len()), w);
+                    } else {
+                        lose(w, n, e.to_string());
+                    }
+                    return;
+                }
+                Err(e) => return lose(w, n, e.to_string()),
             }
         }
     }
 
-    /// Deletes the oldest segment other than `keep`; false when there is none.
-    fn delete_oldest(&self, keep: &Path) -> bool {
+    /// Whether the file's bytes fit in the free space and the older segments that could be
+    /// deleted (not those of this close, `keep`), with a page of slack for each of the file and
+    /// its temporary.
+    fn deleting_makes_room(&self, bytes: u64, keep: &[PathBuf]) -> bool {
+        const SLACK: u64 = 2 * 4096;
+        let older: u64 = segments(&self.dir)
+            .iter()
+            .filter(|(p, _)| !keep.contains(p))
+            .map(|(_, n)| n)
+            .sum();
+        free_bytes(&self.dir).saturating_add(older) >= bytes.saturating_add(SLACK)
+    }
+
+    /// Deletes the oldest segment not in `keep`; false when there is none.
+    fn delete_oldest(&self, keep: &[PathBuf]) -> bool {
         let mut files = segments(&self.dir);
         files.sort();
         files
             .iter()
-            .find(|(p, _)| p != keep)
+            .find(|(p, _)| !keep.contains(p))
             .is_some_and(|(p, _)| std::fs::remove_file(p).is_ok())
     }
 
@@ -218,9 +305,37 @@ impl Rotation {
     }
 }
 
+fn lose(w: &mut Written, n: u64, error: String) {
+    w.lost += n;
+    w.error = Some(error);
+}
+
+/// Free bytes for an unprivileged writer on `dir`'s file system (0 when unknown).
+fn free_bytes(dir: &Path) -> u64 {
+    rustix::fs::statvfs(dir).map_or(0, |s| s.f_bavail.saturating_mul(s.f_frsize))
+}
+
 fn disk_full(e: &OutputError) -> bool {
     matches!(e, OutputError::Io { source, .. }
         if matches!(source.raw_os_error(), Some(libc::ENOSPC) | Some(libc::EDQUOT)))
+}
+
+/// Whether `name` is a segment's as [`Rotation`] names them:
+/// `harvest-<13 digits>-<pid>-<12 digits>.npz`. Nothing else in the directory is rotation's to
+/// delete.
+pub fn is_segment_name(name: &str) -> bool {
+    let digits = |s: &str, n: Option<usize>| {
+        !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) && n.is_none_or(|n| s.len() == n)
+    };
+    let Some(rest) = name
+        .strip_prefix("harvest-")
+        .and_then(|r| r.strip_suffix(".npz"))
+    else {
+        return false;
+    };
+    let parts: Vec<&str> = rest.split('-').collect();
+    matches!(parts.as_slice(), [ms, pid, n]
+        if digits(ms, Some(13)) && digits(pid, None) && digits(n, Some(12)))
 }
 
 /// Removes the temporary files of segments whose scorer is dead (killed while writing); a live
@@ -246,18 +361,14 @@ pub fn remove_stale_temporaries(dir: &Path) {
     }
 }
 
-/// Every finished segment in `dir` (any scorer's) with its size.
+/// Every finished segment in `dir` (any scorer's, by [`is_segment_name`]) with its size.
 pub fn segments(dir: &Path) -> Vec<(PathBuf, u64)> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return vec![];
     };
     entries
         .map_while(Result::ok)
-        .filter(|e| {
-            let name = e.file_name();
-            let name = name.to_string_lossy();
-            name.starts_with("harvest-") && name.ends_with(".npz")
-        })
+        .filter(|e| e.file_name().to_str().is_some_and(is_segment_name))
         .filter_map(|e| Some((e.path(), e.metadata().ok()?.len())))
         .collect()
 }
@@ -295,7 +406,7 @@ mod tests {
             seg.push(&record(i, 3));
         }
         let mut rot = Rotation::new(dir.path(), 1 << 30);
-        assert_eq!(rot.write(&seg).unwrap(), 0);
+        assert_eq!(rot.write(&seg).deleted, 0);
         let files = segments(dir.path());
         assert_eq!(files.len(), 1);
         let d = Detections::load(&files[0].0).unwrap();
@@ -328,7 +439,7 @@ mod tests {
         }
         let one = seg.to_npz().unwrap().len() as u64;
         let mut rot = Rotation::new(dir.path(), one * 3);
-        let deleted: u64 = (0..5).map(|_| rot.write(&seg).unwrap()).sum();
+        let deleted: u64 = (0..5).map(|_| rot.write(&seg).deleted).sum();
         assert_eq!(deleted, 2);
         let mut names: Vec<PathBuf> = segments(dir.path()).into_iter().map(|f| f.0).collect();
         names.sort();
@@ -337,7 +448,66 @@ mod tests {
         assert!(names[0].to_string_lossy().ends_with("-000000000002.npz"));
         // A cap below one segment keeps the newest alone.
         let mut tiny = Rotation::new(dir.path(), 1);
-        tiny.write(&seg).unwrap();
+        assert_eq!(tiny.write(&seg).files, 1);
         assert_eq!(segments(dir.path()).len(), 1);
+    }
+
+    #[test]
+    fn rotation_leaves_a_users_files_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut seg = Segment::new(4);
+        for i in 0..50 {
+            seg.push(&record(i, 4));
+        }
+        let mut rot = Rotation::new(dir.path(), 1);
+        rot.write(&seg);
+        let name = segments(dir.path())[0].0.clone();
+        let stem = name.file_stem().unwrap().to_string_lossy().to_string();
+        let mine = [
+            format!("{stem}-labelled.npz"),
+            format!("{stem}.npz.bak"),
+            "harvest-mine.npz".to_string(),
+            format!("{stem}-1.npz"),
+        ];
+        for m in &mine {
+            std::fs::copy(&name, dir.path().join(m)).unwrap();
+        }
+        for _ in 0..3 {
+            assert!(rot.write(&seg).deleted <= 1);
+        }
+        for m in &mine {
+            assert!(dir.path().join(m).exists(), "{m} was deleted");
+        }
+        assert_eq!(segments(dir.path()).len(), 1);
+    }
+
+    #[test]
+    fn segment_names_are_recognised_exactly() {
+        assert!(is_segment_name("harvest-1734567890123-42-000000000007.npz"));
+        for not in [
+            "harvest-1734567890123-42-000000000007-labelled.npz",
+            "harvest-1734567890123-42-7.npz",
+            "harvest-173456789012-42-000000000007.npz",
+            "harvest--42-000000000007.npz",
+            "harvest-1734567890123-x-000000000007.npz",
+            ".harvest-1734567890123-42-000000000007.npz",
+            "harvest-1734567890123-42-000000000007.npz.tmp",
+        ] {
+            assert!(!is_segment_name(not), "{not}");
+        }
+    }
+
+    #[test]
+    fn a_part_is_those_records() {
+        let mut seg = Segment::new(3);
+        for i in 0..6 {
+            seg.push(&record(i, 3));
+        }
+        let p = seg.part(2..5);
+        let mut want = Segment::new(3);
+        for i in 2..5 {
+            want.push(&record(i, 3));
+        }
+        assert_eq!(p.to_npz().unwrap(), want.to_npz().unwrap());
     }
 }

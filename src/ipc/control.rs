@@ -13,16 +13,20 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::server::Server as RrServer;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::client::ClientCreateError;
 use serde::{Deserialize, Serialize};
 
-use super::live::{LiveStats, ModelRecipe, SwapError, SwapSender};
+use super::exclusive::{ScorerLock, Served};
+use super::live::{LiveStats, LoadedModel, ModelRecipe, ReloadError, SwapError, SwapSender};
 use super::qos::{ControlService, LogitService, VerdictService};
 use super::{iox, IpcError, Qos};
 use crate::signals::Signals;
@@ -92,8 +96,16 @@ const CONTROL_POLL: Duration = Duration::from_millis(5);
 /// every 100 ms when idle, so only a stuck scorer takes this long.
 const SWITCH_TIMEOUT: Duration = Duration::from_secs(5);
 /// Largest request a client sends and first response size the server reserves (bytes; larger
-/// responses grow the segment).
+/// responses grow the segment, up to [`MAX_REPLY`]).
 const INITIAL_SLICE: usize = 4096;
+/// Largest request answered (a reload's path is at most PATH_MAX, 4096 bytes); a larger one
+/// gets an error reply, unread.
+pub const MAX_REQUEST: usize = 64 << 10;
+/// Largest reply sent: a reply that would be larger (none of gmmdet's is) is replaced by an
+/// error, so a client cannot make the scorer's response segment grow.
+pub const MAX_REPLY: usize = 256 << 10;
+/// How often the control thread checks that the scorer's lock file is still there.
+const KEEP_LOCK_EVERY: Duration = Duration::from_secs(1);
 
 /// What the control thread needs from the scorer that starts it.
 pub(crate) struct ControlContext {
@@ -108,6 +120,8 @@ pub(crate) struct ControlContext {
     pub live: Arc<LiveStats>,
     pub swap: SwapSender,
     pub signals: &'static Signals,
+    /// The scorer's lock: kept while serving, and told of every reload.
+    pub lock: Arc<ScorerLock>,
 }
 
 /// The running control thread; dropping it stops it, waiting at most [`EXIT_WAIT`] (a reload
@@ -170,12 +184,28 @@ pub(crate) fn start(ctx: ControlContext) -> Result<ControlThread, IpcError> {
     opened.map(|()| thread)
 }
 
+/// A request being answered, held until its answer is sent.
+type Pending = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+
+/// A reload whose file is being read and packed on a thread of its own, so that status keeps
+/// being answered meanwhile (a health check must not call a reloading scorer down).
+struct Loading {
+    path: PathBuf,
+    why: &'static str,
+    started: Instant,
+    result: Receiver<Result<LoadedModel, ReloadError>>,
+    /// Who asked (none for SIGHUP).
+    request: Option<Pending>,
+}
+
 /// The control thread's state: its own node and ports (iceoryx2 ports stay on their thread).
 struct Controller {
     ctx: ControlContext,
     stop: Arc<AtomicBool>,
     /// A model offered whose switch timed out: it serves once the hot loop takes it.
     late: Option<(PathBuf, u64)>,
+    loading: Option<Loading>,
+    last_keep: Instant,
     server: ControlServer,
     logits: LogitService,
     verdicts: VerdictService,
@@ -199,6 +229,8 @@ impl Controller {
             ctx,
             stop,
             late: None,
+            loading: None,
+            last_keep: Instant::now(),
             server,
             logits,
             verdicts,
@@ -210,15 +242,18 @@ impl Controller {
     fn run(mut self) {
         while !self.stop.load(Ordering::Relaxed) {
             self.note_late_switch();
+            self.finish_reload();
             if self.ctx.signals.take_hangup() {
-                self.reload(None, "SIGHUP");
+                self.start_reload(None, "SIGHUP", None);
             }
             self.answer_pending();
+            self.keep_lock();
             std::thread::sleep(CONTROL_POLL);
         }
     }
 
-    /// Answers every queued request; a failure is logged and never ends the thread.
+    /// Answers every queued request; a failure is logged and never ends the thread. A reload
+    /// is answered when its model is ready ([`Controller::finish_reload`]).
     fn answer_pending(&mut self) {
         loop {
             let request = match self.server.receive() {
@@ -229,33 +264,24 @@ impl Controller {
                     return;
                 }
             };
-            let reply = self.answer(request.payload());
-            let sent = request
-                .loan_slice_uninit(reply.len())
-                .map_err(|e| format!("{e:?}"))
-                .and_then(|r| {
-                    r.write_from_slice(&reply)
-                        .send()
-                        .map_err(|e| format!("{e:?}"))
-                });
-            if let Err(e) = sent {
-                tracing::warn!("control service: answering a request: {e}");
+            let bytes = request.payload();
+            if bytes.len() > MAX_REQUEST {
+                let e = format!(
+                    "a control request of {} bytes is larger than the {MAX_REQUEST} allowed",
+                    bytes.len()
+                );
+                send_reply(request, &refusal(&e));
+                continue;
+            }
+            match serde_json::from_slice::<Request>(bytes) {
+                Ok(Request::Status) => {
+                    let reply = encode(serde_json::to_value(self.status()));
+                    send_reply(request, &reply);
+                }
+                Ok(Request::Reload { model }) => self.start_reload(model, "request", Some(request)),
+                Err(e) => send_reply(request, &refusal(&format!("not a control request: {e}"))),
             }
         }
-    }
-
-    fn answer(&mut self, bytes: &[u8]) -> Vec<u8> {
-        let reply = match serde_json::from_slice::<Request>(bytes) {
-            Ok(Request::Status) => serde_json::to_value(self.status()),
-            Ok(Request::Reload { model }) => serde_json::to_value(self.reload(model, "request")),
-            Err(e) => Ok(serde_json::json!({
-                "ok": false,
-                "error": format!("not a control request: {e}"),
-            })),
-        };
-        let reply =
-            reply.unwrap_or_else(|e| serde_json::json!({"ok": false, "error": e.to_string()}));
-        serde_json::to_vec(&reply).unwrap_or_default()
     }
 
     fn status(&self) -> Status {
@@ -291,22 +317,91 @@ impl Controller {
                     model_id_hex(id),
                     done.first_sequence
                 );
-                self.ctx.model_path = path;
-                self.ctx.model_id = id;
+                self.serving(path, id);
             }
         }
     }
 
-    /// Loads, verifies and hands over a model; on any failure the old one keeps serving.
-    fn reload(&mut self, model: Option<PathBuf>, why: &str) -> ReloadReply {
-        let t0 = Instant::now();
+    /// Starts reading a model on a loader thread; one at a time (a reload asked for while
+    /// another loads is refused, a SIGHUP then is folded into it).
+    fn start_reload(
+        &mut self,
+        model: Option<PathBuf>,
+        why: &'static str,
+        request: Option<Pending>,
+    ) {
         self.note_late_switch();
         let path = model
             .map(|p| std::path::absolute(&p).unwrap_or(p))
             .unwrap_or_else(|| self.ctx.model_path.clone());
+        if let Some(busy) = &self.loading {
+            let e = format!("a reload of {} is in progress", busy.path.display());
+            match request {
+                Some(r) => {
+                    let reply = self.refused(path, e, 0.0);
+                    send_reply(r, &encode(serde_json::to_value(reply)));
+                }
+                None => tracing::info!("{why} while {e}: not reloading again"),
+            }
+            return;
+        }
+        let (tx, result) = std::sync::mpsc::sync_channel(1);
+        let (recipe, file) = (self.ctx.recipe.clone(), path.clone());
+        let spawned = std::thread::Builder::new()
+            .name("gmmdet-reload".into())
+            .spawn(move || {
+                let _ = tx.send(recipe.load(&file));
+            });
+        if let Err(e) = spawned {
+            let reply = self.refused(path, format!("starting the loader thread: {e}"), 0.0);
+            if let Some(r) = request {
+                send_reply(r, &encode(serde_json::to_value(reply)));
+            }
+            return;
+        }
+        self.loading = Some(Loading {
+            path,
+            why,
+            started: Instant::now(),
+            result,
+            request,
+        });
+    }
+
+    /// A reload whose model is read: hands it over and answers whoever asked.
+    fn finish_reload(&mut self) {
+        let Some(loading) = &self.loading else {
+            return;
+        };
+        let loaded = match loading.result.try_recv() {
+            Ok(r) => r.map_err(|e| e.to_string()),
+            Err(TryRecvError::Empty) => return,
+            Err(TryRecvError::Disconnected) => Err("the loader thread died".to_string()),
+        };
+        let Loading {
+            path,
+            why,
+            started,
+            request,
+            ..
+        } = self.loading.take().expect("checked above");
+        let reply = self.switch(path, why, started, loaded);
+        if let Some(r) = request {
+            send_reply(r, &encode(serde_json::to_value(reply)));
+        }
+    }
+
+    /// Hands a loaded model to the hot loop; on any failure the old one keeps serving.
+    fn switch(
+        &mut self,
+        path: PathBuf,
+        why: &str,
+        started: Instant,
+        loaded: Result<LoadedModel, String>,
+    ) -> ReloadReply {
         let previous = self.ctx.model_id;
         let mut offered = previous;
-        let switched = match self.ctx.recipe.load(&path) {
+        let switched = match loaded {
             Ok(m) => {
                 offered = m.model_id;
                 self.ctx
@@ -314,14 +409,13 @@ impl Controller {
                     .switch(Box::new(m), SWITCH_TIMEOUT)
                     .map(|s| (offered, s))
             }
-            Err(e) => Err(SwapError::Refused(e.to_string())),
+            Err(e) => Err(SwapError::Refused(e)),
         };
-        let took_ms = t0.elapsed().as_secs_f64() * 1000.0;
+        let took_ms = started.elapsed().as_secs_f64() * 1000.0;
         match switched {
             Ok((id, s)) => {
                 drop(s.retired); // freed here, not on the hot loop
-                self.ctx.model_path = path.clone();
-                self.ctx.model_id = id;
+                self.serving(path.clone(), id);
                 tracing::info!(
                     "reloaded ({why}): {} (model {}), from verdict batch {} on; was model {}",
                     path.display(),
@@ -350,17 +444,77 @@ impl Controller {
                     self.ctx.model_path.display(),
                     model_id_hex(previous)
                 );
-                ReloadReply {
-                    ok: false,
-                    model_path: path,
-                    model_id: model_id_hex(previous),
-                    previous_model_id: model_id_hex(previous),
-                    first_sequence: None,
-                    error: Some(e),
-                    took_ms,
-                }
+                self.refused(path, e, took_ms)
             }
         }
+    }
+
+    /// The reply to a reload that did not happen: the old model serves on.
+    fn refused(&self, path: PathBuf, error: String, took_ms: f64) -> ReloadReply {
+        ReloadReply {
+            ok: false,
+            model_path: path,
+            model_id: model_id_hex(self.ctx.model_id),
+            previous_model_id: model_id_hex(self.ctx.model_id),
+            first_sequence: None,
+            error: Some(error),
+            took_ms,
+        }
+    }
+
+    /// The model now serving: for status, and in the lock file for a standby taking over.
+    fn serving(&mut self, path: PathBuf, id: u64) {
+        self.ctx.lock.record(Served {
+            model_path: path.clone(),
+            model_id: model_id_hex(id),
+        });
+        self.ctx.model_path = path;
+        self.ctx.model_id = id;
+    }
+
+    /// Makes the lock file again if someone removed it ([`ScorerLock::keep`]), once a second.
+    fn keep_lock(&mut self) {
+        if self.last_keep.elapsed() >= KEEP_LOCK_EVERY {
+            self.last_keep = Instant::now();
+            self.ctx.lock.keep();
+        }
+    }
+}
+
+/// A reply's bytes; one that cannot be encoded or is over [`MAX_REPLY`] becomes an error.
+fn encode(reply: Result<serde_json::Value, serde_json::Error>) -> Vec<u8> {
+    match reply.map(|v| serde_json::to_vec(&v)) {
+        Ok(Ok(bytes)) if bytes.len() <= MAX_REPLY => bytes,
+        Ok(Ok(bytes)) => refusal(&format!(
+            "the reply of {} bytes is larger than the {MAX_REPLY} allowed",
+            bytes.len()
+        )),
+        Ok(Err(e)) | Err(e) => refusal(&e.to_string()),
+    }
+}
+
+/// `{"ok": false, "error": ...}`, the error cut to fit [`MAX_REPLY`].
+fn refusal(error: &str) -> Vec<u8> {
+    let mut end = error.len().min(MAX_REPLY / 8);
+    while !error.is_char_boundary(end) {
+        end -= 1;
+    }
+    let reply = serde_json::json!({"ok": false, "error": &error[..end]});
+    serde_json::to_vec(&reply).unwrap_or_default()
+}
+
+/// Sends a reply; a failure is logged.
+fn send_reply(request: Pending, reply: &[u8]) {
+    let sent = request
+        .loan_slice_uninit(reply.len())
+        .map_err(|e| format!("{e:?}"))
+        .and_then(|r| {
+            r.write_from_slice(reply)
+                .send()
+                .map_err(|e| format!("{e:?}"))
+        });
+    if let Err(e) = sent {
+        tracing::warn!("control service: answering a request: {e}");
     }
 }
 
@@ -385,6 +539,12 @@ pub fn ask(
     timeout: Duration,
 ) -> Result<Option<Vec<u8>>, IpcError> {
     let bytes = serde_json::to_vec(request).map_err(|e| IpcError::Control(e.to_string()))?;
+    if bytes.len() > MAX_REQUEST {
+        return Err(IpcError::Control(format!(
+            "a request of {} bytes is larger than the {MAX_REQUEST} a scorer answers",
+            bytes.len()
+        )));
+    }
     ask_raw(service, qos, &bytes, timeout)
 }
 
@@ -428,29 +588,47 @@ pub fn ask_raw(
     Ok(None)
 }
 
-/// The service's client, once the scorer has created the service (`None` if not in time).
+/// The service's client, once the scorer has created the service and a client slot is free
+/// (`None` if not in time: said once, when the slots are what is missing).
 fn open_client(
     node: &Node<ipc::Service>,
     service: &str,
     qos: &Qos,
     deadline: Instant,
 ) -> Result<Option<ControlClient>, IpcError> {
+    let mut said = false;
     loop {
-        match qos.control(node, service, false) {
-            Ok(s) => {
-                let client = s
-                    .client_builder()
-                    .initial_max_slice_len(INITIAL_SLICE)
-                    .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                    .create()
-                    .map_err(iox("creating the control client"))?;
-                return Ok(Some(client));
-            }
+        let client = match qos.control(node, service, false) {
+            Ok(s) => s
+                .client_builder()
+                .initial_max_slice_len(INITIAL_SLICE)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .create(),
             Err(IpcError::ControlMissing) if Instant::now() < deadline => {
-                std::thread::sleep(Duration::from_millis(20))
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
             }
             Err(IpcError::ControlMissing) => return Ok(None),
             Err(e) => return Err(e),
+        };
+        match client {
+            Ok(c) => return Ok(Some(c)),
+            Err(ClientCreateError::ExceedsMaxSupportedClients) if Instant::now() < deadline => {
+                if !said {
+                    said = true;
+                    tracing::info!(
+                        "{service}/control: every client slot is taken; retrying until the timeout"
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(ClientCreateError::ExceedsMaxSupportedClients) => {
+                tracing::warn!(
+                    "{service}/control: every client slot stayed taken until the timeout"
+                );
+                return Ok(None);
+            }
+            Err(e) => return Err(iox("creating the control client")(e)),
         }
     }
 }

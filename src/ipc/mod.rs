@@ -100,6 +100,7 @@ pub(crate) fn node_with(
     signals: SignalHandlingMode,
 ) -> Result<Node<ipc::Service>, IpcError> {
     let domain = Domain::get()?;
+    domain.prepare_node()?;
     let name = NodeName::new(name).map_err(|_| IpcError::ServiceName(name.into()))?;
     let node = NodeBuilder::new()
         .name(&name)
@@ -107,7 +108,7 @@ pub(crate) fn node_with(
         .signal_handling_mode(signals)
         .create::<ipc::Service>()
         .map_err(iox("creating a node"))?;
-    domain.close_global_files();
+    domain.close_node_counter();
     Ok(node)
 }
 

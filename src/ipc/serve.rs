@@ -16,7 +16,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 use super::batch::{BatchCounts, BatchPlan};
 use super::control::{self, ControlContext, ControlThread};
 use super::detectors::DetectorTable;
-use super::exclusive::ScorerLock;
+use super::exclusive::{ScorerLock, Served};
 use super::live::{
     swap_channel, LiveStats, LoadedModel, ModelRecipe, ServeTotals, SwapReceiver, Switched,
 };
@@ -106,8 +106,9 @@ pub struct Server {
     /// Words of the last verdict batch loaned: the size a rehearsed loan takes.
     last_words: usize,
     /// Last: the service is released only once the control service and the harvest writer
-    /// are gone, so a standby taking over never answers beside them.
-    _lock: ScorerLock,
+    /// are gone, so a standby taking over never answers beside them. Shared with the control
+    /// thread, which keeps the file and records reloads in it.
+    _lock: Arc<ScorerLock>,
 }
 
 /// A loaned verdict batch.
@@ -182,6 +183,11 @@ impl Server {
             .map_err(|e| IpcError::Frame(e.to_string()))?;
         let live = Arc::new(LiveStats::new(model_id));
         let (swap_tx, swap) = swap_channel();
+        let lock = Arc::new(lock);
+        lock.record(Served {
+            model_path: opts.model_path.clone(),
+            model_id: control::model_id_hex(model_id),
+        });
         let (recorder, writer) = match &opts.record {
             Some(o) => {
                 let (r, w) = harvest::start(o.clone(), model.dim())
@@ -202,6 +208,7 @@ impl Server {
             live: Arc::clone(&live),
             swap: swap_tx,
             signals,
+            lock: Arc::clone(&lock),
         })?;
         Ok(Self {
             _node: node,

@@ -105,6 +105,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     // First, so SIGINT and SIGTERM end the loop (exit 0) and SIGHUP, a closed terminal, does not.
     let signals = Signals::install()?;
     signals.catch_hangup()?;
+    signals.ignore_the_rest()?;
     let options = args.options()?;
     let mut tunnel = GmmdetTunnel::open(&options)
         .with_context(|| format!("starting the tunnel of {}", options.service))?;
