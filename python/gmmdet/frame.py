@@ -8,6 +8,7 @@ sigmoid head's is the N known-class logits (D = N).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +23,9 @@ from .schema import Head, HeadLike
 class Frame:
     """One frame's detections. Any array-likes are taken and stored as contiguous numpy arrays
     of the types below; `head` takes a `Head` or its older spellings (0/1, "softmax"/"sigmoid")
-    and is stored as a `Head`."""
+    and is stored as a `Head`. A shape that is not exactly the one below, or a label that is
+    not an integer in [0, 2**32 - 1], is a ValueError naming it (a reshape or a cast would pair
+    one detection's numbers with another's, or make a label another class)."""
 
     boxes: np.ndarray  # [n, 4] float32, x1 y1 x2 y2 in image pixels
     scores: np.ndarray  # [n] float32, the detector's confidence for `labels`
@@ -38,11 +41,14 @@ class Frame:
         logits: ArrayLike,
         head: HeadLike = Head.SOFTMAX,
     ) -> None:
-        self.logits = np.ascontiguousarray(logits, dtype=np.float32)
-        n = self.logits.shape[0]
-        self.boxes = np.ascontiguousarray(boxes, dtype=np.float32).reshape(n, 4)
-        self.scores = np.ascontiguousarray(scores, dtype=np.float32).reshape(n)
-        self.labels = np.ascontiguousarray(labels, dtype=np.uint32).reshape(n)
+        logits = np.asarray(logits, dtype=np.float32)
+        if logits.ndim != 2:
+            raise ValueError(f"logits must be [n, D], got shape {logits.shape}")
+        n = logits.shape[0]
+        self.logits = np.ascontiguousarray(logits)
+        self.boxes = np.ascontiguousarray(checked_rows("boxes", boxes, (n, 4)))
+        self.scores = np.ascontiguousarray(checked_rows("scores", scores, (n,)))
+        self.labels = np.ascontiguousarray(checked_labels(labels, n))
         self.head = Head.parse(head)
 
     def __len__(self) -> int:
@@ -68,3 +74,53 @@ class Frame:
                 }
             )
         return out
+
+
+_U32_MAX = 2**32 - 1
+
+
+def checked_rows(name: str, value: ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
+    """`value` as float32 of exactly `shape` (an empty array too when it has no rows); a
+    reshape would silently pair one detection's numbers with another's."""
+    a = np.asarray(value, dtype=np.float32)
+    if a.shape != shape and not (shape[0] == 0 and a.size == 0):
+        want = ", ".join(["n" if i == 0 else str(d) for i, d in enumerate(shape)])
+        raise ValueError(f"{name} must be [{want}] with n = {shape[0]}, got shape {a.shape}")
+    return a.reshape(shape)
+
+
+def checked_labels(value: ArrayLike, n: int) -> np.ndarray:
+    """`value` as [n] uint32; else a ValueError naming the first label that is not an integer
+    in [0, 2**32 - 1] (a cast would wrap it into another class: 2**40 into class 0)."""
+    a = np.asarray(value)
+    if a.shape != (n,) and not (n == 0 and a.size == 0):
+        raise ValueError(f"labels must be [n] with n = {n}, got shape {a.shape}")
+    a = a.reshape(n)
+    kind = a.dtype.kind
+    if kind in "bu" and a.dtype.itemsize <= 4:
+        return a.astype(np.uint32, copy=False)  # every value is one (a Frame's labels, uint32)
+    if kind in "iu":
+        if not n or (a.min() >= 0 and a.max() <= _U32_MAX):
+            return a.astype(np.uint32, copy=False)
+        ok = (a >= 0) & (a <= _U32_MAX)
+    elif kind == "f":
+        f = a.astype(np.float64)  # exact for every float32 (2**32 - 1 is not one)
+        ok = (f >= 0) & (f <= _U32_MAX) & (f == np.floor(f))  # NaN fails every comparison
+    elif kind == "O":
+        ok = np.fromiter((_is_label(x) for x in a), dtype=bool, count=n)
+    else:
+        raise ValueError(f"labels must be integers in [0, 2**32 - 1], got an array of {a.dtype}")
+    if not ok.all():
+        i = int(np.argmin(ok))
+        x = a[i].item() if isinstance(a[i], np.generic) else a[i]
+        raise ValueError(f"labels[{i}] = {x!r}: a label must be an integer in [0, 2**32 - 1]")
+    return a.astype(np.uint32)
+
+
+def _is_label(x: object) -> bool:
+    """One label of an object array (Python ints beyond int64, mixed types)."""
+    if isinstance(x, (int, np.integer)):
+        return 0 <= int(x) <= _U32_MAX
+    if isinstance(x, (float, np.floating)):
+        return math.isfinite(x) and x == math.floor(x) and 0 <= x <= _U32_MAX
+    return False

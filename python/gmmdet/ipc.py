@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import schema as s
-from .frame import Frame
+from .frame import Frame, checked_labels, checked_rows
 from .schema import Head, HeadLike
 
 __all__ = [
@@ -86,6 +86,7 @@ VERDICT_PUBLISHERS = 4
 DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
 FALLBACK_POINTER = ".cache/gmmdet/tmp-domain"  # below $HOME: the name of a fallback base in /tmp
 _domain: tuple[Any, str | None] | None = None
+_token_file = "<base>/domain"  # the private domain's token file, once resolved
 
 
 class DomainError(RuntimeError):
@@ -270,7 +271,9 @@ def _config() -> tuple[Any, str | None]:
     base = _base()
     root = os.path.join(base, "iceoryx2")
     _private_dir(root)
-    prefix = f"iox2_{_domain_token(os.path.join(base, 'domain'))}_"
+    global _token_file
+    _token_file = os.path.join(base, "domain")
+    prefix = f"iox2_{_domain_token(_token_file)}_"
     cfg.global_cfg.root_path = iox2.Path.new(root + "/")
     cfg.global_cfg.prefix = iox2.FileName.new(prefix)
     _domain = (cfg, prefix)
@@ -348,7 +351,10 @@ def _check_node_counter(path: str) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise damaged("not a regular file")
     if st.st_uid != os.geteuid():
-        raise damaged(f"owned by uid {st.st_uid}, not {os.geteuid()}")
+        raise DomainError(
+            f"{path}: iceoryx2's node counter is owned by uid {st.st_uid}, not {os.geteuid()}; remove "
+            f"{_token_file} to start a new domain (a new token, so new names)"
+        )
     if not st.st_mode & 0o400:
         return  # being filled in by another process: iceoryx2 waits for it
     try:
@@ -438,7 +444,6 @@ def _bytes_at(address: int, nbytes: int) -> ctypes.Array[ctypes.c_char]:
 
 
 _U64_MAX = 2**64 - 1
-_U32_MAX = 2**32 - 1
 
 
 def _u64(name: str, value: int) -> int:
@@ -451,53 +456,6 @@ def _u64(name: str, value: int) -> int:
     if not 0 <= v <= _U64_MAX:
         raise ValueError(f"{name} must be in [0, 2**64 - 1], got {v}")
     return v
-
-
-def _rows(name: str, value: ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
-    """`value` as float32 of exactly `shape` (an empty array too when it has no rows); a
-    reshape would silently pair one detection's numbers with another's."""
-    a = np.asarray(value, dtype=np.float32)
-    if a.shape != shape and not (shape[0] == 0 and a.size == 0):
-        want = ", ".join(["n" if i == 0 else str(d) for i, d in enumerate(shape)])
-        raise ValueError(f"{name} must be [{want}] with n = {shape[0]}, got shape {a.shape}")
-    return a.reshape(shape)
-
-
-def _labels(value: ArrayLike, n: int) -> np.ndarray:
-    """`value` as [n] uint32; else a ValueError naming the first label that is not an integer
-    in [0, 2**32 - 1] (a cast would wrap it into another class: 2**40 into class 0)."""
-    a = np.asarray(value)
-    if a.shape != (n,) and not (n == 0 and a.size == 0):
-        raise ValueError(f"labels must be [n] with n = {n}, got shape {a.shape}")
-    a = a.reshape(n)
-    kind = a.dtype.kind
-    if kind in "bu" and a.dtype.itemsize <= 4:
-        return a.astype(np.uint32, copy=False)  # every value is one (a Frame's labels, uint32)
-    if kind in "iu":
-        if not n or (a.min() >= 0 and a.max() <= _U32_MAX):
-            return a.astype(np.uint32, copy=False)
-        ok = (a >= 0) & (a <= _U32_MAX)
-    elif kind == "f":
-        f = a.astype(np.float64)  # exact for every float32 (2**32 - 1 is not one)
-        ok = (f >= 0) & (f <= _U32_MAX) & (f == np.floor(f))  # NaN fails every comparison
-    elif kind == "O":
-        ok = np.fromiter((_is_label(x) for x in a), dtype=bool, count=n)
-    else:
-        raise ValueError(f"labels must be integers in [0, 2**32 - 1], got an array of {a.dtype}")
-    if not ok.all():
-        i = int(np.argmin(ok))
-        x = a[i].item() if isinstance(a[i], np.generic) else a[i]
-        raise ValueError(f"labels[{i}] = {x!r}: a label must be an integer in [0, 2**32 - 1]")
-    return a.astype(np.uint32)
-
-
-def _is_label(x: object) -> bool:
-    """One label of an object array (Python ints beyond int64, mixed types)."""
-    if isinstance(x, (int, np.integer)):
-        return 0 <= int(x) <= _U32_MAX
-    if isinstance(x, (float, np.floating)):
-        return math.isfinite(x) and x == math.floor(x) and 0 <= x <= _U32_MAX
-    return False
 
 
 class DetectorPublisher:
@@ -554,8 +512,8 @@ class DetectorPublisher:
         if n > s.MAX_DETECTIONS:
             raise ValueError(f"logits has {n} rows: a frame carries at most {s.MAX_DETECTIONS} detections")
         logits = logits.reshape(n, self.logit_dim)
-        boxes, scores = _rows("boxes", boxes, (n, 4)), _rows("scores", scores, (n,))
-        labels = _labels(labels, n)
+        boxes, scores = checked_rows("boxes", boxes, (n, 4)), checked_rows("scores", scores, (n,))
+        labels = checked_labels(labels, n)
         sample = self._publisher.loan_slice_uninit(n * (s.META_WORDS + self.logit_dim))
         if n:
             mem = _bytes_at(sample.payload_ptr, 4 * n * (s.META_WORDS + self.logit_dim))

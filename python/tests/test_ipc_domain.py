@@ -338,7 +338,8 @@ def test_a_node_counter_another_user_owns_is_refused(runtime_dir):
         os.chown(first["counter"], 54321, -1)
         kind, message = make_domain(run, prefixes)["error"]
         assert kind == "DomainError" and message.startswith(f"{first['counter']}: ")
-        assert "(owned by uid 54321, not 0)" in message and "remove the file" in message
+        assert "owned by uid 54321, not 0" in message
+        assert "gmmdet/domain to start a new domain" in message, message
 
 
 def test_an_open_node_counter_of_ours_is_closed_with_a_warning(runtime_dir):

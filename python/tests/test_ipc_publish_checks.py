@@ -7,6 +7,7 @@ the next frame the scorer answers is the good one sent after it, so the refused 
 
 import json
 import math
+import re
 import subprocess
 
 import numpy as np
@@ -133,3 +134,23 @@ def test_what_the_wire_carries_as_given_is_still_sent(publisher):
     det.publish(2**64 - 1, **good())
     answered(sub, 2**64 - 1, 3)
     assert sub.rejected_batches == 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"boxes": np.zeros((2, 6))}, "boxes"),
+        ({"scores": np.zeros(3)}, "scores"),
+        ({"labels": [0, 2**40]}, "labels[1]"),
+        ({"labels": [-1, 0]}, "labels[0]"),
+        ({"labels": [0.5, 1]}, "labels[0]"),
+        ({"logits": np.zeros(7)}, "logits"),
+    ],
+)
+def test_a_frame_refuses_what_a_reshape_or_cast_would_change(kwargs, named):
+    from gmmdet.frame import Frame
+
+    good = {"boxes": np.zeros((2, 4)), "scores": np.zeros(2), "labels": [0, 1], "logits": np.zeros((2, 7))}
+    Frame(**good)  # the good one is taken
+    with pytest.raises(ValueError, match=re.escape(named)):
+        Frame(**{**good, **kwargs})
