@@ -22,7 +22,7 @@ use crate::output::{OutputError, OutputFile};
 pub const FORMAT_VERSION: u32 = 1;
 const META_KEY: &str = "gmmdet";
 /// Lowercase hex [`content_hash`]; files written before it existed have none (loaded with a
-/// warning: README, "The model file").
+/// warning: docs/model-file.md).
 pub const HASH_KEY: &str = "gmmdet.sha256";
 
 /// The detector's classification head, which fixes how logits relate to classes.
@@ -45,7 +45,7 @@ impl Head {
     }
 }
 
-/// Which detections a class GMM was fitted on (REFERENCE.md, "Fitting").
+/// Which detections a class GMM was fitted on (docs/method.md, "Fitting").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FitSetRule {
@@ -270,7 +270,7 @@ pub type HashedTensor<'a> = (&'a str, Dtype, &'a [usize], &'a [u8]);
 /// u64: the `gmmdet` metadata string (UTF-8, as stored), then for every tensor in ascending
 /// byte order of name: its name, its dtype's safetensors name ("F64"), its shape (each
 /// dimension a little-endian u64) and its data. Independent of the file's layout, so any
-/// language that reads safetensors can recompute it (README, "The model file").
+/// language that reads safetensors can recompute it (docs/model-file.md).
 pub fn content_hash<'a>(
     meta_json: &str,
     tensors: impl IntoIterator<Item = HashedTensor<'a>>,

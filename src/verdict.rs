@@ -10,7 +10,7 @@ pub const INVALID_INPUT: u32 = 1 << 1;
 /// Verdict flag: the batch's logit dimension or head does not match the model; not scored.
 pub const DIM_MISMATCH: u32 = 1 << 2;
 /// Verdict flag: the class with the highest log-likelihood is not the detector's predicted
-/// class (REFERENCE.md: 75-97% of such detections were errors).
+/// class (docs/method.md, "Scoring": 75-97% of such detections were errors).
 pub const CLASS_DISAGREES: u32 = 1 << 3;
 
 /// The verdict on one detection, laid out as it travels (`ipc_schemas/SCHEMA.md`): the scorer

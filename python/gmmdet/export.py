@@ -6,7 +6,7 @@
             out.add(image_id, det.frame(det([image])[0]))
 
 then `gmmdet associate --gt instances_train.json --detections train_dets.json --known 50
---mode train ...` (README, "Fitting a model from your own detector"). Entries are written as they
+--mode train ...` (docs/pytorch.md, "Fitting a model from your own detector"). Entries are written as they
 come, so a whole dataset never sits in memory.
 """
 

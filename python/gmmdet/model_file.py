@@ -5,7 +5,7 @@ Tensors, per known class ``i`` that has a GMM (all float64):
   class_{i}.means               [k, D]
   class_{i}.precisions_cholesky [k, D, D], upper triangular (scikit-learn's precisions_cholesky_)
 The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match. Under the key
-"gmmdet.sha256", the content hash (``content_hash``; README, "The model file"), written by
+"gmmdet.sha256", the content hash (``content_hash``; docs/model-file.md), written by
 ``save_sklearn`` and verified by ``load``.
 
 The metadata's ``"head"`` is "softmax" or "sigmoid" in the file; ``load`` returns it as a

@@ -13,7 +13,7 @@ from gmmdet import anchor_loss as al
 A, LAM = 5.0, 0.1
 
 
-# ---- numpy reference: written from REFERENCE.md and torchvision's focal-loss formula ----
+# ---- numpy reference: written from docs/method.md and torchvision's focal-loss formula ----
 
 
 def np_anchor_dist(x, y, a=A):

@@ -97,7 +97,7 @@ def test_numpy_reads_a_gmmdet_fitted_model_identical_to_sklearn(tmp_path, gmmdet
 
 
 def readme_hash(path):
-    """(stored, recomputed) content hash, read from the raw bytes by README's definition alone."""
+    """(stored, recomputed) content hash, read from the raw bytes by docs/model-file.md's definition alone."""
     with open(path, "rb") as f:
         raw = f.read()
     n = int.from_bytes(raw[:8], "little")

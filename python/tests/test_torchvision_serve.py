@@ -1,5 +1,5 @@
 """A wrapped torchvision detector end to end: its logits streamed to a running `gmmdet serve`,
-and its detections exported, associated and fitted with the gmmdet command (the README's
+and its detections exported, associated and fitted with the gmmdet command (docs/pytorch.md's
 "Fitting a model from your own detector" sequence)."""
 
 import argparse

@@ -4,7 +4,7 @@
 //!
 //! Streamed: a [`Read`] adapter rewrites those tokens to `null` as bytes pass, and a serde
 //! visitor appends every value straight to its flat column, so the file is never held whole and
-//! no per-row vectors exist (README, "Inputs": peak memory within twice the decoded values).
+//! no per-row vectors exist (docs/cli.md, "Inputs": peak memory within twice the decoded values).
 
 use std::fmt;
 use std::io::{self, Read};

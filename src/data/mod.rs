@@ -13,7 +13,7 @@ use std::fmt;
 use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 
-/// How a detection was associated with ground truth (REFERENCE.md, "Words").
+/// How a detection was associated with ground truth (docs/method.md, "Words").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[repr(u8)]
 pub enum DetectionType {
@@ -152,7 +152,7 @@ pub struct Detections {
     pub ious: Option<Vec<f64>>,
 }
 
-/// What a load may allocate (README, "Inputs").
+/// What a load may allocate (docs/cli.md, "Inputs").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Limits {
     /// Decoded values of all keys together, counted as f64: 8 bytes each.

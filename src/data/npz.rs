@@ -1,7 +1,7 @@
 //! The same keys in a numpy `.npz` archive (`np.savez` or `np.savez_compressed`): `logits` 2-D,
 //! the others 1-D, any float, integer or bool dtype, C or Fortran order.
 //!
-//! Input policy (README, "Inputs"): before anything is allocated for a member, its npy header's
+//! Input policy (docs/cli.md, "Inputs"): before anything is allocated for a member, its npy header's
 //! shape x itemsize (computed without overflow) must equal the bytes the zip entry says it holds
 //! after the header, that size must be one the entry's compressed bytes can hold, and the decoded
 //! values must fit the [`Limits`]. The member is then read exactly once into its final vector and

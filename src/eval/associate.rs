@@ -1,4 +1,4 @@
-//! Associating detections with ground truth (REFERENCE.md, "Evaluation"), per image, detections
+//! Associating detections with ground truth (docs/method.md, "Evaluation"), per image, detections
 //! in descending score order, below `score_thresh` dropped:
 //!
 //! 1. known ground truth: the highest-IoU untaken known object with IoU >= `iou_thresh` is taken

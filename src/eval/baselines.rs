@@ -1,6 +1,6 @@
 //! Every measure `gmmdet eval` compares, over one test set: GMM-Det's max class log-likelihood
 //! (scored as the service scores, in f32) and the baselines from the logits alone
-//! (REFERENCE.md, "Baselines"). Higher = more certain for each.
+//! (docs/method.md, "Baselines"). Higher = more certain for each.
 
 use std::path::PathBuf;
 

@@ -1,4 +1,4 @@
-//! Uncertainty measures for a detection, higher = more certain (REFERENCE.md, "Baselines"):
+//! Uncertainty measures for a detection, higher = more certain (docs/method.md, "Baselines"):
 //! GMM-Det's max class log-likelihood, and the baselines computed from the logits alone.
 
 use crate::data::Detections;

@@ -1,4 +1,4 @@
-//! Which training detections each class GMM is fitted on (REFERENCE.md, "Fitting").
+//! Which training detections each class GMM is fitted on (docs/method.md, "Fitting").
 
 use super::{FitSettings, Training};
 use crate::model::FitSetRule;

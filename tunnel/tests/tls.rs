@@ -1,4 +1,4 @@
-//! The restricted configuration the README recommends: Zenoh over TLS with mutual
+//! The restricted configuration docs/across-hosts.md recommends: Zenoh over TLS with mutual
 //! authentication, certificates generated here by openssl. A host whose certificate the CA
 //! signed gets every verdict; one with a certificate of another CA, and one speaking plain TCP
 //! to the TLS port, get none.
