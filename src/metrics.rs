@@ -8,8 +8,9 @@
 //! can hold the server. It is one thread that polls every connection without blocking on any,
 //! and each connection has one deadline for its whole request and answer ([`CLIENT_DEADLINE`]),
 //! however slowly its bytes come; at most [`MAX_CONNECTIONS`] are open, and a new one closes the
-//! oldest. So a scrape is answered as soon as its request has arrived, whoever else is
-//! connected. (tiny_http, tried first, writes without a timeout, and answers a connection's
+//! oldest one still waiting for its request (a connection's first bytes are read as it is
+//! accepted, so a scraper's complete request is answered then). So a scrape is answered as soon
+//! as its request has arrived, whoever else is connected or connecting. (tiny_http, tried first, writes without a timeout, and answers a connection's
 //! pipelined requests in order: one client that never read stalled every scrape and the exit.
 //! Threads with per-read timeouts, tried next, let a client that sends a byte a second hold
 //! one for ever.)
@@ -43,8 +44,9 @@ pub enum MetricsError {
 
 /// Longest the server sleeps between looks at its stop flag.
 const STOP_POLL: Duration = Duration::from_millis(20);
-/// Connections open at once; a new one beyond them closes the oldest.
-pub const MAX_CONNECTIONS: usize = 64;
+/// Connections open at once; a new one beyond them closes the oldest whose request is not in
+/// yet (never one being answered).
+pub const MAX_CONNECTIONS: usize = 256;
 /// Longest a client may take from connecting to having taken its whole answer.
 pub const CLIENT_DEADLINE: Duration = Duration::from_secs(2);
 /// Most bytes of a request's head read.
@@ -250,7 +252,7 @@ fn serve_loop(listener: &TcpListener, live: &Arc<LiveStats>, service: &str, stop
             }
         }
         if ready.first().copied().unwrap_or(false) {
-            accept_all(listener, &mut conns);
+            accept_all(listener, &mut conns, live, service);
         }
     }
 }
@@ -288,26 +290,33 @@ fn wait_for_events(listener: &TcpListener, conns: &[Conn]) -> Vec<bool> {
     }
 }
 
-/// Takes every waiting connection; beyond [`MAX_CONNECTIONS`] the oldest open one is closed.
-fn accept_all(listener: &TcpListener, conns: &mut Vec<Conn>) {
+/// Takes every waiting connection and reads what it sent already (a scraper's whole request,
+/// usually, which is then answered at once); beyond [`MAX_CONNECTIONS`] the oldest connection
+/// whose request is not complete is closed.
+fn accept_all(listener: &TcpListener, conns: &mut Vec<Conn>, live: &Arc<LiveStats>, service: &str) {
     loop {
         match listener.accept() {
             Ok((stream, _)) => {
                 if stream.set_nonblocking(true).is_err() {
                     continue;
                 }
-                if conns.len() >= MAX_CONNECTIONS {
-                    let oldest = (0..conns.len()).min_by_key(|&i| conns[i].deadline);
-                    if let Some(i) = oldest {
-                        drop(conns.swap_remove(i));
-                    }
-                }
-                conns.push(Conn {
+                let mut c = Conn {
                     stream,
                     deadline: Instant::now() + CLIENT_DEADLINE,
                     head: Vec::with_capacity(512),
                     answer: None,
-                });
+                };
+                if let Step::Close = advance(&mut c, live, service) {
+                    continue;
+                }
+                if conns.len() >= MAX_CONNECTIONS {
+                    let waiting = (0..conns.len()).filter(|&i| conns[i].answer.is_none());
+                    match waiting.min_by_key(|&i| conns[i].deadline) {
+                        Some(i) => drop(conns.swap_remove(i)),
+                        None => continue, // every one is being answered: this one is closed
+                    }
+                }
+                conns.push(c);
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return,
             Err(e) => {

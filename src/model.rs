@@ -140,6 +140,10 @@ pub enum ModelError {
     },
 }
 
+/// Most components a class's GMM may have (the authors use at most 15): what the scoring
+/// kernel takes, and so what a model file may hold.
+pub const MAX_COMPONENTS: usize = 64;
+
 /// Largest model file read: far above any model the kernel serves (D <= 4096), low enough that a
 /// wrong path cannot exhaust memory.
 pub const MAX_MODEL_BYTES: u64 = 8 << 30;
@@ -239,8 +243,9 @@ fn read_safetensors_header(
 }
 
 /// What a model's header must say before its tensors are read, so that another safetensors
-/// file (a detector checkpoint of gigabytes) is refused after its header alone: our metadata
-/// and only the tensors of its classes.
+/// file (a detector checkpoint of gigabytes) or one declaring tensors no model has is refused
+/// after its header alone: our metadata, only the tensors of its classes, each F64 and shaped
+/// `[k]`, `[k, D]`, `[k, D, D]` for the metadata's D and one k of at most [`MAX_COMPONENTS`].
 fn check_model_header(header: &serde_json::Value, file: &Path) -> Result<(), ModelError> {
     let metadata: Option<HashMap<String, String>> = header
         .get("__metadata__")
@@ -259,6 +264,52 @@ fn check_model_header(header: &serde_json::Value, file: &Path) -> Result<(), Mod
         .find(|n| !expected.contains(n))
     {
         return Err(invalid(file, format!("unexpected tensor \"{extra}\"")));
+    }
+    for class in expected.chunks_exact(3) {
+        check_declared_shapes(header, class, meta.dim, file)?;
+    }
+    Ok(())
+}
+
+/// One class's three tensors as the header declares them (weights, means, precisions).
+fn check_declared_shapes(
+    header: &serde_json::Value,
+    names: &[String],
+    d: usize,
+    file: &Path,
+) -> Result<(), ModelError> {
+    let declared = |name: &str| -> Result<Vec<u64>, ModelError> {
+        let Some(t) = header.get(name) else {
+            return Err(invalid(file, format!("tensor \"{name}\" is missing")));
+        };
+        if t["dtype"] != "F64" {
+            return Err(invalid(
+                file,
+                format!("tensor \"{name}\": dtype {}, not F64", t["dtype"]),
+            ));
+        }
+        t["shape"]
+            .as_array()
+            .and_then(|s| s.iter().map(|v| v.as_u64()).collect::<Option<Vec<_>>>())
+            .ok_or_else(|| invalid(file, format!("tensor \"{name}\": no shape")))
+    };
+    let (w, m, p) = (
+        declared(&names[0])?,
+        declared(&names[1])?,
+        declared(&names[2])?,
+    );
+    let k = w.first().copied().unwrap_or(0);
+    let d = d as u64;
+    let fits = w.len() == 1 && m == [k, d] && p == [k, d, d];
+    if !fits || k == 0 || k > MAX_COMPONENTS as u64 {
+        return Err(invalid(
+            file,
+            format!(
+                "{}: declared shapes {w:?} {m:?} {p:?} are not k, k x D, k x D x D for D = {d} \
+                 and k in 1..={MAX_COMPONENTS}",
+                names[0].trim_end_matches(".weights")
+            ),
+        ));
     }
     Ok(())
 }

@@ -17,8 +17,11 @@
 //! real-time signals, and SIGPIPE; SIGXFSZ, so a write over the file-size limit fails with EFBIG
 //! and is counted like any failed write; SIGXCPU, so a soft CPU limit only warns (the hard limit
 //! kills with SIGKILL, which a supervisor sees); SIGSYS and SIGTRAP as sent by `kill` (the kernel
-//! still delivers a real trap or a seccomp violation with the default action). Faults (SIGSEGV,
-//! SIGBUS, SIGFPE, SIGILL, SIGABRT) stay fatal: after one, going on would be wrong.
+//! still delivers a real trap or a seccomp violation with the default action). Faults are left
+//! as they are: a real SIGSEGV, SIGBUS, SIGFPE or SIGILL ends the process (going on would be
+//! wrong), and so does `kill -ILL` or `kill -FPE`; `kill -SEGV` and `kill -BUS` are taken once
+//! by Rust's stack-overflow handler (which then restores the default), and `kill -ABRT` by
+//! iceoryx2's handler, which ignores it; `abort()` itself still ends the process.
 
 use std::os::raw::c_int;
 use std::sync::atomic::{AtomicBool, Ordering};

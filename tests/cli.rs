@@ -773,3 +773,25 @@ fn a_full_disk_is_said_once() {
         r.stderr
     );
 }
+
+/// A model path that is not UTF-8 cannot travel in status replies and the lock file (JSON):
+/// serve refuses it at start, naming it, instead of every later status failing.
+#[test]
+fn serve_refuses_a_model_path_that_is_not_utf8() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let odd = dir
+        .path()
+        .join(std::ffi::OsStr::from_bytes(b"m\xff.safetensors"));
+    std::fs::copy(fixture("sk_k5.safetensors"), &odd).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .arg("serve")
+        .arg("--model")
+        .arg(&odd)
+        .args(["--service", &common::unique_service("utf8")])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not a UTF-8 path"), "{err}");
+}

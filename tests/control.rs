@@ -490,18 +490,50 @@ fn a_wrong_or_large_reload_never_stops_status() {
     assert!(took < Duration::from_secs(3), "{took:?}");
     let grew = peak_rss_kb(pid).saturating_sub(before);
     assert!(grew < 64 << 10, "the scorer's peak RSS grew by {grew} kB");
-    // A file with a model's header and 1 GiB of tensors: read whole (then refused: its hash
-    // does not match), while status answers.
-    let header = Model::load(&a).unwrap();
-    let meta = serde_json::to_string(header.meta()).unwrap();
-    let k: u64 = 1 << 21;
-    let d = 7u64;
+    // gmmdet metadata, and a tensor declared 2 GiB beyond what the metadata's D and the
+    // format's k allow: refused after the header too.
+    let meta7 = serde_json::to_string(Model::load(&a).unwrap().meta()).unwrap();
+    let rows: u64 = (2 << 30) / 56;
+    let lying = dir.path().join("lying.safetensors");
+    let (w, m, p) = (8 * 5, 8 * 7 * rows, 8 * 5 * 49);
+    safetensors_file(
+        &lying,
+        &serde_json::json!({
+            "__metadata__": {"gmmdet": meta7},
+            "class_0.weights": {"dtype": "F64", "shape": [5], "data_offsets": [0, w]},
+            "class_0.means": {"dtype": "F64", "shape": [rows, 7], "data_offsets": [w, w + m]},
+            "class_0.precisions_cholesky": {"dtype": "F64", "shape": [5, 7, 7],
+                "data_offsets": [w + m, w + m + p]},
+        }),
+        w + m + p,
+    );
+    let t0 = Instant::now();
+    let o = reload(&service, Some(&lying));
+    assert_eq!(o.status.code(), Some(1), "{o:?}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("declared shapes"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
+    let grew = peak_rss_kb(pid).saturating_sub(before);
+    assert!(grew < 64 << 10, "the scorer's peak RSS grew by {grew} kB");
+    // A file with a model's header, within the format's limits (one class of k = 64 in
+    // D = 1024), and 512 MiB of tensors: read whole (then refused: its hash does not match),
+    // while status answers.
+    let mut meta = serde_json::to_value(Model::load(&a).unwrap().meta()).unwrap();
+    let d: u64 = 1024;
+    let mut class = meta["classes"][0].clone();
+    class["has_gmm"] = Value::Bool(false);
+    let mut classes = vec![class; d as usize - 1];
+    classes[0]["has_gmm"] = Value::Bool(true);
+    meta["dim"] = d.into();
+    meta["num_classes"] = (d - 1).into();
+    meta["classes"] = Value::Array(classes);
+    let k: u64 = 64;
     let (w, m, p) = (8 * k, 8 * k * d, 8 * k * d * d);
     let big = dir.path().join("big.safetensors");
     safetensors_file(
         &big,
         &serde_json::json!({
-            "__metadata__": {"gmmdet": meta},
+            "__metadata__": {"gmmdet": meta.to_string()},
             "class_0.weights": {"dtype": "F64", "shape": [k], "data_offsets": [0, w]},
             "class_0.means": {"dtype": "F64", "shape": [k, d], "data_offsets": [w, w + m]},
             "class_0.precisions_cholesky": {"dtype": "F64", "shape": [k, d, d],
@@ -514,7 +546,7 @@ fn a_wrong_or_large_reload_never_stops_status() {
         let o = reload(&svc, Some(&path));
         (o, Instant::now())
     });
-    std::thread::sleep(Duration::from_millis(300));
+    std::thread::sleep(Duration::from_millis(150));
     let o = status(&service, "2");
     let answered = Instant::now();
     assert!(o.status.success(), "status during a reload: {o:?}");

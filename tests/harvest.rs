@@ -488,3 +488,48 @@ fn segments_fit_a_small_disk() {
     let newest = rows.iter().filter_map(Value::as_u64).max().unwrap();
     assert!(newest >= 1400, "the newest kept is frame {newest}");
 }
+
+/// Under a file-size limit (RLIMIT_FSIZE, its SIGXFSZ ignored by the scorer) segments are made
+/// small enough to be written, instead of every record being lost to EFBIG.
+#[test]
+fn segments_fit_a_file_size_limit() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let model = model_rejecting_half(dir.path());
+    let rec = dir.path().join("limited");
+    let service = unique_service("harvest-fsize");
+    let mut child = Command::new("prlimit")
+        .args(["--fsize=3000000", "--"])
+        .arg(env!("CARGO_BIN_EXE_gmmdet"))
+        .args([
+            "serve",
+            "--model",
+            model.to_str().unwrap(),
+            "--service",
+            &service,
+        ])
+        .args(["--record", rec.to_str().unwrap(), "--record-all"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("prlimit (util-linux)");
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut ready = String::new();
+    out.read_line(&mut ready).unwrap();
+    assert!(ready.starts_with("ready:"), "{ready:?}");
+    // About 4 MB of records, more than one file may hold.
+    publish_paced(&service, 1000, 40);
+    let t = settled(&service);
+    let n = |k: &str| t[k].as_u64().unwrap();
+    assert_eq!(n("records_lost_writing"), 0, "{t}");
+    assert_eq!(n("records_written"), n("recorded"), "{t}");
+    rustix::process::kill_process(
+        rustix::process::Pid::from_child(&child),
+        rustix::process::Signal::TERM,
+    )
+    .unwrap();
+    assert!(child.wait().unwrap().success());
+    for (path, len) in gmmdet::harvest::segment::segments(&rec) {
+        assert!(len <= 3_000_000, "{} is {len} bytes", path.display());
+    }
+}

@@ -417,10 +417,8 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
     assert!(det.status.success(), "{}", text(&det));
     let said = text(&det);
     assert!(
-        said.contains(&format!(
-            "{squatted}: not usable (owned by uid {}",
-            attacker.uid
-        )) && said.contains(".cache/gmmdet/tmp-domain"),
+        said.contains(&format!("gmmdet domain is {squatted}-"))
+            && said.contains(".cache/gmmdet/tmp-domain"),
         "the detector is told: {said}"
     );
     let mut status = String::new();
@@ -431,6 +429,19 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
         status = String::from_utf8_lossy(&o.stdout).into_owned();
         status.contains("\"batches\":30")
     }));
+    // The squatter gives its directory up: the victim's later processes still find the
+    // scorer, in the recorded fallback (a fresh /tmp/gmmdet-<uid> would split the domain).
+    let r = attacker.sh(&format!("rmdir {squatted}"));
+    assert!(r.status.success(), "{}", text(&r));
+    let o = as_victim(&format!("status --service {service} --json"))
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "the scorer is still found: {}",
+        text(&o)
+    );
+    assert!(!std::path::Path::new(&squatted).exists());
     let pid: serde_json::Value = serde_json::from_str(&status).unwrap();
     let pid = pid["pid"].as_i64().unwrap() as i32;
     rustix::process::kill_process(
@@ -439,6 +450,15 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
     )
     .unwrap();
     assert!(serve.wait().unwrap().success());
+    let mut said = String::new();
+    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut said).unwrap();
+    assert!(
+        said.contains(&format!(
+            "{squatted}: not usable: owned by uid {}",
+            attacker.uid
+        )),
+        "the scorer, first, is told why: {said}"
+    );
     // The fallback: the name in the victim's pointer file, a private directory of the victim's.
     let pointer = std::fs::read_to_string(format!("{home}/.cache/gmmdet/tmp-domain")).unwrap();
     let fallback = std::path::Path::new(pointer.trim());
@@ -450,9 +470,69 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
     );
     let meta = std::fs::metadata(fallback).unwrap();
     assert_eq!((meta.uid(), meta.mode() & 0o777), (victim.uid, 0o700));
-    // The squatter's directory is as it left it.
-    let meta = std::fs::metadata(&squatted).unwrap();
-    assert_eq!((meta.uid(), meta.mode() & 0o777), (attacker.uid, 0o777));
-    let _ = std::fs::remove_dir_all(fallback);
-    let _ = std::fs::remove_dir(&squatted);
+    // The fallback itself goes (a tmp cleaner) and the squatter takes its name, which anyone
+    // can read in /tmp, and /tmp/gmmdet-<uid> again: ten processes starting at once agree on
+    // one new fallback.
+    std::fs::remove_dir_all(fallback).unwrap();
+    let r = attacker.sh(&format!("mkdir -m 777 {} {squatted}", fallback.display()));
+    assert!(r.status.success(), "{}", text(&r));
+    let racing: Vec<_> = (0..10)
+        .map(|_| {
+            as_victim(&format!("status --service {service} --timeout 0.2"))
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut domains = std::collections::BTreeSet::new();
+    for c in racing {
+        let o = c.wait_with_output().unwrap();
+        let said = text(&o);
+        let at = said.find("gmmdet domain is ").expect(&said) + "gmmdet domain is ".len();
+        domains.insert(said[at..].split_whitespace().next().unwrap().to_string());
+    }
+    assert_eq!(domains.len(), 1, "{domains:?}");
+    let pointer = std::fs::read_to_string(format!("{home}/.cache/gmmdet/tmp-domain")).unwrap();
+    assert_eq!(domains.first().map(String::as_str), Some(pointer.trim()));
+    let fallbacks = std::fs::read_dir("/tmp")
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            let n = e.file_name().to_string_lossy().to_string();
+            n.starts_with(&format!("gmmdet-{}-", victim.uid))
+                && e.metadata().is_ok_and(|m| m.uid() == victim.uid)
+        })
+        .count();
+    assert_eq!(fallbacks, 1, "no fallback left over");
+    let _ = std::fs::remove_dir_all(pointer.trim());
+    let _ = std::fs::remove_dir(fallback);
+}
+
+/// The node counter vanished (a logout's RemoveIPC) while the token file lived on, and another
+/// user made one of that name (the prefix is public in /dev/shm): the user's processes move to a
+/// new token instead of being denied.
+#[test]
+fn a_node_counter_another_user_made_moves_the_domain_to_a_new_token() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("skipped: needs root to give a file to another uid");
+        return;
+    }
+    let d = FreshDomain::new();
+    let o = d.gmmdet(&["status", "--service", "taken", "--timeout", "0.01"]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    let token_file = d.dir.path().join("gmmdet/domain");
+    let old = std::fs::read_to_string(&token_file).unwrap();
+    let counter = d.node_counter();
+    std::fs::remove_file(&counter).unwrap();
+    std::fs::write(&counter, [0x5au8; 16]).unwrap();
+    rustix::fs::chown(&counter, Some(rustix::process::Uid::from_raw(54321)), None).unwrap();
+    let o = d.gmmdet(&["status", "--service", "taken", "--timeout", "0.01"]);
+    assert_eq!(o.status.code(), Some(3), "it works on: {}", text(&o));
+    assert!(
+        text(&o).contains("owned by uid 54321") && text(&o).contains("new token"),
+        "{}",
+        text(&o)
+    );
+    let new = std::fs::read_to_string(&token_file).unwrap();
+    assert_ne!(old.trim(), new.trim());
+    let _ = std::fs::remove_file(&counter);
 }

@@ -349,3 +349,51 @@ fn slow_clients_neither_hold_the_server_nor_delay_a_scrape() {
     }
     serve.stop();
 }
+
+/// A flood of new connections, each sending one byte and never more (hundreds open at once,
+/// the oldest dropped and replaced): every scrape meanwhile is still answered.
+#[test]
+fn a_connection_flood_does_not_make_a_scrape_fail() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.safetensors");
+    random_model(6, 3, 1).save(&model).unwrap();
+    let serve = ServeProcess::start(
+        &model,
+        &unique_service("metrics-flood"),
+        &["--metrics", "127.0.0.1:0"],
+    );
+    let addr = metrics_addr(&serve.ready);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flood = {
+        let (addr, stop) = (addr.clone(), std::sync::Arc::clone(&stop));
+        std::thread::spawn(move || {
+            let mut open = std::collections::VecDeque::new();
+            let t = std::time::Instant::now();
+            let mut made = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed)
+                && t.elapsed() < Duration::from_secs(20)
+            {
+                if let Ok(mut s) = TcpStream::connect(&addr) {
+                    let _ = s.write_all(b"G");
+                    open.push_back(s);
+                    made += 1;
+                }
+                if open.len() > 900 {
+                    open.drain(..400);
+                }
+            }
+            made
+        })
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    for i in 0..20 {
+        let (code, _, body) = get(&addr, "/metrics");
+        assert_eq!(code, 200, "scrape {i}");
+        assert!(body.contains("gmmdet_batches_total"));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let made = flood.join().unwrap();
+    assert!(made > 1000, "the flood made {made} connections");
+    serve.stop();
+}

@@ -9,6 +9,8 @@ sigmoid head's is the N known-class logits (D = N).
 from __future__ import annotations
 
 import math
+import numbers
+import reprlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,9 +25,12 @@ from .schema import Head, HeadLike
 class Frame:
     """One frame's detections. Any array-likes are taken and stored as contiguous numpy arrays
     of the types below; `head` takes a `Head` or its older spellings (0/1, "softmax"/"sigmoid")
-    and is stored as a `Head`. A shape that is not exactly the one below, or a label that is
-    not an integer in [0, 2**32 - 1], is a ValueError naming it (a reshape or a cast would pair
-    one detection's numbers with another's, or make a label another class)."""
+    and is stored as a `Head`. A shape that is not exactly the one below, a label that is not
+    an integer in [0, 2**32 - 1], numbers that are not real (complex, text), or a finite box or
+    score beyond float32's range is a ValueError naming it (a reshape or a cast would pair one
+    detection's numbers with another's, make a label another class, drop an imaginary part,
+    parse text or make a number infinite). Logits beyond float32's range become infinite: the
+    scorer flags those detections INVALID_INPUT."""
 
     boxes: np.ndarray  # [n, 4] float32, x1 y1 x2 y2 in image pixels
     scores: np.ndarray  # [n] float32, the detector's confidence for `labels`
@@ -41,7 +46,7 @@ class Frame:
         logits: ArrayLike,
         head: HeadLike = Head.SOFTMAX,
     ) -> None:
-        logits = np.asarray(logits, dtype=np.float32)
+        logits = checked_reals("logits", logits, overflow_ok=True)
         if logits.ndim != 2:
             raise ValueError(f"logits must be [n, D], got shape {logits.shape}")
         n = logits.shape[0]
@@ -77,12 +82,67 @@ class Frame:
 
 
 _U32_MAX = 2**32 - 1
+_F32_MAX = float(np.finfo(np.float32).max)  # 3.4028235e38
+
+
+def checked_reals(name: str, value: ArrayLike, overflow_ok: bool = False) -> np.ndarray:
+    """`value` as float32, any shape; else a ValueError naming it: only real numbers (bool,
+    integer or floating arrays, or object arrays of real numbers) are taken, never complex ones
+    (a cast drops the imaginary part) nor text (a cast parses it). A finite number beyond
+    float32's range (a cast makes it infinite) is refused naming its place, unless
+    `overflow_ok`."""
+    a = np.asarray(value)
+    kind = a.dtype.kind
+    if kind == "O":
+        flat = a.ravel()
+        for i, x in enumerate(flat):
+            if not isinstance(x, numbers.Real):
+                raise ValueError(f"{_place(name, a.shape, i)} = {reprlib.repr(x)}: not a real number")
+        pairs = [_as_float(x) for x in flat]
+        f = np.array([v for v, _ in pairs], dtype=np.float64).reshape(a.shape)
+        finite = np.array([ok for _, ok in pairs], dtype=bool).reshape(a.shape)
+    elif kind in "biu" or (kind == "f" and a.dtype.itemsize <= 4):
+        return a.astype(np.float32, copy=False)  # every value fits
+    elif kind == "f":
+        f, finite = a, np.isfinite(a)
+    else:
+        raise ValueError(f"{name} must be real numbers, got an array of {a.dtype}")
+    with np.errstate(over="ignore"):
+        out = f.astype(np.float32)
+    if not overflow_ok:
+        over = finite & np.isinf(out)
+        if over.any():
+            i = int(np.argmax(over.ravel()))
+            x = a.ravel()[i]
+            shown = str(x) if isinstance(x, np.generic) else reprlib.repr(x)
+            raise ValueError(
+                f"{_place(name, a.shape, i)} = {shown}: beyond float32's range (at most {_F32_MAX:.8g} in magnitude)"
+            )
+    return out
+
+
+def _as_float(x: numbers.Real) -> tuple[float, bool]:
+    """A real number as a float (infinite when it is too large for one) and whether it was
+    finite as given."""
+    try:
+        f = float(x)
+    except OverflowError:  # an int or a fraction beyond float64
+        return (math.inf if x > 0 else -math.inf), True
+    return f, math.isfinite(f)
+
+
+def _place(name: str, shape: tuple[int, ...], i: int) -> str:
+    """`name[j, k]`: where the i-th element of an array of `shape` is."""
+    if not shape:
+        return name
+    return f"{name}[{', '.join(str(int(j)) for j in np.unravel_index(i, shape))}]"
 
 
 def checked_rows(name: str, value: ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     """`value` as float32 of exactly `shape` (an empty array too when it has no rows); a
-    reshape would silently pair one detection's numbers with another's."""
-    a = np.asarray(value, dtype=np.float32)
+    reshape would silently pair one detection's numbers with another's. Only real numbers
+    within float32's range (`checked_reals`)."""
+    a = checked_reals(name, value)
     if a.shape != shape and not (shape[0] == 0 and a.size == 0):
         want = ", ".join(["n" if i == 0 else str(d) for i, d in enumerate(shape)])
         raise ValueError(f"{name} must be [{want}] with n = {shape[0]}, got shape {a.shape}")

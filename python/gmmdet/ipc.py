@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
+import fcntl
 import hashlib
 import importlib.metadata
 import math
@@ -41,6 +43,7 @@ import struct
 import time
 import warnings
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import schema as s
-from .frame import Frame, checked_labels, checked_rows
+from .frame import Frame, checked_labels, checked_reals, checked_rows
 from .schema import Head, HeadLike
 
 __all__ = [
@@ -87,6 +90,7 @@ DOMAIN_VAR = "GMMDET_IPC_DOMAIN"
 FALLBACK_POINTER = ".cache/gmmdet/tmp-domain"  # below $HOME: the name of a fallback base in /tmp
 _domain: tuple[Any, str | None] | None = None
 _token_file = "<base>/domain"  # the private domain's token file, once resolved
+_told: set[str] = set()  # the warnings of the domain given so far: each once per process
 
 
 class DomainError(RuntimeError):
@@ -120,14 +124,36 @@ def _private_dir(path: str) -> None:
         raise PermissionError(f"{path}: {why}; remove it, or set {DOMAIN_VAR}=iceoryx2")
 
 
-def _read_small(path: str) -> str | None:
-    """A small file's text, never through a symlink; None when it does not exist."""
+def _read_small(path: str, absent: tuple[type[OSError], ...] = (FileNotFoundError, NotADirectoryError)) -> str | None:
+    """A small regular file's text (at most 4096 bytes), never through a symlink nor waiting on
+    a FIFO; None when it does not exist (an error of `absent` opening it). Anything else there
+    is a DomainError naming it."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-    except FileNotFoundError:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
+    except absent:
         return None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise DomainError(f"{path}: a symbolic link, not a regular file; remove it") from None
+        raise DomainError(f"{path}: {e.strerror}") from e
     with os.fdopen(fd, "rb") as f:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise DomainError(f"{path}: {_file_kind(mode)}, not a regular file; remove it")
         return f.read(4096).decode(errors="replace")
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in [
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ]:
+        if test(mode):
+            return kind
+    return f"a file of type {stat.S_IFMT(mode):o}"
 
 
 def _domain_token(path: str) -> str:
@@ -162,60 +188,98 @@ def _domain_token(path: str) -> str:
 
 
 def _base() -> str:
-    """The base directory of this user's private domain: `$XDG_RUNTIME_DIR/gmmdet`, else
-    `/tmp/gmmdet-<uid>`, else (another user holds that name: /tmp is sticky, so its owner
-    cannot even remove it) a fallback recorded in `$HOME`, of which the user is told."""
+    """The base directory of this user's private domain: `$XDG_RUNTIME_DIR/gmmdet`; else the
+    fallback recorded in `$HOME/.cache/gmmdet/tmp-domain` once the user's processes moved there
+    (even when `/tmp/gmmdet-<uid>` is free again: a fresh one would split the user's processes
+    across two domains); else `/tmp/gmmdet-<uid>`; else (another user holds that name: /tmp is
+    sticky, so its owner cannot even remove it) a new fallback recorded there. The user is told
+    of a fallback."""
     runtime = os.environ.get("XDG_RUNTIME_DIR")
     if runtime:
         base = os.path.join(runtime, "gmmdet")
         _private_dir(base)
         return base
     tmp = f"/tmp/gmmdet-{os.geteuid()}"
+    home = os.environ.get("HOME")
+    pointer = os.path.join(home, FALLBACK_POINTER) if home else None
+    if pointer is not None:
+        base = _read_pointer(pointer, tmp)
+        if base is not None and _usable(base):
+            _warn_fallback(tmp, "a fallback recorded earlier", base, pointer)
+            return base
     why = _dir_problem(tmp)
     if why is None:
         return tmp
     try:
-        base, pointer = _fallback_base(tmp)
+        if pointer is None:
+            raise FileNotFoundError("HOME is not set")
+        base = _fallback_base(tmp, pointer)
     except OSError as e:
         raise DomainError(
             f"{tmp}: {why}, and no fallback: {e}; set XDG_RUNTIME_DIR to a private directory of this user's"
         ) from e
-    warnings.warn(
-        f"{tmp}: not usable ({why}): this user's gmmdet domain is {base} instead (recorded in {pointer}); "
-        "set XDG_RUNTIME_DIR to a private directory to avoid /tmp",
-        RuntimeWarning,
-        stacklevel=5,  # _base, _config, _node, the client's constructor, its caller
-    )
+    _warn_fallback(tmp, f"not usable ({why})", base, pointer)
     return base
 
 
-def _fallback_base(tmp: str) -> tuple[str, str]:
-    """The base named in `$HOME/.cache/gmmdet/tmp-domain`, or a new `<tmp>-<16 random hex>`
-    recorded there (a name no one can know before it exists). Returns the base and the pointer."""
-    home = os.environ.get("HOME")
-    if not home:
-        raise FileNotFoundError("HOME is not set")
-    pointer = os.path.join(home, FALLBACK_POINTER)
+def _warn_fallback(tmp: str, why: str, base: str, pointer: str) -> None:
+    message = (
+        f"{tmp}: {why}: this user's gmmdet domain is {base} instead (recorded in {pointer}); "
+        "set XDG_RUNTIME_DIR to a private directory to avoid /tmp"
+    )
+    if message not in _told:
+        _told.add(message)
+        # _warn_fallback, _base, _config, _node, the client's constructor, its caller
+        warnings.warn(message, RuntimeWarning, stacklevel=6)
+
+
+def _usable(base: str) -> bool:
+    """Whether `base` is a private directory of ours (made 0700 when it is gone)."""
+    try:
+        return _dir_problem(base) is None
+    except OSError:
+        return False
+
+
+@contextlib.contextmanager
+def _locked(path: str) -> Iterator[None]:
+    """An exclusive flock on `path` (created 0600, never through a symlink) while in the block:
+    the user's processes, Rust or Python, take turns."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _fallback_base(tmp: str, pointer: str) -> str:
+    """When `tmp` is not usable and the pointer names no usable fallback: under an exclusive
+    lock beside the pointer (processes starting together agree on one), the fallback recorded
+    meanwhile, or a new `<tmp>-<16 random hex>` (a name no one can know before it exists)
+    recorded in the pointer."""
     cache = os.path.dirname(pointer)
     os.makedirs(cache, 0o700, exist_ok=True)
     _private_dir(cache)
-    there = os.path.lexists(pointer)  # before reading: one made after this is another process's
-    base = _read_pointer(pointer, tmp)
-    if base is not None and _dir_problem(base) is None:
-        return base, pointer
-    made = _new_fallback_dir(tmp)
-    _write_pointer(pointer, made, replace=there)
-    base = _read_pointer(pointer, tmp)
-    if base is None or base == made or _dir_problem(base) is not None:
-        return made, pointer
-    os.rmdir(made)  # another process recorded its own first: the processes meet in that one
-    return base, pointer
+    with _locked(f"{pointer}.lock"):
+        base = _read_pointer(pointer, tmp)
+        if base is not None and _usable(base):
+            return base
+        made = _new_fallback_dir(tmp)
+        try:
+            _replace_whole(pointer, made + "\n")
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.rmdir(made)
+            raise
+        return made
 
 
 def _read_pointer(pointer: str, tmp: str) -> str | None:
-    """The fallback a pointer file names: None when there is none, or it names anything but
+    """The fallback a pointer file names: None when there is none (a HOME this user cannot
+    reach, as HOME=/dev/null or another user's kept by su, has none), or it names anything but
     `<tmp>-<16 lowercase hex>`."""
-    text = _read_small(pointer)
+    text = _read_small(pointer, absent=(FileNotFoundError, NotADirectoryError, PermissionError))
     if text is None:
         return None
     base = text.strip()
@@ -234,25 +298,59 @@ def _new_fallback_dir(tmp: str) -> str:
     raise FileExistsError(f"no free name {tmp}-<hex> for a fallback directory after 16 tries")
 
 
-def _write_pointer(pointer: str, base: str, replace: bool) -> None:
-    """Writes the pointer file whole (a temporary beside it): linked when there is none, so the
-    first of processes racing wins and the others read its pointer back; renamed over one that
-    names no usable directory."""
-    tmp = f"{pointer}.{os.getpid()}.tmp"
+def _replace_whole(path: str, text: str) -> None:
+    """Replaces `path` whole with `text`: a temporary beside it (0600), synced, renamed over it.
+    Called under the lock that guards `path`."""
+    tmp = f"{path}.{os.getpid()}.tmp"
     with contextlib.suppress(FileNotFoundError):
         os.unlink(tmp)  # left by a process of the same pid: the directory is ours alone
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
     try:
         with os.fdopen(fd, "w") as f:
-            f.write(base + "\n")
-        if replace:
-            os.replace(tmp, pointer)
-        else:
-            with contextlib.suppress(FileExistsError):
-                os.link(tmp, pointer)
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+
+
+def _foreign_counter(token: str) -> tuple[str, int] | None:
+    """The node counter of `token`'s domain and its owner, when another user owns it."""
+    path = _node_counter_path(f"iox2_{token}_")
+    try:
+        uid = os.lstat(path).st_uid
+    except FileNotFoundError:
+        return None
+    return None if uid == os.geteuid() else (path, uid)
+
+
+def _token_not_taken(base: str, token_file: str, token: str) -> str:
+    """The domain's token, unless another user owns its node counter: they made it after ours
+    vanished (a logout's RemoveIPC, a cleared /dev/shm) while the token file lived on, and the
+    user cannot remove it from the sticky /dev/shm. The token is then given up for a new one,
+    under a lock so that the user's processes agree, with a warning."""
+    if _foreign_counter(token) is None:
+        return token
+    with _locked(os.path.join(base, "domain.lock")):
+        for _ in range(3):
+            token = _domain_token(token_file)
+            taken = _foreign_counter(token)
+            if taken is None:
+                return token
+            counter, uid = taken
+            warnings.warn(
+                f"{counter}: owned by uid {uid}, another user, who made it after this user's was removed; "
+                "this user's gmmdet domain moves to a new token",
+                RuntimeWarning,
+                stacklevel=5,  # _token_not_taken, _config, _node, the client's constructor, its caller
+            )
+            _replace_whole(token_file, secrets.token_hex(8))
+        token = _domain_token(token_file)
+    if _foreign_counter(token) is not None:
+        raise DomainError(f"{token_file}: every new token's node counter is another user's")
+    return token
 
 
 def _config() -> tuple[Any, str | None]:
@@ -273,7 +371,7 @@ def _config() -> tuple[Any, str | None]:
     _private_dir(root)
     global _token_file
     _token_file = os.path.join(base, "domain")
-    prefix = f"iox2_{_domain_token(_token_file)}_"
+    prefix = f"iox2_{_token_not_taken(base, _token_file, _domain_token(_token_file))}_"
     cfg.global_cfg.root_path = iox2.Path.new(root + "/")
     cfg.global_cfg.prefix = iox2.FileName.new(prefix)
     _domain = (cfg, prefix)
@@ -448,7 +546,9 @@ _U64_MAX = 2**64 - 1
 
 def _u64(name: str, value: int) -> int:
     """`value` as an int in [0, 2**64 - 1]; else an error naming it (the header's ctypes fields
-    would wrap it silently: frame -1 would arrive as 2**64 - 1)."""
+    would wrap it silently: frame -1 would arrive as 2**64 - 1). A bool is refused: an int to
+    Python, but no id nor time."""
+    _not_bool(name, value)
     try:
         v = operator.index(value)
     except TypeError:
@@ -456,6 +556,25 @@ def _u64(name: str, value: int) -> int:
     if not 0 <= v <= _U64_MAX:
         raise ValueError(f"{name} must be in [0, 2**64 - 1], got {v}")
     return v
+
+
+def _not_bool(name: str, value: object) -> None:
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be an integer, not a bool: got {value!r}")
+
+
+def _logit_dim(value: int) -> int:
+    """`value` as an int in [1, MAX_DIM], the scorer's largest logit dimension; else an error
+    naming it (iceoryx2 would fail deep in the publisher's making, or the scorer refuse every
+    batch)."""
+    _not_bool("logit_dim", value)
+    try:
+        d = operator.index(value)
+    except TypeError:
+        raise TypeError(f"logit_dim must be an integer, got {value!r}") from None
+    if not 1 <= d <= s.MAX_DIM:
+        raise ValueError(f"logit_dim must be in [1, {s.MAX_DIM}] (the scorer's largest), got {d}")
+    return d
 
 
 class DetectorPublisher:
@@ -470,8 +589,7 @@ class DetectorPublisher:
         head: HeadLike = Head.SOFTMAX,
         qos: Qos | None = None,
     ) -> None:
-        if logit_dim <= 0:
-            raise ValueError("logit_dim must be positive")
+        logit_dim = _logit_dim(logit_dim)
         qos = Qos() if qos is None else qos
         self.detector_id, self.logit_dim = _u64("detector_id", detector_id), logit_dim
         self.head: Head = Head.parse(head)
@@ -500,12 +618,14 @@ class DetectorPublisher:
     ) -> int:
         """One frame: boxes [n, 4], scores [n], labels [n], logits [n, D], n at most
         `gmmdet.schema.MAX_DETECTIONS`. Returns how many subscribers received it. Anything the
-        wire cannot carry as given (a shape, an id or a label out of its type's range) is a
-        ValueError naming it, and nothing is sent; non-finite logits are sent (the scorer flags
-        those detections INVALID_INPUT)."""
+        wire cannot carry as given (a shape, an id or a label out of its type's range, numbers
+        that are not real, a finite box or score beyond float32's range) is a ValueError naming
+        it (a bool for an id or a time: a TypeError), and nothing is sent; non-finite logits,
+        and logits beyond float32's range, are sent (the scorer flags those detections
+        INVALID_INPUT)."""
         frame_id = _u64("frame_id", frame_id)
         capture_ns = time.monotonic_ns() if capture_ns is None else _u64("capture_ns", capture_ns)
-        logits = np.asarray(logits, dtype=np.float32)
+        logits = checked_reals("logits", logits, overflow_ok=True)
         n = len(logits) if logits.ndim else 0
         if logits.shape != (n, self.logit_dim) and not (n == 0 and logits.size == 0):
             raise ValueError(f"logits must be [n, {self.logit_dim}], got {logits.shape}")

@@ -79,6 +79,7 @@ BATCH_VERSION_MISMATCH = 8
 BATCH_NO_THRESHOLD = 16
 
 MAX_DETECTIONS = 65536
+MAX_DIM = 4096  # the scorer's largest logit dimension (MAX_DIM in src/kernel/mod.rs)
 META_WORDS = 6
 VERDICT_WORDS = 4
 

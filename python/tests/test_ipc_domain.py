@@ -4,7 +4,12 @@
   makes it 0666 and a chmod afterwards leaves a window in which another user opens it writable;
   one found damaged is refused, naming it;
 - when another user holds `/tmp/gmmdet-<uid>` (/tmp is sticky: its victim cannot remove it), the
-  user's processes meet in a fallback named in `$HOME/.cache/gmmdet/tmp-domain`.
+  user's processes meet in a fallback named in `$HOME/.cache/gmmdet/tmp-domain`, chosen under a
+  lock, and stay there once it is recorded (even when the squatter leaves);
+- when another user made the node counter after ours vanished (RemoveIPC, a cleared /dev/shm),
+  the user's domain moves to a new token, with a warning;
+- the pointer and the token file are read only when they are regular files (a FIFO there hung
+  every process).
 
 The tests with a second user run as root (useradd, runuser) and skip elsewhere, as
 tests/ipc_security.rs does; each domain is made in a process of its own (a domain is resolved
@@ -14,6 +19,7 @@ once per process), with its own XDG_RUNTIME_DIR when it need not be /tmp's.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import importlib.metadata
 import json
 import os
@@ -27,6 +33,8 @@ import sys
 import sysconfig
 import tempfile
 import textwrap
+import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,17 +337,106 @@ def test_a_damaged_node_counter_is_refused_naming_it_and_its_remedy_works(runtim
         assert "error" not in third and third["prefix"] == first["prefix"], third
 
 
+def taken(counter: str, uid: int) -> str:
+    """The warning of a process whose domain moves to a new token: `counter` is `uid`'s."""
+    return (
+        f"{counter}: owned by uid {uid}, another user, who made it after this user's was removed; this user's "
+        "gmmdet domain moves to a new token"
+    )
+
+
 @needs_root
-def test_a_node_counter_another_user_owns_is_refused(runtime_dir):
+def test_a_node_counter_another_user_owns_gives_way_to_a_new_token(runtime_dir):
     run = runtime_dir()
+    token_file = run / "gmmdet" / "domain"
     with domains_removed() as prefixes:
         first = make_domain(run, prefixes)
         assert "error" not in first, first
+        old = token_file.read_text()
         os.chown(first["counter"], 54321, -1)
-        kind, message = make_domain(run, prefixes)["error"]
-        assert kind == "DomainError" and message.startswith(f"{first['counter']}: ")
-        assert "owned by uid 54321, not 0" in message
-        assert "gmmdet/domain to start a new domain" in message, message
+        second = make_domain(run, prefixes)
+        assert "error" not in second, second
+        new = token_file.read_text()
+        assert new != old and second["prefix"] == f"iox2_{new}_" != first["prefix"]
+        assert second["warnings"] == [taken(first["counter"], 54321)]
+        assert second["counters"] == [os.path.basename(second["counter"])] and second["mode"] == 0o600
+        third = make_domain(run, prefixes)  # the new token stays, and nothing more is said
+        assert third["prefix"] == second["prefix"] and third["warnings"] == [], third
+
+
+@needs_root
+def test_a_node_counter_another_user_made_after_ours_vanished_moves_the_domain(runtime_dir):
+    # Ours is removed (logind's RemoveIPC at logout, a cleared /dev/shm) while the token file
+    # lives on; another user, who saw its name in /dev/shm, makes a file of that name. The user
+    # cannot remove it (/dev/shm is sticky): new processes move to a new token, and meet there.
+    run = runtime_dir()
+    token_file = run / "gmmdet" / "domain"
+    attacker = User("t")
+    with domains_removed() as prefixes:
+        try:
+            first = make_domain(run, prefixes)
+            assert "error" not in first, first
+            counter, old = first["counter"], token_file.read_text()
+            os.unlink(counter)
+            made = attacker.run(["sh", "-c", 'head -c 16 /dev/urandom > "$0"', counter])
+            assert made.returncode == 0, made.stderr
+            assert (os.lstat(counter).st_uid, os.lstat(counter).st_size) == (attacker.uid, 16)
+            service = unique_service("rotate")
+            env = {k: v for k, v in os.environ.items() if k != "GMMDET_IPC_DOMAIN"} | {"XDG_RUNTIME_DIR": str(run)}
+            procs = [
+                subprocess.Popen(
+                    [sys.executable, "-c", program, service], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+                )
+                for program in (SUBSCRIBE, PUBLISH)
+            ]
+            try:
+                (sub_out, sub_err), (pub_out, pub_err) = (p.communicate(timeout=90) for p in procs)
+            finally:
+                for p in procs:
+                    stop(p)
+            assert procs[0].returncode == 0, sub_err.decode()
+            assert procs[1].returncode == 0, pub_err.decode()
+            got, sent = json.loads(sub_out), json.loads(pub_out)
+            prefixes.append(got["prefix"])
+            new = token_file.read_text()
+            assert new != old and got["prefix"] == sent["prefix"] == f"iox2_{new}_", (got, sent, new)
+            assert got["root"] == sent["root"] == f"{run}/gmmdet/iceoryx2/"  # the same base, a new token
+            assert got["received"][0] == 7 and 0 <= got["received"][1] < 5, got  # a frame went across
+            # Told once, by whichever of the two gave the token up (the other found the new one).
+            told = taken(counter, attacker.uid)
+            assert got["warnings"].count(told) + pub_err.decode().count(f"RuntimeWarning: {told}") == 1, (
+                got["warnings"],
+                pub_err.decode(),
+            )
+            assert os.lstat(counter).st_uid == attacker.uid  # theirs, left as it was
+        finally:
+            attacker.remove()
+
+
+def test_token_rotation_gives_up_after_three_tries(tmp_path, monkeypatch):
+    # Were every new token's counter another user's too, the loop ends, naming the token file.
+    token_file = str(tmp_path / "domain")
+    token = ipc._domain_token(token_file)
+    monkeypatch.setattr(ipc, "_foreign_counter", lambda t: (f"/dev/shm/iox2_{t}_x", 54321))
+    with pytest.warns(RuntimeWarning) as caught, pytest.raises(ipc.DomainError) as e:
+        ipc._token_not_taken(str(tmp_path), token_file, token)
+    assert str(e.value) == f"{token_file}: every new token's node counter is another user's"
+    assert len(caught) == 3 and Path(token_file).read_text() != token
+    assert sorted(os.listdir(tmp_path)) == ["domain", "domain.lock"]  # no temporary left behind
+
+
+def test_a_fifo_for_a_token_file_is_refused_at_once(runtime_dir):
+    # It hung every process of the user (an open for reading waits for a writer).
+    run = runtime_dir()
+    base = run / "gmmdet"
+    base.mkdir(mode=0o700)
+    os.mkfifo(base / "domain", 0o600)
+    env = {k: v for k, v in os.environ.items() if k != "GMMDET_IPC_DOMAIN"} | {"XDG_RUNTIME_DIR": str(run)}
+    out = subprocess.run([sys.executable, "-c", RESOLVE], env=env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    said = json.loads(out.stdout)
+    assert said["error"] == ["DomainError", f"{base}/domain: a FIFO, not a regular file; remove it"], said
+    assert said["secs"] < 5, said
 
 
 def test_an_open_node_counter_of_ours_is_closed_with_a_warning(runtime_dir):
@@ -376,6 +473,32 @@ class Squat:
     def why(self) -> str:
         return f"owned by uid {self.attacker.uid}, not {self.victim.uid}"
 
+    def told(self, base: str) -> list[str]:
+        """What a victim process may be told of `base`: the fallback it made (or found made, under
+        the lock), or the one recorded earlier."""
+        return [
+            f"{self.tmp}: {why}: this user's gmmdet domain is {base} instead (recorded in {self.pointer}); set "
+            "XDG_RUNTIME_DIR to a private directory to avoid /tmp"
+            for why in (f"not usable ({self.why()})", "a fallback recorded earlier")
+        ]
+
+    def resolve_together(self, n: int, how: str = "together") -> list[dict]:
+        """What `n` new victim processes, started at once, resolve their domain to (`how`:
+        "jitter" delays each one's file replacements a little, at random)."""
+        procs = [
+            subprocess.Popen(self.python_argv(RESOLVE, how), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            for _ in range(n)
+        ]
+        try:
+            for p in procs:  # each waits, imported, for its go
+                p.stdin.write(b"go\n")
+            for p in procs:
+                p.stdin.flush()
+            return [json.loads(p.communicate(timeout=60)[0]) for p in procs]
+        finally:
+            for p in procs:
+                stop(p)
+
     def python_argv(self, program: str, *args: str, **env: str) -> list[str]:
         argv, penv = self.python
         return self.victim.argv([*argv, "-c", program, *args], **(penv | env))
@@ -392,12 +515,22 @@ class Squat:
 
 RESOLVE = textwrap.dedent(
     """
-    import json, sys, warnings
+    import json, sys, time, warnings
     import gmmdet.ipc as ipc
 
     if len(sys.argv) > 1:  # started with others: resolve when the test says go
         sys.stdin.readline()
+    if sys.argv[1:] == ["jitter"]:  # a busy machine: a file replaced late, and read back later still
+        import os, random, time
+
+        def replace(src, dst, replace=os.replace):
+            time.sleep(random.uniform(0, 0.05))
+            replace(src, dst)
+            time.sleep(0.01)
+
+        os.replace = replace
     out = {}
+    start = time.monotonic()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -405,6 +538,7 @@ RESOLVE = textwrap.dedent(
             out.update(root=cfg.global_cfg.root_path.to_string(), prefix=prefix)
         except Exception as e:
             out["error"] = [type(e).__name__, str(e)]
+    out["secs"] = time.monotonic() - start
     out["warnings"] = [f"{w.category.__name__}: {w.message}" for w in caught]
     print(json.dumps(out))
     """
@@ -499,12 +633,8 @@ def test_a_squatted_tmp_base_falls_back_to_one_domain_both_processes_share(squat
     assert_private(base, squat.victim.uid)
     assert got["received"][0] == 7 and 0 <= got["received"][1] < 5, got  # a frame went across
     # The user is told, by each process (the publisher's warning as Python prints it).
-    told = (
-        f"{squat.tmp}: not usable ({squat.why()}): this user's gmmdet domain is {base} instead (recorded in "
-        f"{squat.pointer}); set XDG_RUNTIME_DIR to a private directory to avoid /tmp"
-    )
-    assert got["warnings"] == [told]
-    assert f"RuntimeWarning: {told}" in pub_err.decode()
+    assert len(got["warnings"]) == 1 and got["warnings"][0] in squat.told(base), got["warnings"]
+    assert any(f"RuntimeWarning: {told}" in pub_err.decode() for told in squat.told(base)), pub_err.decode()
     # The pointer is the victim's alone, the squatted directory as the attacker left it.
     assert Path(squat.pointer).read_text() == base + "\n"
     assert_private(squat.pointer, squat.victim.uid, 0o600)
@@ -541,19 +671,7 @@ def test_processes_starting_together_meet_in_one_fallback(squat):
     with contextlib.suppress(FileNotFoundError):
         os.unlink(squat.pointer)
     before = squat.fallbacks()
-    procs = [
-        subprocess.Popen(squat.python_argv(RESOLVE, "together"), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        for _ in range(6)
-    ]
-    try:
-        for p in procs:  # each waits, imported, for its go
-            p.stdin.write(b"go\n")
-        for p in procs:
-            p.stdin.flush()
-        said = [json.loads(p.communicate(timeout=60)[0]) for p in procs]
-    finally:
-        for p in procs:
-            stop(p)
+    said = squat.resolve_together(6)
     roots = {d.get("root") for d in said}
     assert len(roots) == 1 and None not in roots, said
     base = base_of(said[0])
@@ -561,26 +679,100 @@ def test_processes_starting_together_meet_in_one_fallback(squat):
     assert squat.fallbacks() - before == {base}, "the processes that lost the race left their fallbacks"
 
 
-def test_the_first_pointer_written_wins_and_a_bad_one_is_replaced(tmp_path, monkeypatch):
+def test_a_recorded_fallback_is_kept_when_the_squatter_leaves(squat):
+    # Once the user's processes moved to the fallback, every new one follows, even when
+    # /tmp/gmmdet-<uid> is free again: one made there would split the user's processes across two
+    # domains (two scorers could both go live).
+    first = squat.resolve()
+    assert "error" not in first, first
+    assert squat.attacker.run(["rmdir", squat.tmp]).returncode == 0
+    try:
+        later = squat.resolve()
+        assert (later["root"], later["prefix"]) == (first["root"], first["prefix"]), (first, later)
+        assert later["warnings"] == [f"RuntimeWarning: {squat.told(base_of(later))[1]}"], later
+        assert not os.path.lexists(squat.tmp), "a victim process made /tmp/gmmdet-<uid> again"
+    finally:
+        remove_tree(squat.tmp)
+        assert squat.attacker.run(["mkdir", "-m", "777", squat.tmp]).returncode == 0
+
+
+def test_processes_replacing_a_squatted_fallback_together_meet_in_one_new_one(squat):
+    # The recorded fallback was removed (a /tmp cleaner) and the attacker took its name: ten
+    # processes find it unusable at once; the lock beside the pointer makes them agree. On an
+    # idle machine the race is a few microseconds wide: each process replaces the pointer a
+    # little late, at random, as on a busy one (without the lock, they split into several).
+    old = base_of(squat.resolve())
+    shutil.rmtree(old)
+    assert squat.attacker.run(["mkdir", "-m", "777", old]).returncode == 0
+    before = squat.fallbacks()
+    said = squat.resolve_together(10, "jitter")
+    roots = {d.get("root") for d in said}
+    assert len(roots) == 1 and None not in roots, said
+    base = base_of(said[0])
+    assert base != old and Path(squat.pointer).read_text() == base + "\n"
+    assert squat.fallbacks() - before == {base}, "processes left fallbacks of their own"
+    assert_private(base, squat.victim.uid)
+    assert_private(old, squat.attacker.uid, 0o777)
+    assert all(len(d["warnings"]) == 1 for d in said), said
+
+
+def test_a_fifo_for_a_pointer_fails_fast_naming_it(squat):
+    # An open for reading waits for a writer: it hung every process of the user for ever.
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(squat.pointer)
+    os.mkfifo(squat.pointer, 0o600)
+    os.chown(squat.pointer, squat.victim.uid, -1)
+    p = subprocess.Popen(squat.python_argv(RESOLVE), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        out, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"a victim process hung on the FIFO at {squat.pointer}")
+    finally:
+        stop(p)
+        os.unlink(squat.pointer)
+    assert p.returncode == 0, err.decode()
+    said = json.loads(out)
+    assert said["error"] == ["DomainError", f"{squat.pointer}: a FIFO, not a regular file; remove it"], said
+    assert said["secs"] < 5, said
+
+
+def test_the_fallback_is_chosen_under_a_lock_and_written_whole(tmp_path):
     # The fallback's steps on real files, in one process and without users: a directory of the
-    # test's stands in for /tmp. Two processes that both found no pointer: the second one's
-    # write leaves the first one's, so it reads that back and joins it (a rename would replace
-    # it, and a process that had read its own pointer back already would stay apart).
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    # test's stands in for /tmp.
     tmp = str(tmp_path / "gmmdet-1000")
-    first, pointer = ipc._fallback_base(tmp)
-    assert pointer == str(tmp_path / "home/.cache/gmmdet/tmp-domain")
+    pointer = str(tmp_path / "home" / ipc.FALLBACK_POINTER)
+    cache = os.path.dirname(pointer)
+    first = ipc._fallback_base(tmp, pointer)
     assert Path(pointer).read_text() == first + "\n" and re.fullmatch(re.escape(tmp) + "-[0-9a-f]{16}", first)
     assert stat.S_IMODE(os.stat(pointer).st_mode) == 0o600
-    assert stat.S_IMODE(os.stat(os.path.dirname(pointer)).st_mode) == 0o700
-    second = ipc._new_fallback_dir(tmp)
-    ipc._write_pointer(pointer, second, replace=False)
-    assert Path(pointer).read_text() == first + "\n"
-    assert ipc._fallback_base(tmp) == (first, pointer)
-    assert os.listdir(os.path.dirname(pointer)) == ["tmp-domain"]  # no temporary left behind
+    assert stat.S_IMODE(os.stat(pointer + ".lock").st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(cache).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(first).st_mode) == 0o700
+    assert ipc._fallback_base(tmp, pointer) == first  # one recorded (and usable) is kept
+    assert sorted(os.listdir(cache)) == ["tmp-domain", "tmp-domain.lock"]  # no temporary left behind
+    # A bad pointer is replaced, as is one naming a directory others could enter.
     Path(pointer).write_text("junk")
-    ipc._write_pointer(pointer, second, replace=True)
-    assert ipc._fallback_base(tmp) == (second, pointer)
+    second = ipc._fallback_base(tmp, pointer)
+    assert second != first and Path(pointer).read_text() == second + "\n"
+    os.chmod(second, 0o755)
+    third = ipc._fallback_base(tmp, pointer)
+    assert third not in (first, second) and Path(pointer).read_text() == third + "\n"
+    # While another process holds the lock, a process waits, then takes what that one recorded.
+    Path(pointer).write_text("junk")
+    fd = os.open(pointer + ".lock", os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        got: list[str] = []
+        waiter = threading.Thread(target=lambda: got.append(ipc._fallback_base(tmp, pointer)))
+        waiter.start()
+        time.sleep(0.3)
+        assert waiter.is_alive() and not got, "the pointer was chosen without the lock"
+        Path(pointer).write_text(first + "\n")  # what the lock holder recorded
+    finally:
+        os.close(fd)
+    waiter.join(10)
+    assert got == [first]
+    assert {str(p) for p in tmp_path.glob("gmmdet-1000-*")} == {first, second, third}
 
 
 def test_without_home_the_error_names_the_squatted_directory_and_the_way_out(squat):
@@ -606,3 +798,19 @@ def test_xdg_runtime_dir_comes_first_and_is_not_told(squat):
     assert squat.victim.run(["mkdir", "-m", "700", "-p", run]).returncode == 0
     said = squat.resolve(XDG_RUNTIME_DIR=run)
     assert said["root"] == f"{run}/gmmdet/iceoryx2/" and said["warnings"] == [], said
+
+
+@needs_root
+def test_a_home_the_user_cannot_reach_has_no_pointer():
+    # The pointer is read first, but a HOME with none to read (HOME=/dev/null, as services have;
+    # root's, kept by su) is no error: /tmp/gmmdet-<uid> as before, nothing told.
+    user = User("n")
+    try:
+        argv, penv = python_as(user)
+        for home in ("/dev/null", "/root"):
+            out = user.run([*argv, "-c", RESOLVE], **penv, HOME=home)
+            assert out.returncode == 0, out.stderr
+            said = json.loads(out.stdout)
+            assert said.get("root") == f"/tmp/gmmdet-{user.uid}/iceoryx2/" and said["warnings"] == [], (home, said)
+    finally:
+        user.remove()

@@ -113,6 +113,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // Loaded before standing by, so a bad model fails at once; and again after a wait, so a
     // standby serves the model as it is when it takes over: the one its predecessor served
     // last (after its reloads), else the file as it is then.
+    anyhow::ensure!(
+        a.model.to_str().is_some(),
+        "--model {}: not a UTF-8 path; status replies and the scorer's lock file carry the path \
+         as JSON text",
+        a.model.display()
+    );
     let (mut model, mut model_id) = Model::load_with_id(&a.model)?;
     let mut model_path = std::path::absolute(&a.model).unwrap_or_else(|_| a.model.clone());
     let qos = a.qos.qos();
@@ -128,7 +134,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return Ok(());
     };
     if waited {
-        model_path = successor_model(&lock, model_path);
+        let own = model_path.clone();
+        model_path = lock
+            .previous()
+            .map_or(own.clone(), |p| p.model_path.clone());
         (model, model_id) = Model::load_with_id(&model_path).with_context(|| {
             format!(
                 "taking over {}: the model to serve, {}",
@@ -136,6 +145,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 model_path.display()
             )
         })?;
+        say_successor_model(&lock, &own, model_id);
     }
     // As given, unless a standby took over with another.
     let shown = if std::path::absolute(&a.model).is_ok_and(|p| p == model_path) {
@@ -206,21 +216,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The model a standby serves when it takes over: the one its predecessor recorded serving
-/// (after a reload, not the one this standby was started with), said when it differs; else
-/// `own`.
-fn successor_model(lock: &ScorerLock, own: PathBuf) -> PathBuf {
+/// Says what a standby took over with when it is not its own `--model`: the model its
+/// predecessor recorded serving (after a reload), and whether that file changed since.
+fn say_successor_model(lock: &ScorerLock, own: &std::path::Path, loaded: u64) {
     let Some(prev) = lock.previous() else {
-        return own;
+        return;
     };
-    if prev.model_path != own {
+    let loaded = gmmdet::ipc::control::model_id_hex(loaded);
+    let changed = if prev.model_id == loaded {
+        String::new()
+    } else {
+        format!(
+            "; the file changed since it served model {}, so this serves it as it is now",
+            prev.model_id
+        )
+    };
+    if prev.model_path != own || !changed.is_empty() {
         say(&format!(
-            "standby: taking over with {} (model {}), the model the previous scorer served, \
-             not --model {}",
+            "standby: taking over with {} (model {loaded}), the model the previous scorer served, \
+             not --model {}{changed}",
             prev.model_path.display(),
-            prev.model_id,
             own.display()
         ));
     }
-    prev.model_path.clone()
 }

@@ -49,6 +49,8 @@ pub struct HarvestOptions {
 const RING_RECORDS: usize = 1 << 14;
 /// A segment is closed at this many bytes of logits and context, or at this age.
 const SEGMENT_BYTES: u64 = 8 << 20;
+/// The least a segment holds before it is closed for its size.
+const MIN_SEGMENT_BYTES: u64 = 64 << 10;
 const SEGMENT_AGE: Duration = Duration::from_secs(2);
 /// How long the writer sleeps when the ring is empty.
 const WRITER_POLL: Duration = Duration::from_millis(5);
@@ -172,7 +174,7 @@ fn write_segments(
     let mut rotation = Rotation::new(&o.dir, o.max_bytes);
     let mut seg = Segment::new(dim);
     let mut opened = Instant::now();
-    let mut limit = segment_limit(o.max_bytes, rotation.room());
+    let mut limit = segment_limit(o.max_bytes, rotation.room(), segment::file_size_limit());
     let mut words = vec![0u32; ring::words_per_record(dim)];
     loop {
         let done = ring.is_abandoned();
@@ -191,7 +193,7 @@ fn write_segments(
         if !seg.is_empty() && (full || done || opened.elapsed() >= SEGMENT_AGE) {
             close_segment(&mut seg, &mut rotation, counts);
             opened = Instant::now();
-            limit = segment_limit(o.max_bytes, rotation.room());
+            limit = segment_limit(o.max_bytes, rotation.room(), segment::file_size_limit());
         }
         if done && took == 0 && ring.is_empty() {
             return;
@@ -203,9 +205,15 @@ fn write_segments(
 }
 
 /// The size at which a segment is closed: [`SEGMENT_BYTES`], or a quarter of the cap or of the
-/// room the directory has (free space and its segments) when that is less.
-fn segment_limit(max_bytes: u64, room: u64) -> u64 {
-    SEGMENT_BYTES.min(max_bytes / 4).min(room / 4).max(1)
+/// room the directory has (free space and its segments), or half the file-size limit, when that
+/// is less; never below [`MIN_SEGMENT_BYTES`] (a full disk would otherwise close a segment at
+/// every record).
+fn segment_limit(max_bytes: u64, room: u64, file_limit: Option<u64>) -> u64 {
+    SEGMENT_BYTES
+        .min(max_bytes / 4)
+        .min(room / 4)
+        .min(file_limit.map_or(u64::MAX, |l| l / 2))
+        .max(MIN_SEGMENT_BYTES)
 }
 
 /// Writes the segment (temporary file, then rename; in parts if the disk needs), counts what

@@ -240,14 +240,18 @@ impl Rotation {
                     w.paths.push(path);
                     return;
                 }
-                Err(e) if disk_full(&e) => {
-                    if self.deleting_makes_room(bytes.len() as u64, &w.paths)
+                Err(e) if too_big(&e) => {
+                    if disk_full(&e)
+                        && self.deleting_makes_room(bytes.len() as u64, &w.paths)
                         && self.delete_oldest(&w.paths)
                     {
                         w.deleted += 1;
                         continue;
                     }
-                    if seg.len() > 1 {
+                    // Halves, unless the disk has not even a small file's room: then each half
+                    // would only fail again (a core burnt on a full disk).
+                    let hopeless = disk_full(&e) && free_bytes(&self.dir) < MIN_FILE_ROOM;
+                    if seg.len() > 1 && !hopeless {
                         let half = seg.len() / 2;
                         self.write_fitting(&seg.part(0..half), w);
                         self.write_fitting(&seg.part(half..seg.len()), w);
@@ -315,9 +319,30 @@ fn free_bytes(dir: &Path) -> u64 {
     rustix::fs::statvfs(dir).map_or(0, |s| s.f_bavail.saturating_mul(s.f_frsize))
 }
 
+/// Room a one-record segment needs at least (its archive and the file system's blocks).
+const MIN_FILE_ROOM: u64 = 16 << 10;
+
+fn os_error(e: &OutputError) -> Option<i32> {
+    match e {
+        OutputError::Io { source, .. } => source.raw_os_error(),
+        _ => None,
+    }
+}
+
+/// A full disk or quota: deleting older segments can make room.
 fn disk_full(e: &OutputError) -> bool {
-    matches!(e, OutputError::Io { source, .. }
-        if matches!(source.raw_os_error(), Some(libc::ENOSPC) | Some(libc::EDQUOT)))
+    matches!(os_error(e), Some(libc::ENOSPC) | Some(libc::EDQUOT))
+}
+
+/// The file did not fit: a full disk, or the file-size limit (EFBIG, where deleting does not
+/// help but a smaller file does).
+fn too_big(e: &OutputError) -> bool {
+    disk_full(e) || os_error(e) == Some(libc::EFBIG)
+}
+
+/// The process's file-size limit (RLIMIT_FSIZE), when it has one.
+pub fn file_size_limit() -> Option<u64> {
+    rustix::process::getrlimit(rustix::process::Resource::Fsize).current
 }
 
 /// Whether `name` is a segment's as [`Rotation`] names them:
@@ -338,27 +363,37 @@ pub fn is_segment_name(name: &str) -> bool {
         if digits(ms, Some(13)) && digits(pid, None) && digits(n, Some(12)))
 }
 
-/// Removes the temporary files of segments whose scorer is dead (killed while writing); a live
-/// scorer's are left alone.
+/// Removes the temporary files of segments whose scorer is dead (killed while writing): only
+/// `.gmmdet-<random>-<segment name>` as the atomic writer names them, never another file; a
+/// live scorer's are left alone.
 pub fn remove_stale_temporaries(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for e in entries.map_while(Result::ok) {
         let name = e.file_name().to_string_lossy().to_string();
-        let Some(rest) = name.split_once("-harvest-").map(|(_, r)| r) else {
+        let Some(pid) = temporary_of_segment(&name) else {
             continue;
         };
-        let pid = rest.split('-').nth(1).and_then(|p| p.parse::<i32>().ok());
-        let dead = pid.is_some_and(|p| {
-            rustix::process::Pid::from_raw(p).is_some_and(|pid| {
-                rustix::process::test_kill_process(pid) == Err(rustix::io::Errno::SRCH)
-            })
+        let dead = rustix::process::Pid::from_raw(pid).is_some_and(|pid| {
+            rustix::process::test_kill_process(pid) == Err(rustix::io::Errno::SRCH)
         });
-        if name.starts_with('.') && dead {
+        if dead {
             let _ = std::fs::remove_file(e.path());
         }
     }
+}
+
+/// The writer's pid when `name` is a segment's temporary file (`.gmmdet-<random>-<segment>`).
+fn temporary_of_segment(name: &str) -> Option<i32> {
+    let (random, segment) = name.strip_prefix(".gmmdet-")?.split_once('-')?;
+    if random.is_empty() || !random.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        return None;
+    }
+    if !is_segment_name(segment) {
+        return None;
+    }
+    segment.split('-').nth(2)?.parse().ok()
 }
 
 /// Every finished segment in `dir` (any scorer's, by [`is_segment_name`]) with its size.
@@ -479,6 +514,24 @@ mod tests {
             assert!(dir.path().join(m).exists(), "{m} was deleted");
         }
         assert_eq!(segments(dir.path()).len(), 1);
+    }
+
+    #[test]
+    fn only_the_writers_own_temporaries_are_stale_ones() {
+        let seg = "harvest-1734567890123-42-000000000007.npz";
+        assert_eq!(
+            temporary_of_segment(&format!(".gmmdet-Ab3xZ9-{seg}")),
+            Some(42)
+        );
+        for not in [
+            format!(".labelled-{seg}"),
+            format!(".gmmdet--{seg}"),
+            format!(".gmmdet-Ab3xZ9-{seg}.bak"),
+            format!(".gmmdet-Ab3xZ9-x{seg}"),
+            seg.to_string(),
+        ] {
+            assert_eq!(temporary_of_segment(&not), None, "{not}");
+        }
     }
 
     #[test]

@@ -10,10 +10,12 @@
 //!   can enter: `$XDG_RUNTIME_DIR/gmmdet`, or else `/tmp/gmmdet-<uid>`; when another user holds
 //!   that name in `/tmp` (a sticky directory: the owner cannot remove it), a fallback
 //!   `/tmp/gmmdet-<uid>-<16 random hex>` whose name is kept in `$HOME/.cache/gmmdet/tmp-domain`,
-//!   so no one else can know it in advance ([`fallback_base`]); the user is told once;
+//!   so no one else can know it in advance ([`fallback_base`]). A recorded fallback comes
+//!   before `/tmp/gmmdet-<uid>`, so the user's processes never split; the user is told;
 //! - the iceoryx2 root path `<base>/iceoryx2/`;
 //! - a shared-memory prefix `iox2_<token>_`, the token 16 random hex digits kept in
-//!   `<base>/domain` (0600), so another user cannot guess the names before they exist;
+//!   `<base>/domain` (0600), so another user cannot guess the names before they exist (a
+//!   token whose node counter another user owns is replaced, [`token_not_taken`]);
 //! - the node counter is created by gmmdet, 0600 from birth, before iceoryx2 would create it
 //!   world-writable ([`Domain::prepare_node`]); a chmod after the fact would leave a window in
 //!   which another user opens it and keeps the descriptor. A counter found damaged is an error
@@ -100,7 +102,8 @@ impl Domain {
         let base = private_base()?;
         let root = base.join("iceoryx2");
         ensure_private_dir(&root).map_err(|p| p.refusal(&root))?;
-        let token = domain_token(&base.join(DOMAIN_FILE))?;
+        let token_file = base.join(DOMAIN_FILE);
+        let token = token_not_taken(&base, &token_file, domain_token(&token_file)?)?;
         let prefix = format!("iox2_{token}_");
         let mut config = Config::global_config().clone();
         let text = format!("{}/", root.display());
@@ -160,7 +163,10 @@ impl Domain {
     }
 }
 
-/// The base directory of this user's private domain (the module doc gives the order).
+/// The base directory of this user's private domain (the module doc gives the order). Without
+/// `XDG_RUNTIME_DIR` a recorded fallback comes first: once the user's processes moved there,
+/// every later one follows, even when the squatter's directory is gone again (a fresh
+/// `/tmp/gmmdet-<uid>` then would split the user's processes across two domains).
 fn private_base() -> Result<PathBuf, String> {
     if let Some(dir) = std::env::var_os("XDG_RUNTIME_DIR").filter(|v| !v.is_empty()) {
         let base = PathBuf::from(dir).join("gmmdet");
@@ -169,68 +175,84 @@ fn private_base() -> Result<PathBuf, String> {
     }
     let uid = rustix::process::geteuid().as_raw();
     let tmp = PathBuf::from(format!("/tmp/gmmdet-{uid}"));
-    match ensure_private_dir(&tmp) {
-        Ok(()) => Ok(tmp),
-        Err(DirProblem::Unusable(why)) => {
-            let (base, pointer) = fallback_base(uid).map_err(|e| {
-                format!(
-                    "{}: {why}, and no fallback: {e}; set XDG_RUNTIME_DIR to a private directory \
-                     of this user's",
-                    tmp.display()
-                )
-            })?;
-            tracing::warn!(
-                "{}: not usable ({why}): this user's gmmdet domain is {} instead (recorded in {}); \
-                 set XDG_RUNTIME_DIR to a private directory to avoid /tmp",
-                tmp.display(),
-                base.display(),
-                pointer.display()
-            );
-            Ok(base)
+    let pointer = pointer_path();
+    if let Some(pointer) = &pointer {
+        if let Some(base) = usable_pointer(pointer, uid)? {
+            warn_fallback(&tmp, "a fallback recorded earlier", &base, pointer);
+            return Ok(base);
         }
-        Err(p) => Err(p.refusal(&tmp)),
     }
+    let why = match ensure_private_dir(&tmp) {
+        Ok(()) => return Ok(tmp),
+        Err(DirProblem::Unusable(why)) => why,
+        Err(p) => return Err(p.refusal(&tmp)),
+    };
+    let no_fallback = |e: String| {
+        format!(
+            "{}: {why}, and no fallback: {e}; set XDG_RUNTIME_DIR to a private directory of this \
+             user's",
+            tmp.display()
+        )
+    };
+    let pointer = pointer.ok_or_else(|| no_fallback("HOME is not set".into()))?;
+    let base = fallback_base(uid, &pointer).map_err(no_fallback)?;
+    warn_fallback(&tmp, &format!("not usable: {why}"), &base, &pointer);
+    Ok(base)
 }
 
-/// When another user holds `/tmp/gmmdet-<uid>`: the base named in `$HOME`'s pointer file, or a
-/// new `/tmp/gmmdet-<uid>-<random>` recorded there. A new pointer is linked into place whole,
-/// so of processes that make one at the same time the first wins and the others use its base
-/// (and remove their own); only a bad pointer is replaced. Returns the base and the pointer.
-fn fallback_base(uid: u32) -> Result<(PathBuf, PathBuf), String> {
-    let home = std::env::var_os("HOME")
+/// `$HOME/.cache/gmmdet/tmp-domain`, when HOME is set.
+fn pointer_path() -> Option<PathBuf> {
+    std::env::var_os("HOME")
         .filter(|h| !h.is_empty())
-        .ok_or("HOME is not set")?;
-    let pointer = PathBuf::from(home).join(FALLBACK_POINTER);
+        .map(|h| PathBuf::from(h).join(FALLBACK_POINTER))
+}
+
+fn warn_fallback(tmp: &Path, why: &str, base: &Path, pointer: &Path) {
+    tracing::warn!(
+        "{}: {why}: this user's gmmdet domain is {} instead (recorded in {}); set XDG_RUNTIME_DIR \
+         to a private directory to avoid /tmp",
+        tmp.display(),
+        base.display(),
+        pointer.display()
+    );
+}
+
+/// When another user holds `/tmp/gmmdet-<uid>` and no usable fallback is recorded: under an
+/// exclusive lock beside the pointer (so that processes starting together agree), the one
+/// recorded meanwhile, or a new `/tmp/gmmdet-<uid>-<random>` recorded in the pointer.
+fn fallback_base(uid: u32, pointer: &Path) -> Result<PathBuf, String> {
     let dir = pointer.parent().expect("the pointer has a directory");
     if let Some(parent) = dir.parent() {
         std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
     }
     ensure_private_dir(dir).map_err(|p| p.refusal(dir))?;
-    let err = |e: String| format!("{}: {e}", pointer.display());
-    let existed = read_small(&pointer).map_err(err)?.is_some();
-    if let Some(base) = usable_pointer(&pointer, uid)? {
-        return Ok((base, pointer));
+    let _lock = exclusive_lock(&pointer.with_extension("lock"))?;
+    if let Some(base) = usable_pointer(pointer, uid)? {
+        return Ok(base);
     }
     let made = make_fallback_dir(uid)?;
-    if !existed {
-        match link_pointer(&pointer, &made).map_err(err)? {
-            true => return Ok((made, pointer)),
-            false => {
-                if let Some(base) = usable_pointer(&pointer, uid)? {
-                    let _ = std::fs::remove_dir(&made);
-                    return Ok((base, pointer));
-                }
-            }
-        }
-    }
-    replace_pointer(&pointer, &made).map_err(err)?;
-    Ok((made, pointer))
+    replace_whole(pointer, &format!("{}\n", made.display()))
+        .map_err(|e| format!("{}: {e}", pointer.display()))?;
+    Ok(made)
 }
 
 /// The base a pointer names if it is a private directory of ours (made again under the same
 /// name when it is gone).
 fn usable_pointer(pointer: &Path, uid: u32) -> Result<Option<PathBuf>, String> {
     Ok(read_pointer(pointer, uid)?.filter(|base| ensure_private_dir(base).is_ok()))
+}
+
+/// An exclusive `flock` on `path` (created 0600), held until the file is dropped.
+fn exclusive_lock(path: &Path) -> Result<File, String> {
+    let err = |e: rustix::io::Errno| format!("{}: {e}", path.display());
+    let fd = rustix::fs::open(
+        path,
+        OFlags::RDWR | OFlags::CREATE | OFlags::NOFOLLOW | OFlags::CLOEXEC,
+        Mode::RUSR | Mode::WUSR,
+    )
+    .map_err(err)?;
+    rustix::fs::flock(&fd, rustix::fs::FlockOperation::LockExclusive).map_err(err)?;
+    Ok(File::from(fd))
 }
 
 /// A new private `/tmp/gmmdet-<uid>-<16 hex>`, under a name no one could have guessed.
@@ -258,39 +280,21 @@ fn read_pointer(pointer: &Path, uid: u32) -> Result<Option<PathBuf>, String> {
     Ok(valid.then(|| PathBuf::from(text)))
 }
 
-/// A temporary beside the pointer holding `base`'s name, synced; removed on failure.
-fn pointer_temporary(pointer: &Path, base: &Path) -> std::io::Result<PathBuf> {
-    let tmp = pointer.with_extension(format!("{}.tmp", std::process::id()));
+/// Replaces `path` whole with `text`: a temporary beside it, synced, renamed over it.
+fn replace_whole(path: &Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension(format!("{}.tmp", std::process::id()));
     let _ = std::fs::remove_file(&tmp);
-    let mut f = create_exclusive(&tmp, Mode::RUSR | Mode::WUSR)?;
-    let written = f
-        .write_all(format!("{}\n", base.display()).as_bytes())
-        .and_then(|()| f.sync_all());
+    let written = create_exclusive(&tmp, Mode::RUSR | Mode::WUSR)
+        .map_err(std::io::Error::from)
+        .and_then(|mut f| {
+            f.write_all(text.as_bytes())?;
+            f.sync_all()
+        })
+        .and_then(|()| std::fs::rename(&tmp, path));
     if written.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
-    written.map(|()| tmp)
-}
-
-/// Links a new pointer into place; false when another process's got there first.
-fn link_pointer(pointer: &Path, base: &Path) -> Result<bool, String> {
-    let tmp = pointer_temporary(pointer, base).map_err(|e| e.to_string())?;
-    let linked = std::fs::hard_link(&tmp, pointer);
-    let _ = std::fs::remove_file(&tmp);
-    match linked {
-        Ok(()) => Ok(true),
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
-        Err(e) => Err(e.to_string()),
-    }
-}
-
-/// Replaces a bad pointer whole (a temporary renamed over it).
-fn replace_pointer(pointer: &Path, base: &Path) -> Result<(), String> {
-    let tmp = pointer_temporary(pointer, base).map_err(|e| e.to_string())?;
-    std::fs::rename(&tmp, pointer).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        e.to_string()
-    })
+    written
 }
 
 /// Why a directory cannot be the domain's.
@@ -312,6 +316,46 @@ impl DirProblem {
             DirProblem::Failed(why) => format!("{}: {why}", dir.display()),
         }
     }
+}
+
+/// The domain's token, unless another user owns its node counter: they made it after ours
+/// vanished (a logout's `RemoveIPC`, a cleared `/dev/shm`) while the token file lived on, and
+/// the user could not remove it from the sticky `/dev/shm`. The token is then given up for a
+/// new one, under a lock so that the user's processes agree, with a warning.
+fn token_not_taken(base: &Path, token_file: &Path, token: String) -> Result<String, String> {
+    let owner = |t: &str| foreign_owner(&node_counter_path(&format!("iox2_{t}_")));
+    if owner(&token).is_none() {
+        return Ok(token);
+    }
+    let _lock = exclusive_lock(&base.join(format!("{DOMAIN_FILE}.lock")))?;
+    for _ in 0..3 {
+        let current = read_token(token_file)
+            .map_err(|e| format!("{}: {e}", token_file.display()))?
+            .ok_or_else(|| format!("{}: vanished", token_file.display()))?;
+        let Some(uid) = owner(&current) else {
+            return Ok(current);
+        };
+        tracing::warn!(
+            "{}: owned by uid {uid}, another user, who made it after this user's was removed; \
+             this user's gmmdet domain moves to a new token",
+            node_counter_path(&format!("iox2_{current}_")).display()
+        );
+        replace_whole(token_file, &random_hex())
+            .map_err(|e| format!("{}: {e}", token_file.display()))?;
+    }
+    Err(format!(
+        "{}: every new token's node counter is another user's",
+        token_file.display()
+    ))
+}
+
+/// The owner of `path` when it exists and is not this user.
+fn foreign_owner(path: &Path) -> Option<u32> {
+    let uid = rustix::process::geteuid().as_raw();
+    std::fs::symlink_metadata(path)
+        .ok()
+        .map(|m| m.uid())
+        .filter(|&owner| owner != uid)
 }
 
 /// Creates `dir` 0700, or checks that the one there is a directory (not a link) of ours that
@@ -439,17 +483,25 @@ fn create_exclusive(path: &Path, mode: Mode) -> Result<File, rustix::io::Errno> 
     .map(File::from)
 }
 
-/// A small file's text, without following a symlink; `None` when it does not exist.
+/// A small regular file's text, without following a symlink or waiting on a FIFO; `None`
+/// when it does not exist.
 fn read_small(path: &Path) -> Result<Option<String>, String> {
     let mut f = match rustix::fs::open(
         path,
-        OFlags::RDONLY | OFlags::NOFOLLOW | OFlags::CLOEXEC,
+        OFlags::RDONLY | OFlags::NOFOLLOW | OFlags::CLOEXEC | OFlags::NONBLOCK,
         Mode::empty(),
     ) {
         Ok(fd) => File::from(fd),
-        Err(rustix::io::Errno::NOENT) => return Ok(None),
+        // Not there, or in a directory the user cannot reach (HOME=/dev/null, a HOME kept
+        // across `su`): no file.
+        Err(rustix::io::Errno::NOENT | rustix::io::Errno::NOTDIR | rustix::io::Errno::ACCESS) => {
+            return Ok(None)
+        }
         Err(e) => return Err(e.to_string()),
     };
+    if !f.metadata().map_err(|e| e.to_string())?.is_file() {
+        return Err("not a regular file; remove it".into());
+    }
     let mut s = String::new();
     Read::by_ref(&mut f)
         .take(4096)
@@ -554,20 +606,24 @@ mod tests {
             std::fs::write(&p, bad).unwrap();
             assert_eq!(read_pointer(&p, 7).unwrap(), None, "{bad}");
         }
-        replace_pointer(&p, Path::new("/tmp/gmmdet-7-0123456789abcdef")).unwrap();
+        replace_whole(&p, "/tmp/gmmdet-7-0123456789abcdef\n").unwrap();
         assert_eq!(
             read_pointer(&p, 7).unwrap(),
             Some(PathBuf::from("/tmp/gmmdet-7-0123456789abcdef"))
         );
         assert_eq!(std::fs::metadata(&p).unwrap().mode() & 0o777, 0o600);
-        // A new pointer: the first one linked stays.
+        // A FIFO there is refused at once, not waited on.
         std::fs::remove_file(&p).unwrap();
-        assert!(link_pointer(&p, Path::new("/tmp/gmmdet-7-00000000000000aa")).unwrap());
-        assert!(!link_pointer(&p, Path::new("/tmp/gmmdet-7-00000000000000bb")).unwrap());
-        assert_eq!(
-            read_pointer(&p, 7).unwrap(),
-            Some(PathBuf::from("/tmp/gmmdet-7-00000000000000aa"))
-        );
+        rustix::fs::mknodat(
+            rustix::fs::CWD,
+            &p,
+            rustix::fs::FileType::Fifo,
+            Mode::RUSR | Mode::WUSR,
+            0,
+        )
+        .unwrap();
+        let e = read_pointer(&p, 7).unwrap_err();
+        assert!(e.contains("not a regular file"), "{e}");
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! - an exclusive `flock` on a file named after the service, beside iceoryx2's own files, held
 //!   for the scorer's whole life. The kernel drops it when the process dies, however it dies, so
 //!   the successor of a crashed scorer starts cleanly, and a standby can wait on it;
-//! - then, before going live, no live publisher on `NAME/verdicts` ([`ScorerLock::take`]): a lock
+//! - then, before going live, no live scorer publishing on `NAME/verdicts` ([`ScorerLock::take`],
+//!   told by its node's name from a relay that carries verdicts from another host): a lock
 //!   file removed under a live scorer (a tmp cleaner, a logout) gives its lock to the next comer,
 //!   but not the service. The live scorer notices the removal and makes its file again
 //!   ([`ScorerLock::keep`]).
@@ -21,10 +22,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use iceoryx2::prelude::PortFactory;
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::prelude::*;
 use rustix::fs::{flock, FlockOperation, Mode, OFlags};
 use serde::{Deserialize, Serialize};
 
+use super::qos::VerdictService;
 use super::schema::fnv1a;
 use super::{Domain, IpcError, Qos};
 use crate::signals::Signals;
@@ -66,6 +69,11 @@ pub enum Kept {
     /// this scorer publishes).
     Taken,
 }
+
+/// The node name of every scorer ([`super::Server::new`]): what tells a scorer's verdict
+/// publisher from a relay's (`gmmdet-tunnel` publishes the verdicts it carries from another
+/// host's scorer).
+pub const SCORER_NODE: &str = "gmmdet-serve";
 
 /// How often a waiting standby looks at the lock and the verdict publishers.
 const WAIT_POLL: Duration = Duration::from_millis(50);
@@ -128,9 +136,9 @@ impl ScorerLock {
         let (verdicts, _) = qos.verdicts(&node, service)?;
         loop {
             let _ = node.try_cleanup_dead_nodes();
-            if verdicts.dynamic_config().number_of_publishers() == 0 {
+            let Some(pid) = live_scorer(&verdicts) else {
                 return Ok(Some((lock, waited)));
-            }
+            };
             if !standby {
                 tracing::warn!(
                     "{}: held by no one, but {service}/verdicts has a live publisher: the live \
@@ -139,12 +147,12 @@ impl ScorerLock {
                 );
                 return Err(IpcError::ScorerLive {
                     service: service.to_string(),
-                    pid: None,
+                    pid: Some(pid),
                     lock: lock.path.clone(),
                 });
             }
             if !waited {
-                on_wait(None);
+                on_wait(Some(pid));
                 waited = true;
             }
             if signals.stop_requested() {
@@ -231,6 +239,35 @@ impl ScorerLock {
             previous,
         })
     }
+}
+
+/// The pid of a live scorer publishing on the service's verdicts, if there is one (a relay's
+/// publisher is not one).
+fn live_scorer(verdicts: &VerdictService) -> Option<u32> {
+    let mut nodes = vec![];
+    verdicts.dynamic_config().list_publishers(|p| {
+        nodes.push(p.node_id);
+        CallbackProgression::Continue
+    });
+    if nodes.is_empty() {
+        return None;
+    }
+    let config = Domain::get().ok()?.config();
+    let mut found = None;
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Alive(v) = &state {
+            let scorer = v
+                .details()
+                .as_ref()
+                .filter(|d| nodes.contains(v.id()) && d.name().as_str() == SCORER_NODE);
+            if let Some(d) = scorer {
+                found = Some(d.process_id().value() as u32);
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    found
 }
 
 /// Our pid, then the served model as JSON, each on a line; replaces the file's content.

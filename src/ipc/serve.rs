@@ -133,7 +133,7 @@ impl Server {
         lock: ScorerLock,
     ) -> Result<Self, IpcError> {
         let signals = Signals::install()?;
-        let node = super::node("gmmdet-serve")?;
+        let node = super::node(super::exclusive::SCORER_NODE)?;
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups + cleaned.failed_cleanups > 0 {
             tracing::info!(

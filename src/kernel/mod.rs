@@ -83,8 +83,8 @@ use crate::model::Model;
 use crate::verdict::Verdict;
 use driver::{Params, Scratch};
 
-/// Largest component count per class the kernel takes (the authors use at most 15).
-pub const MAX_COMPONENTS: usize = 64;
+/// Largest component count per class the kernel takes: the model format's own limit.
+pub use crate::model::MAX_COMPONENTS;
 /// Largest logit dimension (LVIS has 1204 with background).
 pub const MAX_DIM: usize = 4096;
 /// Detections per chunk: the transposed chunk and its partial results live in scratch memory
