@@ -381,6 +381,8 @@ fn a_connection_flood_does_not_make_a_scrape_fail() {
                 if open.len() > 900 {
                     open.drain(..400);
                 }
+                // About 2000 a second: the 256 the server keeps are replaced every ~0.1 s.
+                std::thread::sleep(Duration::from_micros(500));
             }
             made
         })

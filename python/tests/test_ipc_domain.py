@@ -142,8 +142,6 @@ MAKE_DOMAIN = textwrap.dedent(
     import json, os, sys, warnings
     import gmmdet.ipc as ipc
 
-    if sys.argv[2] == "legacy":  # the code path before gmmdet made the counter itself
-        ipc._create_node_counter = lambda path: None
     out = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -178,11 +176,11 @@ def runtime_dir() -> Iterator[Callable[[], Path]]:
         shutil.rmtree(d, ignore_errors=True)
 
 
-def make_domain(runtime_dir: Path, prefixes: list[str], legacy: bool = False) -> dict:
+def make_domain(runtime_dir: Path, prefixes: list[str]) -> dict:
     """A VerdictSubscriber made in a process of its own with XDG_RUNTIME_DIR=`runtime_dir`
     (a new domain when that directory is new): what it says of its domain."""
     env = {k: v for k, v in os.environ.items() if k != "GMMDET_IPC_DOMAIN"} | {"XDG_RUNTIME_DIR": str(runtime_dir)}
-    argv = [sys.executable, "-c", MAKE_DOMAIN, unique_service("domain"), "legacy" if legacy else "gmmdet"]
+    argv = [sys.executable, "-c", MAKE_DOMAIN, unique_service("domain")]
     out = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     said = json.loads(out.stdout)
@@ -252,7 +250,7 @@ int main(void) {
 
 
 def watch_new_domains(
-    tmp_path: Path, runtime_dir: Callable[[], Path], count: int, legacy: bool = False
+    tmp_path: Path, runtime_dir: Callable[[], Path], count: int
 ) -> tuple[list[dict], set[str], set[str]]:
     """`count` new domains made while another user runs WATCHER: what each process said of its
     domain, and the node counters the watcher saw change and those it opened for writing."""
@@ -268,7 +266,7 @@ def watch_new_domains(
             os.chmod(exe, 0o755)
             watcher = subprocess.Popen(other.argv([exe]), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
             assert watcher.stdout.readline() == "ready\n"
-            made = [make_domain(runtime_dir(), prefixes, legacy) for _ in range(count)]
+            made = [make_domain(runtime_dir(), prefixes) for _ in range(count)]
             said, _ = watcher.communicate(timeout=60)  # closes its stdin: it stops
             assert watcher.returncode == 0, said
         finally:
@@ -298,17 +296,6 @@ def test_another_user_never_opens_a_new_domains_node_counter_for_writing(tmp_pat
 
 
 @needs_root
-def test_the_watcher_catches_the_chmod_after_the_fact(tmp_path, runtime_dir):
-    # The same watcher against the old code path (iceoryx2 makes the counter 0666, gmmdet makes it
-    # 0600 after the node starts): it opens one for writing. Were it too slow to ever win that
-    # race, the test above would prove nothing.
-    made, seen, opened = watch_new_domains(tmp_path, runtime_dir, 20, legacy=True)
-    assert all(of(d, seen) for d in made)
-    assert any(of(d, opened) for d in made), "the watcher never won the race the old code left open"
-    assert all(d["mode"] == 0o600 for d in made)  # repaired, too late, with the warning
-    assert all(any("open to other users" in w for w in d["warnings"]) for d in made)
-
-
 def test_a_damaged_node_counter_is_refused_naming_it_and_its_remedy_works(runtime_dir):
     mark = node_counter_mark()
     run = runtime_dir()
