@@ -144,6 +144,14 @@ pub enum ModelError {
 /// kernel takes, and so what a model file may hold.
 pub const MAX_COMPONENTS: usize = 64;
 
+/// FNV-1a, 64 bit, of a model file's bytes: a stable model id that any language can recompute
+/// (SCHEMA.md's `model_id`).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
+}
+
 /// Largest model file read: far above any model the kernel serves (D <= 4096), low enough that a
 /// wrong path cannot exhaust memory.
 pub const MAX_MODEL_BYTES: u64 = 8 << 30;
@@ -545,11 +553,11 @@ impl Model {
     }
 
     /// [`Model::load`], with the model's id: FNV-1a 64 of the file's bytes
-    /// ([`crate::ipc::schema::fnv1a`]), as `gmmdet serve` puts it in every verdict header.
+    /// ([`fnv1a`]), as `gmmdet serve` puts it in every verdict header.
     pub fn load_with_id(path: &Path) -> Result<(Self, u64), ModelError> {
         let bytes = read_model_file(path)?;
         let model = Self::from_bytes(&bytes, path)?;
-        Ok((model, crate::ipc::schema::fnv1a(&bytes)))
+        Ok((model, fnv1a(&bytes)))
     }
 
     /// Parses, verifies and validates; `file` only names the source in errors and the warning.

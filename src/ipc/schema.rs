@@ -130,12 +130,8 @@ pub fn verdict_batch_words(n: usize, num_classes: usize) -> usize {
     n * (VERDICT_WORDS + num_classes)
 }
 
-/// FNV-1a, 64 bit: a stable model id that any language can recompute.
-pub fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x100000001b3)
-    })
-}
+/// FNV-1a, 64 bit: the model id in every verdict header (defined with the model file).
+pub use crate::model::fnv1a;
 
 #[cfg(test)]
 mod tests {
