@@ -56,6 +56,10 @@ impl OtherUser {
 
 impl Drop for OtherUser {
     fn drop(&mut self) {
+        // Whatever it still runs (a test that failed midway), or userdel would refuse.
+        let _ = Command::new("pkill")
+            .args(["-KILL", "-u", &self.name])
+            .status();
         let _ = Command::new("userdel").args(["-r", &self.name]).output();
         let _ = std::fs::remove_dir_all(format!("/tmp/gmmdet-{}", self.uid));
         let fallback = format!("gmmdet-{}-", self.uid);

@@ -218,7 +218,7 @@ def _base() -> str:
         raise DomainError(
             f"{tmp}: {why}, and no fallback: {e}; set XDG_RUNTIME_DIR to a private directory of this user's"
         ) from e
-    _warn_fallback(tmp, f"not usable ({why})", base, pointer)
+    _warn_fallback(tmp, f"not usable: {why}", base, pointer)
     return base
 
 

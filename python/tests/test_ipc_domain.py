@@ -76,6 +76,8 @@ class User:
         return subprocess.run(self.argv(argv, **env), capture_output=True, text=True, timeout=120)
 
     def remove(self) -> None:
+        # Whatever it still runs (a test that failed midway), or userdel would refuse.
+        subprocess.run(["pkill", "-KILL", "-u", self.name], capture_output=True)
         subprocess.run(["userdel", *(["-r"] if self.home else []), self.name], capture_output=True)
         for path in [f"/tmp/gmmdet-{self.uid}", *Path("/tmp").glob(f"gmmdet-{self.uid}-*")]:
             remove_tree(str(path))
@@ -466,7 +468,7 @@ class Squat:
         return [
             f"{self.tmp}: {why}: this user's gmmdet domain is {base} instead (recorded in {self.pointer}); set "
             "XDG_RUNTIME_DIR to a private directory to avoid /tmp"
-            for why in (f"not usable ({self.why()})", "a fallback recorded earlier")
+            for why in (f"not usable: {self.why()}", "a fallback recorded earlier")
         ]
 
     def resolve_together(self, n: int, how: str = "together") -> list[dict]:
@@ -801,3 +803,50 @@ def test_a_home_the_user_cannot_reach_has_no_pointer():
             assert said.get("root") == f"/tmp/gmmdet-{user.uid}/iceoryx2/" and said["warnings"] == [], (home, said)
     finally:
         user.remove()
+
+
+WAIT_FOR_SCORER = textwrap.dedent(
+    """
+    import json, sys, time, warnings
+    import gmmdet.ipc as ipc
+
+    warnings.simplefilter("ignore")
+    det = ipc.DetectorPublisher(sys.argv[1], detector_id=1, logit_dim=7)
+    end = time.monotonic() + 20
+    while det.scorers() == 0 and time.monotonic() < end:
+        time.sleep(0.02)
+    cfg, prefix = ipc._config()
+    print(json.dumps({"scorers": det.scorers(), "prefix": prefix}))
+    """
+)
+
+
+def test_a_rust_scorer_and_a_python_detector_meet_in_the_same_fallback(squat, gmmdet_bin_path, sklearn_model):
+    # The Rust scorer makes the fallback (its rules, src/ipc/domain.rs); the Python detector of
+    # the same user finds it, and the scorer subscribed there.
+    shared = Path(tempfile.mkdtemp(prefix="gx-model-"))  # the victim may read it
+    os.chmod(shared, 0o755)
+    model = shared / "m.safetensors"
+    model.write_bytes(sklearn_model.read_bytes())
+    os.chmod(model, 0o644)
+    service = unique_service("squat-rust")
+    serve = subprocess.Popen(
+        squat.victim.argv([gmmdet_bin_path, "serve", "--model", str(model), "--service", service]),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        ready = serve.stdout.readline()
+        assert ready.startswith("ready:"), serve.stderr.read()
+        out = subprocess.run(squat.python_argv(WAIT_FOR_SCORER, service), capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        found = json.loads(out.stdout)
+        assert found["scorers"] == 1, found
+        base = Path(squat.pointer).read_text().strip()
+        assert re.fullmatch(rf"/tmp/gmmdet-{squat.victim.uid}-[0-9a-f]{{16}}", base), base
+        token = Path(base, "domain").read_text().strip()
+        assert found["prefix"] == f"iox2_{token}_", (found, token)
+    finally:
+        stop(serve)
+        remove_tree(str(shared))
