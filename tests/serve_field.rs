@@ -766,16 +766,7 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
     let mut f = 0;
     let model_id = (0..50).find_map(|_| {
         f += 1;
-        let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
-        det.publish(&gmmdet::ipc::Frame {
-            frame_id: f,
-            capture_ns: gmmdet::ipc::monotonic_ns(),
-            boxes: &[[0.0, 0.0, 1.0, 1.0]],
-            scores: &[0.9],
-            labels: &[0],
-            logits: &logits,
-        })
-        .unwrap();
+        common::publish_one(&det, f);
         sub.wait(Duration::from_millis(200))
             .unwrap()
             .map(|b| b.header().model_id)

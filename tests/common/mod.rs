@@ -201,13 +201,8 @@ pub fn wait_until(secs: f64, mut f: impl FnMut() -> bool) -> bool {
     f()
 }
 
-/// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
-pub fn round_trip(
-    det: &gmmdet::ipc::DetectorPublisher,
-    sub: &mut gmmdet::ipc::VerdictSubscriber,
-    frame_id: u64,
-) -> bool {
-    use std::time::{Duration, Instant};
+/// Publishes one frame of a single detection (D = 7, the fixture model's), a confident class 0.
+pub fn publish_one(det: &gmmdet::ipc::DetectorPublisher, frame_id: u64) {
     let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
     det.publish(&gmmdet::ipc::Frame {
         frame_id,
@@ -218,6 +213,16 @@ pub fn round_trip(
         logits: &logits,
     })
     .unwrap();
+}
+
+/// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
+pub fn round_trip(
+    det: &gmmdet::ipc::DetectorPublisher,
+    sub: &mut gmmdet::ipc::VerdictSubscriber,
+    frame_id: u64,
+) -> bool {
+    use std::time::{Duration, Instant};
+    publish_one(det, frame_id);
     let end = Instant::now() + Duration::from_secs(10);
     while Instant::now() < end {
         if let Some(b) = sub.wait(Duration::from_millis(50)).unwrap() {
