@@ -7,6 +7,7 @@
 
 pub mod detections;
 mod json;
+mod npy_header;
 mod npz;
 
 use std::fmt;

@@ -11,11 +11,10 @@ use std::io::{self, Read, Seek};
 use std::path::Path;
 
 use npyz::{Endianness, TypeChar, TypeStr};
-use py_literal::Value;
 use zip::result::ZipError;
 use zip::{CompressionMethod, ZipArchive};
 
-use super::{Columns, DataError, Limits, RowShape};
+use super::{npy_header, Columns, DataError, Limits, RowShape};
 
 /// Deflate expands at most 1032:1 (RFC 1951: 258 bytes from a 2-bit code at best), plus slack
 /// for the stream's own framing.
@@ -179,40 +178,12 @@ fn read_header(r: &mut impl Read, size: u64) -> Result<Header, String> {
     let mut text = vec![0u8; text_len];
     r.read_exact(&mut text).map_err(read_error)?;
     let text = std::str::from_utf8(&text).map_err(|_| "npy header is not UTF-8".to_string())?;
-    let dict = match text.trim_end().parse::<Value>() {
-        Ok(Value::Dict(d)) => d,
-        Ok(_) => return Err("npy header is not a dict".into()),
-        Err(e) => return Err(format!("npy header: {e}")),
-    };
-    let field = |name: &str| {
-        dict.iter()
-            .find(|(k, _)| matches!(k, Value::String(s) if s == name))
-            .map(|(_, v)| v)
-            .ok_or_else(|| format!("npy header has no '{name}'"))
-    };
-    let dtype = match field("descr")? {
-        Value::String(s) => s
-            .parse::<TypeStr>()
-            .map_err(|e| format!("unsupported dtype {s}: {e}"))?,
-        other => return Err(format!("unsupported dtype {other}")),
-    };
-    let fortran = match field("fortran_order")? {
-        Value::Boolean(b) => *b,
-        _ => return Err("npy header: 'fortran_order' is not a bool".into()),
-    };
-    let shape = match field("shape")? {
-        Value::Tuple(dims) | Value::List(dims) => dims
-            .iter()
-            .map(|d| match d {
-                Value::Integer(i) => u64::try_from(i).ok(),
-                _ => None,
-            })
-            .collect::<Option<Vec<u64>>>()
-            .ok_or_else(|| {
-                "npy header: shape is not a tuple of non-negative integers".to_string()
-            })?,
-        _ => return Err("npy header: shape is not a tuple".into()),
-    };
+    let fields = npy_header::parse(text)?;
+    let dtype = fields
+        .descr
+        .parse::<TypeStr>()
+        .map_err(|e| format!("unsupported dtype {}: {e}", fields.descr))?;
+    let (fortran, shape) = (fields.fortran_order, fields.shape);
     Ok(Header {
         dtype,
         fortran,
