@@ -7,8 +7,10 @@ use std::io::BufRead;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-use gmmdet::ipc::{monotonic_ns, Frame};
-use gmmdet::synthetic::World;
+use gmmdet_ipc::monotonic_ns;
+
+use gmmdet_core::Frame;
+use gmmdet_toolkit::synthetic::World;
 use hdrhistogram::Histogram;
 
 /// 64 frames of synthetic detections (one world, seed 5), sent round-robin: a pool larger than

@@ -12,8 +12,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use gmmdet::kernel::Isa;
-use gmmdet::synthetic::random_model;
+use gmmdet_core::kernel::Isa;
+use gmmdet_core::random_model;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

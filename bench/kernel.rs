@@ -13,9 +13,10 @@
 
 use std::time::{Duration, Instant};
 
-use gmmdet::kernel::Isa;
-use gmmdet::synthetic::{random_model, World};
-use gmmdet::{Scorer, Verdict};
+use gmmdet_core::kernel::Isa;
+use gmmdet_core::random_model;
+use gmmdet_core::{Scorer, Verdict};
+use gmmdet_toolkit::synthetic::World;
 use hdrhistogram::Histogram;
 use serde_json::json;
 
@@ -132,7 +133,7 @@ mod loop_shape {
     pub fn measure(seconds: f64) -> Vec<(String, f64)> {
         let mut out = Vec::new();
         #[cfg(target_arch = "x86_64")]
-        if gmmdet::kernel::Isa::Avx512.supported() {
+        if gmmdet_core::kernel::Isa::Avx512.supported() {
             // Room for six tiles of DP rows, plus the offset of the misaligned case.
             let mut lines = vec![Line([0.0; 16]); 6 * DP + 1];
             let flat: &mut [f32] = bytemuck::cast_slice_mut(&mut lines);

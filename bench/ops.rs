@@ -24,9 +24,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use common::{hist, start_serve, stop, us, Frames};
-use gmmdet::ipc::{control, monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
-use gmmdet::model::Head;
-use gmmdet::synthetic::random_model;
+use gmmdet_core::model::Head;
+use gmmdet_core::random_model;
+use gmmdet_ipc::{control, monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
 use serde_json::json;
 
 const BATCH: usize = 100;
@@ -334,7 +334,7 @@ fn markdown(r: &serde_json::Value, m: &serde_json::Value, c: &serde_json::Value)
 }
 
 fn main() {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let o = options();
     let dir = tempfile::tempdir().expect("temp dir");
     let f = Frames::new(CLASSES, BATCH);

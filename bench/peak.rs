@@ -3,7 +3,7 @@
 //! spilled chain adds a load and a store to every FMA and the probe reads low), and at least
 //! enough to cover FMA latency x ports on the cores we run on (4 cycles x 2 ports).
 //!
-//! Included by `bench/kernel.rs` and by `tests/bench_peak.rs`, which checks [`fmas`] and
+//! Included by `bench/kernel.rs` and by `tests/offline/bench_peak.rs`, which checks [`fmas`] and
 //! [`flops`] against the FMAs the probe body issues, counted by a portable instantiation.
 
 // Each includer uses a different part of this file.
@@ -11,7 +11,7 @@
 
 use std::time::Instant;
 
-use gmmdet::kernel::Isa;
+use gmmdet_core::kernel::Isa;
 
 /// Vector registers of each instruction set (x86-64: 32 ZMM with AVX-512, 16 YMM with AVX2).
 pub const fn registers(isa: Isa) -> usize {

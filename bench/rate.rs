@@ -25,9 +25,10 @@ use std::process::Child;
 use std::time::{Duration, Instant};
 
 use common::{hist, start_serve, stop, us, Frames};
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
-use gmmdet::model::Head;
-use gmmdet::synthetic::random_model;
+use gmmdet_core::model::Head;
+use gmmdet_core::random_model;
+use gmmdet_core::Frame;
+use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
 use hdrhistogram::Histogram;
 use serde_json::json;
 

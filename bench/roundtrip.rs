@@ -22,10 +22,11 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{hist, start_serve, stop, us, Frames};
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Frame, Qos, VerdictSubscriber};
-use gmmdet::model::Head;
-use gmmdet::synthetic::random_model;
-use gmmdet::{Model, Scorer, Verdict};
+use gmmdet_core::model::Head;
+use gmmdet_core::random_model;
+use gmmdet_core::Frame;
+use gmmdet_core::{Model, Scorer, Verdict};
+use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use serde_json::json;

@@ -6,8 +6,8 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use gmmdet::data::Detections;
-use gmmdet::{Model, Scorer, Verdict};
+use gmmdet_core::{Model, Scorer, Verdict};
+use gmmdet_toolkit::data::Detections;
 use hdrhistogram::Histogram;
 
 fn main() {

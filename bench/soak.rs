@@ -17,8 +17,8 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use gmmdet::ipc::{monotonic_ns, Qos, VerdictSubscriber};
-use gmmdet::signals::Signals;
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::{monotonic_ns, Qos, VerdictSubscriber};
 use hdrhistogram::Histogram;
 use rustix::process::{kill_process, Pid, Signal};
 use serde::{Deserialize, Serialize};
@@ -265,7 +265,7 @@ struct SubscriberReport {
 }
 
 fn run_subscriber(a: &SubscriberArgs) -> Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let signals = Signals::install()?;
     let mut sub = VerdictSubscriber::new(&a.service, Qos::default())?;
     wait_for_scorer(&sub)?;
@@ -832,7 +832,7 @@ struct Soak<'a> {
 }
 
 fn run_soak(args: &SoakArgs) -> Result<bool> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     if !args.model.exists() {
         bail!(
             "no model at {} (run scripts/test to make the fixtures, set GMMDET_FIXTURES, or pass --model)",

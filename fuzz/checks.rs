@@ -1,4 +1,4 @@
-//! What every fuzz target asserts, shared with `tests/fuzz_regressions.rs` (which includes this
+//! What every fuzz target asserts, shared with `tests/offline/fuzz_regressions.rs` (which includes this
 //! file), so a kept crash input is re-checked by the normal `cargo test`.
 
 use std::io::Cursor;
@@ -6,13 +6,13 @@ use std::path::Path;
 
 use std::sync::{Mutex, OnceLock};
 
-use gmmdet::data::{Detections, Limits};
-use gmmdet::ipc::schema::{
+use gmmdet_core::Model;
+use gmmdet_ipc::schema::{
     DetectionMeta, LogitBatchHeader, Verdict, Word, DIM_MISMATCH, HEAD_SOFTMAX, INVALID_INPUT,
     META_WORDS, SCHEMA_VERSION, VERDICT_WORDS,
 };
-use gmmdet::ipc::BatchScorer;
-use gmmdet::Model;
+use gmmdet_serve::BatchScorer;
+use gmmdet_toolkit::data::{Detections, Limits};
 
 /// Small enough that no input can make a run allocate more than libFuzzer's 2 GB limit.
 const LIMITS: Limits = Limits {
@@ -118,7 +118,7 @@ fn logit_batch(data: &[u8]) -> (LogitBatchHeader, Vec<Word>) {
 fn serve_scorers() -> &'static Mutex<[BatchScorer; 2]> {
     static S: OnceLock<Mutex<[BatchScorer; 2]>> = OnceLock::new();
     S.get_or_init(|| {
-        let base = gmmdet::synthetic::random_model(3, 2, 0);
+        let base = gmmdet_core::random_model(3, 2, 0);
         let mut meta = base.meta().clone();
         meta.threshold = Some(-20.0);
         let model = Model::new(meta, base.gmms().to_vec()).expect("a valid model");

@@ -19,7 +19,7 @@ Importing this module changes nothing in the process: iceoryx2's log level is th
 set, with `configure_logging()` or iceoryx2's own functions.
 
 Every gmmdet process of a user, Rust or Python, meets in that user's private iceoryx2 domain
-(src/ipc/domain.rs, the same rules on both sides; `GMMDET_IPC_DOMAIN=iceoryx2` leaves it). What
+(crates/gmmdet-ipc/src/domain.rs, the same rules on both sides; `GMMDET_IPC_DOMAIN=iceoryx2` leaves it). What
 keeps a process out of it is a `DomainError` (or, for a directory someone else could enter, a
 PermissionError) naming the file, what is wrong with it and what to do.
 """
@@ -75,7 +75,7 @@ def configure_logging(level: iox2.LogLevel = iox2.LogLevel.Error) -> None:
 
 @dataclass(frozen=True)
 class Qos:
-    """The same defaults as the Rust side (src/ipc/qos.rs); every process must state the same."""
+    """The same defaults as the Rust side (crates/gmmdet-ipc/src/qos.rs); every process must state the same."""
 
     max_detectors: int = 8
     max_verdict_subscribers: int = 16
@@ -95,7 +95,7 @@ _told: set[str] = set()  # the warnings of the domain given so far: each once pe
 
 class DomainError(RuntimeError):
     """gmmdet's private iceoryx2 domain cannot be used as it is: its message names the file or
-    directory, what is wrong with it and what to do (src/ipc/domain.rs, the same rules)."""
+    directory, what is wrong with it and what to do (crates/gmmdet-ipc/src/domain.rs, the same rules)."""
 
 
 def _dir_problem(path: str) -> str | None:
@@ -355,7 +355,7 @@ def _token_not_taken(base: str, token_file: str, token: str) -> str:
 
 def _config() -> tuple[Any, str | None]:
     """The iceoryx2 configuration of gmmdet's domain and its prefix: a private one per user
-    unless GMMDET_IPC_DOMAIN=iceoryx2 (src/ipc/domain.rs says why and where)."""
+    unless GMMDET_IPC_DOMAIN=iceoryx2 (crates/gmmdet-ipc/src/domain.rs says why and where)."""
     global _domain
     if _domain is not None:
         return _domain

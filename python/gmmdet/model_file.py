@@ -4,7 +4,7 @@ Tensors, per known class ``i`` that has a GMM (all float64):
   class_{i}.weights             [k]
   class_{i}.means               [k, D]
   class_{i}.precisions_cholesky [k, D, D], upper triangular (scikit-learn's precisions_cholesky_)
-The metadata schema is ModelMeta in src/model.rs; FORMAT_VERSION must match. Under the key
+The metadata schema is ModelMeta in crates/gmmdet-core/src/model.rs; FORMAT_VERSION must match. Under the key
 "gmmdet.sha256", the content hash (``content_hash``; docs/model-file.md), written by
 ``save_sklearn`` and verified by ``load``.
 
@@ -45,7 +45,7 @@ def content_hash(meta_json: str, tensors: Mapping[str, np.ndarray]) -> str:
     """SHA-256 (lowercase hex) over, each item preceded by its length in bytes as a little-endian
     u64: the metadata string (UTF-8), then for every tensor in ascending byte order of name: its
     name, its safetensors dtype name, its shape (each dimension a little-endian u64) and its data
-    (little-endian, C order). The same definition as ``content_hash`` in src/model.rs."""
+    (little-endian, C order). The same definition as ``content_hash`` in crates/gmmdet-core/src/model.rs."""
     h = hashlib.sha256()
 
     def item(b: bytes) -> None:

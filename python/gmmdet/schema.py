@@ -1,6 +1,6 @@
-"""The gmmdet message contract in ctypes and numpy (ipc_schemas/SCHEMA.md, schema version 1).
+"""The gmmdet message contract in ctypes and numpy (docs/schema.md, schema version 1).
 
-tests/ipc_schema.rs checks these against the Rust types and the C header.
+tests/service/ipc_schema.rs checks these against the Rust types and the C header.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ SCHEMA_VERSION: Final = 1
 
 class Head(enum.IntEnum):
     """A detector's classification head: its value is `LogitBatchHeader.head` on the wire
-    (SCHEMA.md), its lower-case name the model file's ``"head"`` metadata.
+    (docs/schema.md), its lower-case name the model file's ``"head"`` metadata.
 
     N known classes: a softmax head's logit vector is the N known-class logits then the
     background logit (D = N + 1, background last), a sigmoid head's the N logits (D = N).
@@ -79,7 +79,7 @@ BATCH_VERSION_MISMATCH = 8
 BATCH_NO_THRESHOLD = 16
 
 MAX_DETECTIONS = 65536
-MAX_DIM = 4096  # the scorer's largest logit dimension (MAX_DIM in src/kernel/mod.rs)
+MAX_DIM = 4096  # the scorer's largest logit dimension (MAX_DIM in crates/gmmdet-core/src/kernel/mod.rs)
 META_WORDS = 6
 VERDICT_WORDS = 4
 

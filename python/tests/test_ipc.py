@@ -199,8 +199,8 @@ def test_python_wait_returns_empty_only_after_its_timeout(served):
 
 def test_slice_len_counts_bytes_on_loaned_and_received_slices():
     """iceoryx2 0.10's Python `Slice.len()` returns bytes, not words (its issue #1533), on a loan
-    as on a received sample: SCHEMA.md warns clients, and gmmdet.ipc sizes everything from its
-    headers. When iceoryx2 fixes it, this fails: update SCHEMA.md and the docstrings then."""
+    as on a received sample: docs/schema.md warns clients, and gmmdet.ipc sizes everything from its
+    headers. When iceoryx2 fixes it, this fails: update docs/schema.md and the docstrings then."""
     node = gmmdet.ipc._node()
     ps, _ = gmmdet.ipc._services(node, unique_service("slice-len"), "logits", gmmdet.ipc.Qos())
     publisher = ps.publisher_builder().initial_max_slice_len(64).create()

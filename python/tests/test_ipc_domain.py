@@ -1,4 +1,4 @@
-"""gmmdet's private iceoryx2 domain (src/ipc/domain.rs; gmmdet.ipc follows the same rules):
+"""gmmdet's private iceoryx2 domain (crates/gmmdet-ipc/src/domain.rs; gmmdet.ipc follows the same rules):
 
 - its node counter (`...global_mgmt` in /dev/shm) is made by gmmdet, 0600 from birth: iceoryx2
   makes it 0666 and a chmod afterwards leaves a window in which another user opens it writable;
@@ -12,7 +12,7 @@
   every process).
 
 The tests with a second user run as root (useradd, runuser) and skip elsewhere, as
-tests/ipc_security.rs does; each domain is made in a process of its own (a domain is resolved
+tests/service/ipc_security.rs does; each domain is made in a process of its own (a domain is resolved
 once per process), with its own XDG_RUNTIME_DIR when it need not be /tmp's.
 """
 
@@ -822,7 +822,7 @@ WAIT_FOR_SCORER = textwrap.dedent(
 
 
 def test_a_rust_scorer_and_a_python_detector_meet_in_the_same_fallback(squat, gmmdet_bin_path, sklearn_model):
-    # The Rust scorer makes the fallback (its rules, src/ipc/domain.rs); the Python detector of
+    # The Rust scorer makes the fallback (its rules, crates/gmmdet-ipc/src/domain.rs); the Python detector of
     # the same user finds it, and the scorer subscribed there.
     shared = Path(tempfile.mkdtemp(prefix="gx-model-"))  # the victim may read it
     os.chmod(shared, 0o755)

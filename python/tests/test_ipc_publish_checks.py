@@ -147,7 +147,7 @@ def test_a_logit_dim_the_scorer_cannot_take_is_refused_by_the_constructor(served
     # Not a positive int up to the scorer's largest D: refused before iceoryx2 is asked for a
     # publisher (True was a publisher of D = 1; 2**40 failed deep in iceoryx2).
     top = schema.MAX_DIM
-    assert top == 4096  # src/kernel/mod.rs's MAX_DIM
+    assert top == 4096  # crates/gmmdet-core/src/kernel/mod.rs's MAX_DIM
     for bad in (0, -1, top + 1, 2**40):
         with pytest.raises(ValueError, match=rf"logit_dim must be in \[1, {top}\] \(the scorer's largest\), got {bad}"):
             DetectorPublisher(served.service, logit_dim=bad)

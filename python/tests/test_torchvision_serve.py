@@ -23,7 +23,7 @@ from gmmdet.schema import Head
 
 from support import connected
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "python"
 sys.path.insert(0, str(EXAMPLES))
 from _common import build_detector, image_files, read_image  # noqa: E402
 

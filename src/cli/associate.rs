@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use gmmdet::dataset::{coco, voc};
-use gmmdet::eval::associate::{associate_eval, associate_train, AssociateSettings};
-use gmmdet::kernel::MAX_DIM;
-use gmmdet::output::OutputFile;
+use gmmdet_core::kernel::MAX_DIM;
+use gmmdet_core::output::OutputFile;
+use gmmdet_toolkit::dataset::{coco, voc};
+use gmmdet_toolkit::eval::associate::{associate_eval, associate_train, AssociateSettings};
 use serde::Serialize;
 
 use super::value::{count, unit_interval};
@@ -92,7 +92,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         source.display(),
         gt.classes.len()
     );
-    let (dets, elsewhere) = gmmdet::data::detections::load(&a.detections, &gt, a.known)?;
+    let (dets, elsewhere) = gmmdet_toolkit::data::detections::load(&a.detections, &gt, a.known)?;
     if elsewhere > 0 {
         out!(
             "{elsewhere} detections on images not in {} skipped",

@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::data::{scores_of, DetectionType, Detections};
-use gmmdet::eval::{roc_curve, threshold_for_tpr};
-use gmmdet::output::OutputFile;
-use gmmdet::{Model, Scorer, Verdict};
+use gmmdet_core::output::OutputFile;
+use gmmdet_core::{Model, Scorer, Verdict};
+use gmmdet_toolkit::data::{scores_of, DetectionType, Detections};
+use gmmdet_toolkit::eval::{roc_curve, threshold_for_tpr};
 
 use super::value::unit_interval;
 

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use gmmdet::ipc::control::{self, ReloadReply, Status};
+use gmmdet_ipc::control::{self, ReloadReply, Status};
 
 use super::serve::QosArgs;
 use super::value::finite_in;
@@ -47,7 +47,7 @@ pub struct ReloadArgs {
 }
 
 pub fn status(a: StatusArgs) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let timeout = Duration::from_secs_f64(a.timeout);
     let answer = control::status(&a.service, &a.qos.qos(), timeout)
         .with_context(|| format!("asking {}/control", a.service))?;
@@ -64,7 +64,7 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
 }
 
 pub fn reload(a: ReloadArgs) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let timeout = Duration::from_secs_f64(a.timeout);
     let answer = control::reload(&a.service, &a.qos.qos(), a.model.as_deref(), timeout)
         .with_context(|| format!("asking {}/control", a.service))?;

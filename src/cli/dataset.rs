@@ -4,10 +4,10 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use gmmdet::dataset::split::{known_only, train_val, SplitReport};
-use gmmdet::dataset::{coco, voc, GroundTruth};
-use gmmdet::kernel::MAX_DIM;
-use gmmdet::output::OutputFile;
+use gmmdet_core::kernel::MAX_DIM;
+use gmmdet_core::output::OutputFile;
+use gmmdet_toolkit::dataset::split::{known_only, train_val, SplitReport};
+use gmmdet_toolkit::dataset::{coco, voc, GroundTruth};
 
 use super::value::{count, fraction_below_one};
 

@@ -11,13 +11,13 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use gmmdet::data::DetectionType;
-use gmmdet::eval::threshold_for_tpr;
-use gmmdet::fit::{fit_model, FitSettings};
-use gmmdet::ipc::schema::{Verdict, MAX_DETECTIONS};
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
-use gmmdet::model::Head;
-use gmmdet::synthetic::{FrameArrays, World};
+use gmmdet_core::model::Head;
+use gmmdet_ipc::schema::{Verdict, MAX_DETECTIONS};
+use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_toolkit::data::DetectionType;
+use gmmdet_toolkit::eval::threshold_for_tpr;
+use gmmdet_toolkit::fit::{fit_model, FitSettings};
+use gmmdet_toolkit::synthetic::{FrameArrays, World};
 use hdrhistogram::Histogram;
 
 use super::serve::WaitArg;
@@ -89,7 +89,7 @@ struct ScorerChild {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let dir = tempfile::tempdir().context("creating a temporary directory")?;
     let service = format!("gmmdet-demo-{}", std::process::id());
     let mut world = World::new(a.classes, a.seed);

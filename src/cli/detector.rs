@@ -7,14 +7,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use gmmdet::ipc::{monotonic_ns, DetectorPublisher};
-use gmmdet::model::Head;
-use gmmdet::synthetic::{FrameArrays, World};
+use gmmdet_core::model::Head;
+use gmmdet_ipc::{monotonic_ns, DetectorPublisher};
+use gmmdet_toolkit::synthetic::{FrameArrays, World};
 
 use super::say;
 use super::serve::QosArgs;
 use super::value::{count, finite_in};
-use gmmdet::ipc::schema::MAX_DETECTIONS;
+use gmmdet_ipc::schema::MAX_DETECTIONS;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,7 +53,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let progress = a.progress.as_deref().map(Progress::create).transpose()?;
     let mut world = World::new(a.classes, a.seed);
     let d = world.dim();

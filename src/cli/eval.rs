@@ -4,14 +4,14 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::data::{scores_of, DetectionType, Detections};
-use gmmdet::eval::baselines;
-use gmmdet::eval::mean_ap::{known_class_map, ApMetric, MeanAp};
-use gmmdet::eval::measures::Measure;
-use gmmdet::eval::plots::Figures;
-use gmmdet::eval::report::{report, MeasureReport, OSR_TARGETS};
-use gmmdet::output::OutputFile;
-use gmmdet::Model;
+use gmmdet_core::output::OutputFile;
+use gmmdet_core::Model;
+use gmmdet_toolkit::data::{scores_of, DetectionType, Detections};
+use gmmdet_toolkit::eval::baselines;
+use gmmdet_toolkit::eval::mean_ap::{known_class_map, ApMetric, MeanAp};
+use gmmdet_toolkit::eval::measures::Measure;
+use gmmdet_toolkit::eval::plots::Figures;
+use gmmdet_toolkit::eval::report::{report, MeasureReport, OSR_TARGETS};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,7 +53,7 @@ fn inputs(a: &Args) -> Vec<std::path::PathBuf> {
     let image_set = a
         .voc_root
         .as_ref()
-        .map(|r| gmmdet::dataset::voc::image_set_file(r, &a.image_set));
+        .map(|r| gmmdet_toolkit::dataset::voc::image_set_file(r, &a.image_set));
     [
         Some(&a.model),
         Some(&a.test),
@@ -94,7 +94,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     print_reports(&reports, &order);
     if let Some(figures) = &figures {
         let series: Vec<_> = order.iter().map(|k| (*k, &reports[k])).collect();
-        gmmdet::eval::plots::write_figures(figures, &series)?;
+        gmmdet_toolkit::eval::plots::write_figures(figures, &series)?;
         out!(
             "figures: {}, {}",
             figures.roc().display(),
@@ -187,20 +187,20 @@ fn report_mean_ap(
     dets: &std::path::Path,
     gmm: &MeasureReport,
 ) -> anyhow::Result<MeanAp> {
-    let theta = model
-        .threshold()
-        .unwrap_or_else(|| gmm.roc.thresholds[gmmdet::eval::report::nearest_point(&gmm.roc, 0.2)]);
+    let theta = model.threshold().unwrap_or_else(|| {
+        gmm.roc.thresholds[gmmdet_toolkit::eval::report::nearest_point(&gmm.roc, 0.2)]
+    });
     let (gt, metric) = match (&a.gt, &a.voc_root) {
-        (Some(g), _) => (gmmdet::dataset::coco::load(g)?, ApMetric::Coco),
+        (Some(g), _) => (gmmdet_toolkit::dataset::coco::load(g)?, ApMetric::Coco),
         (None, Some(r)) => (
-            gmmdet::dataset::voc::load(r, &a.image_set)?,
+            gmmdet_toolkit::dataset::voc::load(r, &a.image_set)?,
             ApMetric::Voc07,
         ),
         (None, None) => {
             anyhow::bail!("--detections needs the test ground truth: --gt or --voc-root")
         }
     };
-    let (detections, _) = gmmdet::data::detections::load(dets, &gt, model.num_classes())?;
+    let (detections, _) = gmmdet_toolkit::data::detections::load(dets, &gt, model.num_classes())?;
     let m = known_class_map(model, &gt, &detections, metric, theta)
         .with_context(|| dets.display().to_string())?;
     out!(

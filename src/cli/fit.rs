@@ -3,12 +3,12 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use gmmdet::data::Detections;
-use gmmdet::fit::{self, FitSettings};
-use gmmdet::gmm::EmSettings;
-use gmmdet::kernel::MAX_COMPONENTS;
-use gmmdet::model::{Head, Model};
-use gmmdet::output::OutputFile;
+use gmmdet_core::gmm::EmSettings;
+use gmmdet_core::kernel::MAX_COMPONENTS;
+use gmmdet_core::model::{Head, Model};
+use gmmdet_core::output::OutputFile;
+use gmmdet_toolkit::data::Detections;
+use gmmdet_toolkit::fit::{self, FitSettings};
 
 use super::value::{count, non_negative_finite, positive_finite, unit_interval};
 

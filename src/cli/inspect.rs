@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use gmmdet::Model;
+use gmmdet_core::Model;
 
 #[derive(clap::Args)]
 pub struct Args {

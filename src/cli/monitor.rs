@@ -1,13 +1,13 @@
 //! `gmmdet monitor`: a live view of a service's verdicts per detector (the counting is
-//! `gmmdet::monitor`'s; this subscribes, keeps time and prints).
+//! `gmmdet_ipc::monitor`'s; this subscribes, keeps time and prints).
 
 use std::io::{IsTerminal, Write};
 use std::time::Duration;
 
 use anyhow::Context;
-use gmmdet::ipc::{monotonic_ns, Received, VerdictSubscriber};
-use gmmdet::monitor::{DetectorReport, Interval, Monitor, SubscriberCounts};
-use gmmdet::signals::Signals;
+use gmmdet_ipc::monitor::{DetectorReport, Interval, Monitor, SubscriberCounts};
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::{monotonic_ns, Received, VerdictSubscriber};
 
 use super::serve::QosArgs;
 use super::value::{count, finite_in};
@@ -42,7 +42,7 @@ enum Show {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     // First: from here on SIGINT and SIGTERM end the loop below, and the process exits 0.
     let signals = Signals::install()?;
     let mut sub = VerdictSubscriber::new(&a.service, a.qos.qos())
@@ -133,7 +133,7 @@ fn table(service: &str, r: &Interval) -> String {
         let _ = writeln!(
             s,
             "batches of detectors beyond the first {}: {} (total {})",
-            gmmdet::monitor::MAX_DETECTORS,
+            gmmdet_ipc::monitor::MAX_DETECTORS,
             r.untracked_batches,
             r.totals.untracked_batches
         );

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use gmmdet::model::{Integrity, Model};
+use gmmdet_core::model::{Integrity, Model};
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use gmmdet::data::Detections;
-use gmmdet::output::OutputFile;
-use gmmdet::{Model, Scorer, Verdict};
+use gmmdet_core::output::OutputFile;
+use gmmdet_core::{Model, Scorer, Verdict};
+use gmmdet_toolkit::data::Detections;
 use serde::Serialize;
 
 #[derive(clap::Args)]

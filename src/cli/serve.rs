@@ -4,12 +4,13 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use gmmdet::harvest::HarvestOptions;
-use gmmdet::ipc::schema::MAX_DETECTIONS;
-use gmmdet::ipc::{Qos, ScorerLock, ServeOptions, Server, WaitMode};
-use gmmdet::metrics::MetricsServer;
-use gmmdet::signals::Signals;
-use gmmdet::Model;
+use gmmdet_core::Model;
+use gmmdet_ipc::schema::MAX_DETECTIONS;
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::Qos;
+use gmmdet_serve::harvest::HarvestOptions;
+use gmmdet_serve::metrics::MetricsServer;
+use gmmdet_serve::{ScorerLock, ServeOptions, Server, WaitMode};
 
 use super::say;
 use super::value::{count, finite_in};
@@ -72,9 +73,8 @@ pub struct Args {
     #[arg(long, default_value_t = 5.0, value_parser = finite_in(0.01, 86400.0))]
     pub report_every: f64,
     /// Do not score: answer every batch with zeroed verdict records (measures the transport floor).
-    /// A bench hook: only in a build with the `hooks` feature.
-    #[cfg(feature = "hooks")]
-    #[arg(long)]
+    /// A bench hook: refused unless built with the `hooks` feature (as `cargo bench` builds).
+    #[arg(long, hide = true)]
     pub transport_only: bool,
     /// Score frames of at least N detections on two cores (a scoped thread per such frame, for
     /// large frames; off by default, one core).
@@ -105,7 +105,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     // First: from here on SIGTERM means "finish and report", even while standing by.
     let signals = Signals::install()?;
     signals.catch_hangup()?;
@@ -173,13 +173,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let server =
         Server::new(&model, model_id, opts, lock).context("starting the scorer service")?;
-    #[cfg(feature = "hooks")]
-    let server = if a.transport_only {
-        server.transport_only()
+    let mut server = if a.transport_only {
+        server.transport_only()?
     } else {
         server
     };
-    let mut server = server;
     let metrics = a
         .metrics
         .as_deref()
@@ -222,7 +220,7 @@ fn say_successor_model(lock: &ScorerLock, own: &std::path::Path, loaded: u64) {
     let Some(prev) = lock.previous() else {
         return;
     };
-    let loaded = gmmdet::ipc::control::model_id_hex(loaded);
+    let loaded = gmmdet_ipc::control::model_id_hex(loaded);
     let changed = if prev.model_id == loaded {
         String::new()
     } else {

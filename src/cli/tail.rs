@@ -5,9 +5,9 @@ use std::io::Write;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use gmmdet::ipc::{monotonic_ns, Received, VerdictSubscriber};
-use gmmdet::monitor::BatchRecord;
-use gmmdet::signals::Signals;
+use gmmdet_ipc::monitor::BatchRecord;
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::{monotonic_ns, Received, VerdictSubscriber};
 
 use super::serve::QosArgs;
 use super::value::{count, finite_in};
@@ -28,7 +28,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     let signals = Signals::install()?;
     let mut sub = VerdictSubscriber::new(&a.service, a.qos.qos())
         .with_context(|| format!("subscribing to {}/verdicts", a.service))?;

@@ -90,3 +90,18 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
+
+/// Every test of the allocation binary holds this: shared by those that count their own
+/// thread's allocations, alone by one that measures the process-wide peak (which any other
+/// thread's allocations would raise).
+static PEAK_WATCH: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// For a test that counts only its own thread's allocations.
+pub fn sharing() -> std::sync::RwLockReadGuard<'static, ()> {
+    PEAK_WATCH.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// For a test that measures [`peak_bytes`]: no other test of the binary runs meanwhile.
+pub fn alone() -> std::sync::RwLockWriteGuard<'static, ()> {
+    PEAK_WATCH.write().unwrap_or_else(|e| e.into_inner())
+}

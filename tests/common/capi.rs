@@ -1,13 +1,13 @@
-//! Helpers of the C ABI tests (tests/capi_*.rs include this file with #[path]): status checks
+//! Helpers of the C ABI tests (tests/c/ and tests/alloc/ include this file with #[path]): status checks
 //! with the last error, the fixture model with a threshold, test-set rows, `gmmdet score`.
 #![allow(dead_code)]
 
 use std::ffi::CStr;
 use std::path::{Path, PathBuf};
 
-use gmmdet::data::Detections;
-use gmmdet::Model;
 use gmmdet_c::*;
+use gmmdet_core::Model;
+use gmmdet_toolkit::data::Detections;
 
 use crate::common::{gmmdet_ok, sklearn_fixtures};
 
@@ -94,7 +94,7 @@ pub fn gmmdet_score(dir: &Path, model: &Path, x: &[f32], d: usize) -> serde_json
 /// (its f64 numbers are the f32 values widened); `what` names the frame.
 pub fn assert_equals_cli(
     cli: &serde_json::Value,
-    records: &[gmmdet::Verdict],
+    records: &[gmmdet_core::Verdict],
     per_class: &[f32],
     classes: usize,
     what: &str,
@@ -136,7 +136,7 @@ pub fn assert_equals_cli(
 }
 
 /// Verdicts as bits (NaN compares equal to itself this way).
-pub fn bits(v: &[gmmdet::Verdict]) -> Vec<[u32; 4]> {
+pub fn bits(v: &[gmmdet_core::Verdict]) -> Vec<[u32; 4]> {
     v.iter()
         .map(|v| {
             [

@@ -202,11 +202,11 @@ pub fn wait_until(secs: f64, mut f: impl FnMut() -> bool) -> bool {
 }
 
 /// Publishes one frame of a single detection (D = 7, the fixture model's), a confident class 0.
-pub fn publish_one(det: &gmmdet::ipc::DetectorPublisher, frame_id: u64) {
+pub fn publish_one(det: &gmmdet_ipc::DetectorPublisher, frame_id: u64) {
     let logits = [5.0f32, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0];
-    det.publish(&gmmdet::ipc::Frame {
+    det.publish(&gmmdet_core::Frame {
         frame_id,
-        capture_ns: gmmdet::ipc::monotonic_ns(),
+        capture_ns: gmmdet_ipc::monotonic_ns(),
         boxes: &[[0.0, 0.0, 1.0, 1.0]],
         scores: &[0.9],
         labels: &[0],
@@ -217,8 +217,8 @@ pub fn publish_one(det: &gmmdet::ipc::DetectorPublisher, frame_id: u64) {
 
 /// Publishes one single-detection frame and waits for its verdict (D = 7, the fixture model's).
 pub fn round_trip(
-    det: &gmmdet::ipc::DetectorPublisher,
-    sub: &mut gmmdet::ipc::VerdictSubscriber,
+    det: &gmmdet_ipc::DetectorPublisher,
+    sub: &mut gmmdet_ipc::VerdictSubscriber,
     frame_id: u64,
 ) -> bool {
     use std::time::{Duration, Instant};

@@ -6,10 +6,10 @@
 //! same engine for one gmmdet service, with what a robot needs on top:
 //!
 //! - the service's own iceoryx2 domain (gmmdet's private per-user root and prefix), found as
-//!   every gmmdet process finds it ([`gmmdet::ipc::Domain`]);
+//!   every gmmdet process finds it ([`gmmdet_ipc::Domain`]);
 //! - only `NAME/verdicts` (and `NAME/logits` when asked) cross the network, each with its event
 //!   service, so a remote subscriber sleeps in a WaitSet as a local one does;
-//! - the legs held open with gmmdet's settings ([`gmmdet::ipc::relay`]), so a subscriber on a
+//! - the legs held open with gmmdet's settings ([`gmmdet_ipc::relay`]), so a subscriber on a
 //!   remote host opens the mirror the tunnel made;
 //! - nothing listens on the network and no multicast scouting runs unless asked ([`network`]);
 //! - woken by every batch on a carried leg and by the carrier, not by a poll period.
@@ -51,5 +51,7 @@ pub enum TunnelError {
         lock: std::path::PathBuf,
     },
     #[error(transparent)]
-    Ipc(#[from] gmmdet::ipc::IpcError),
+    Ipc(#[from] gmmdet_ipc::IpcError),
+    #[error(transparent)]
+    Lock(#[from] gmmdet_serve::ServeError),
 }

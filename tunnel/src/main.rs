@@ -7,9 +7,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use gmmdet::ipc::relay::Leg;
-use gmmdet::ipc::Qos;
-use gmmdet::signals::Signals;
+use gmmdet_ipc::relay::Leg;
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::Qos;
 use gmmdet_tunnel::{GmmdetTunnel, Network, TunnelOptions};
 
 /// Carry a gmmdet service's NAME/verdicts (and with --logits NAME/logits) to and from other
@@ -101,7 +101,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    gmmdet::ipc::quiet_iceoryx_logs();
+    gmmdet_ipc::quiet_iceoryx_logs();
     // First, so SIGINT and SIGTERM end the loop (exit 0) and SIGHUP, a closed terminal, does not.
     let signals = Signals::install()?;
     signals.catch_hangup()?;

@@ -3,9 +3,10 @@
 
 use std::time::{Duration, Instant};
 
-use gmmdet::ipc::relay::{relay_node, HeldLeg, Leg};
-use gmmdet::ipc::{Domain, IpcError, Qos, ScorerLock};
-use gmmdet::signals::Signals;
+use gmmdet_ipc::relay::{relay_node, HeldLeg, Leg};
+use gmmdet_ipc::signals::Signals;
+use gmmdet_ipc::{Domain, Qos};
+use gmmdet_serve::{ScorerLock, ServeError};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::service::service_name::ServiceName;
@@ -193,7 +194,7 @@ fn drain<S: iceoryx2::service::Service>(listener: &Listener<S>) {
 /// in the domain's root) under a name of its own, `NAME/tunnel`, so it never meets the scorer's.
 fn lock(service: &str) -> Result<ScorerLock, TunnelError> {
     ScorerLock::acquire(&format!("{service}/tunnel")).map_err(|e| match e {
-        IpcError::ScorerLive { pid, lock, .. } => TunnelError::TunnelLive {
+        ServeError::ScorerLive { pid, lock, .. } => TunnelError::TunnelLive {
             service: service.to_string(),
             pid,
             lock,

@@ -388,7 +388,8 @@ pub const CLASSES: usize = 6;
 /// A model of [`CLASSES`] classes (D = 7) thresholded at the median score of the detector's
 /// detections, so about half are rejected.
 pub fn model(dir: &Path) -> PathBuf {
-    use gmmdet::synthetic::{random_model, World};
+    use gmmdet_core::random_model;
+    use gmmdet_toolkit::synthetic::World;
     let mut world = World::new(CLASSES, 1000);
     let mut m = random_model(CLASSES, 3, 5);
     let mut scores: Vec<f64> = (0..40)
@@ -430,7 +431,7 @@ pub const SEED: u64 = 5;
 /// `gmmdet score`'s output for each of the detector's first `frames` frames: per frame the
 /// JSON arrays `valid`, `accept`, `max_log_likelihood`, `best_class` of its rows.
 pub fn expected(dir: &Path, model: &Path, frames: u64, detections: usize) -> Vec<Expected> {
-    use gmmdet::synthetic::{FrameArrays, World};
+    use gmmdet_toolkit::synthetic::{FrameArrays, World};
     let mut world = World::new(CLASSES, SEED);
     let d = world.dim();
     let rows: Vec<Vec<f64>> = (0..frames)
@@ -504,14 +505,14 @@ pub fn batch(line: &str) -> serde_json::Value {
 /// Asserts that a `gmmdet tail` batch holds `gmmdet score`'s values for its frame: the same
 /// accept, validity and best class, and the log-likelihood to 1e-6 relative (`gmmdet score`
 /// scores all frames as one batch, whose kernel path may round the last bit otherwise than the
-/// scorer's per-frame batches; tests/control.rs compares the same way). Bit equality is checked
+/// scorer's per-frame batches; tests/service/control.rs compares the same way). Bit equality is checked
 /// against a local subscriber where the test has one.
 pub fn assert_scored(b: &serde_json::Value, want: &Expected) {
     let frame = b["frame_id"].as_u64().unwrap();
     let v = b["verdicts"].as_array().unwrap();
     assert_eq!(v.len(), want.valid.len(), "frame {frame}");
     for (i, r) in v.iter().enumerate() {
-        const ACCEPT: u64 = gmmdet::verdict::ACCEPT as u64;
+        const ACCEPT: u64 = gmmdet_core::verdict::ACCEPT as u64;
         let flags = r["flags"].as_u64().unwrap();
         assert_eq!(
             flags & ACCEPT != 0,
