@@ -15,6 +15,7 @@
 //! writes c_side_by_side.{json,md} to DIR (default bench/results).
 
 mod common;
+mod options;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -46,34 +47,46 @@ struct Options {
     out: PathBuf,
 }
 
+#[derive(Debug, clap::Parser)]
+#[command(about = "The C ABI beside the Rust library: round trips and the in-process scorer")]
+struct Args {
+    /// The C++ round-trip client (bench/c_side_by_side.sh builds it).
+    #[arg(long, value_name = "BIN")]
+    cpp_client: PathBuf,
+    /// The C kernel timer (bench/c_side_by_side.sh builds it).
+    #[arg(long, value_name = "BIN")]
+    c_kernel: PathBuf,
+    /// The Python interpreter of the Python client, when it is to run.
+    #[arg(long, value_name = "BIN")]
+    python: Option<PathBuf>,
+    /// Frames per client run [default: 20000, 300 with --smoke].
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    frames: Option<u64>,
+    /// Rounds [default: 3, 1 with --smoke].
+    #[arg(long, value_name = "R", value_parser = clap::value_parser!(u64).range(1..))]
+    rounds: Option<u64>,
+    /// Kernel calls per round [default: 3000, 200 with --smoke].
+    #[arg(long, value_name = "C", value_parser = clap::value_parser!(u64).range(1..))]
+    calls: Option<u64>,
+    /// A short run whose figures mean nothing (CI).
+    #[arg(long)]
+    smoke: bool,
+    #[command(flatten)]
+    common: options::Common,
+}
+
 fn options() -> Options {
-    let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1))
-    };
-    let smoke = args.iter().any(|a| a == "--smoke");
-    let number = |flag: &str, full: usize, tiny: usize| {
-        value(flag).map_or(if smoke { tiny } else { full }, |s| {
-            s.parse()
-                .unwrap_or_else(|_| panic!("{flag} {s}: not a number"))
-        })
-    };
-    let path = |flag: &str| {
-        value(flag).map(PathBuf::from).unwrap_or_else(|| {
-            eprintln!("c_side_by_side: {flag} BIN is required (bench/c_side_by_side.sh builds it)");
-            std::process::exit(2)
-        })
-    };
+    let a = <Args as clap::Parser>::parse();
+    let pick =
+        |v: Option<u64>, full: u64, tiny: u64| v.unwrap_or(if a.smoke { tiny } else { full });
     Options {
-        cpp_client: path("--cpp-client"),
-        c_kernel: path("--c-kernel"),
-        python: value("--python").map(PathBuf::from),
-        frames: number("--frames", 20_000, 300) as u64,
-        rounds: number("--rounds", 3, 1),
-        calls: number("--calls", 3000, 200),
-        out: value("--out").map_or_else(|| PathBuf::from("bench/results"), PathBuf::from),
+        cpp_client: a.cpp_client.clone(),
+        c_kernel: a.c_kernel.clone(),
+        python: a.python.clone(),
+        frames: pick(a.frames, 20_000, 300),
+        rounds: pick(a.rounds, 3, 1) as usize,
+        calls: pick(a.calls, 3000, 200) as usize,
+        out: a.common.out.clone(),
     }
 }
 

@@ -9,6 +9,8 @@
 //! difference. An old binary that does not read `GMMDET_ISA` scores on the best ISA whatever
 //! it is told, so pass `--isas` to compare only the ones it runs (e.g. `--isas avx2`).
 
+mod options;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -45,29 +47,37 @@ struct Args {
     isas: Vec<Isa>,
 }
 
+#[derive(Debug, clap::Parser)]
+#[command(about = "Bit identity of `gmmdet score --per-class` between two builds, on every ISA")]
+struct Flags {
+    /// The base build's gmmdet binary.
+    #[arg(long, value_name = "BIN")]
+    old: Option<PathBuf>,
+    /// This tree's gmmdet binary.
+    #[arg(long, value_name = "BIN")]
+    new: Option<PathBuf>,
+    /// The ISAs to force, comma-separated [default: every one this CPU has].
+    #[arg(long, value_name = "LIST", value_delimiter = ',', value_parser = isa)]
+    isas: Option<Vec<Isa>>,
+    #[command(flatten)]
+    common: options::Common,
+}
+
+fn isa(name: &str) -> Result<Isa, String> {
+    Isa::from_name(name).ok_or_else(|| format!("unknown ISA {name:?} (avx512, avx2, portable)"))
+}
+
 /// The command line, or `None` when `--old` or `--new` is missing (a plain `cargo bench`, which
 /// runs every bench with no arguments).
 fn args() -> Option<Args> {
-    let argv: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        argv.iter()
-            .position(|a| a == flag)
-            .and_then(|i| argv.get(i + 1))
-            .cloned()
-    };
-    let isas = match value("--isas") {
-        Some(list) => list
-            .split(',')
-            .map(|n| Isa::from_name(n).unwrap_or_else(|| panic!("--isas: unknown {n}")))
-            .collect(),
-        None => [Isa::Avx512, Isa::Avx2, Isa::Portable].to_vec(),
-    };
+    let f = <Flags as clap::Parser>::parse();
+    let isas = f
+        .isas
+        .unwrap_or_else(|| [Isa::Avx512, Isa::Avx2, Isa::Portable].to_vec());
     Some(Args {
-        old: value("--old")?.into(),
-        new: value("--new")?.into(),
-        out: value("--out")
-            .unwrap_or_else(|| "bench/results".into())
-            .into(),
+        old: f.old?,
+        new: f.new?,
+        out: f.common.out,
         isas: isas.into_iter().filter(|i| i.supported()).collect(),
     })
 }

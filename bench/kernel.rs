@@ -20,6 +20,7 @@ use gmmdet_toolkit::synthetic::World;
 use hdrhistogram::Histogram;
 use serde_json::json;
 
+mod options;
 mod peak;
 
 mod loop_shape {
@@ -233,29 +234,18 @@ fn time_frames(budget: Duration, min_frames: u64, mut f: impl FnMut()) -> Stats 
     }
 }
 
-/// Command line: `[--quick] [--out DIR] [--filter TEXT]`.
+/// `cargo bench --bench kernel -- [--quick] [--filter TEXT] [--out DIR]`.
+#[derive(Debug, clap::Parser)]
+#[command(about = "The scorer kernel's per-frame latency on every ISA, against the FMA peak")]
 struct Options {
+    /// One round, fewer frames: a smoke run whose figures mean nothing.
+    #[arg(long)]
     quick: bool,
-    out_dir: String,
     /// Only models whose name contains this (for quick experiments).
+    #[arg(long, value_name = "TEXT", default_value = "")]
     filter: String,
-}
-
-impl Options {
-    fn parse() -> Self {
-        let args: Vec<String> = std::env::args().collect();
-        let value = |flag: &str| {
-            args.iter()
-                .position(|a| a == flag)
-                .and_then(|i| args.get(i + 1))
-                .cloned()
-        };
-        Self {
-            quick: args.iter().any(|a| a == "--quick"),
-            out_dir: value("--out").unwrap_or_else(|| "bench/results".into()),
-            filter: value("--filter").unwrap_or_default(),
-        }
-    }
+    #[command(flatten)]
+    common: options::Common,
 }
 
 /// The best FMA peak of one core measured so far, per instruction set with a probe (AVX-512,
@@ -483,7 +473,7 @@ fn shape_table(
 }
 
 fn main() {
-    let o = Options::parse();
+    let o = <Options as clap::Parser>::parse();
     let cpu = cpu_name();
     println!("cpu: {cpu}; best kernel: {}", Isa::detect().name());
     let mut peaks = Peaks::new(o.quick);
@@ -519,7 +509,7 @@ fn main() {
     } else {
         probe.join(", ")
     };
-    std::fs::create_dir_all(&o.out_dir).expect("creating the results directory");
+    std::fs::create_dir_all(&o.common.out).expect("creating the results directory");
     let peaks_json: serde_json::Map<String, serde_json::Value> = peaks
         .best
         .iter()
@@ -527,7 +517,7 @@ fn main() {
         .collect();
     let result = json!({ "cpu": cpu, "best_kernel": Isa::detect().name(), "fma_peak_gflops": peaks_json, "quick": o.quick, "results": rows, "loop_shape": shape_rows });
     std::fs::write(
-        format!("{}/kernel.json", o.out_dir),
+        o.common.out.join("kernel.json"),
         serde_json::to_string_pretty(&result).expect("json"),
     )
     .expect("writing kernel.json");
@@ -535,6 +525,6 @@ fn main() {
         "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two, against twice one core's peak); FMA peak of one core per instruction set, measured in the same run (best of the measurements before each model and at the end): {probe}.\n\n"
     );
     let md = md + &shape_md;
-    std::fs::write(format!("{}/kernel.md", o.out_dir), header + &md).expect("writing kernel.md");
+    std::fs::write(o.common.out.join("kernel.md"), header + &md).expect("writing kernel.md");
     println!("{md}");
 }

@@ -14,6 +14,7 @@
 //! ops.md to DIR (default bench/results).
 
 mod common;
+mod options;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -40,25 +41,29 @@ struct Options {
     out: PathBuf,
 }
 
+#[derive(Debug, clap::Parser)]
+#[command(about = "Status, reload and metrics under load, against a real gmmdet serve")]
+struct Args {
+    /// Rounds of each measurement [default: 6, 2 with --smoke].
+    #[arg(long, value_name = "R", value_parser = clap::value_parser!(u64).range(1..))]
+    rounds: Option<u64>,
+    /// Frames per round [default: 5000, 300 with --smoke].
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    frames: Option<u64>,
+    /// A short run whose figures mean nothing (CI).
+    #[arg(long)]
+    smoke: bool,
+    #[command(flatten)]
+    common: options::Common,
+}
+
 fn options() -> Options {
-    let args: Vec<String> = std::env::args().collect();
-    let smoke = args.iter().any(|a| a == "--smoke");
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1))
-    };
-    let number = |flag: &str, full: u64, tiny: u64| {
-        value(flag).map_or(if smoke { tiny } else { full }, |s| {
-            s.parse()
-                .unwrap_or_else(|_| panic!("{flag} {s}: not a number"))
-        })
-    };
+    let a = <Args as clap::Parser>::parse();
     Options {
-        rounds: number("--rounds", 6, 2) as usize,
-        frames: number("--frames", 5000, 300),
-        reloads: if smoke { 4 } else { 20 },
-        out: value("--out").map_or_else(|| PathBuf::from("bench/results"), PathBuf::from),
+        rounds: a.rounds.unwrap_or(if a.smoke { 2 } else { 6 }) as usize,
+        frames: a.frames.unwrap_or(if a.smoke { 300 } else { 5000 }),
+        reloads: if a.smoke { 4 } else { 20 },
+        out: a.common.out,
     }
 }
 

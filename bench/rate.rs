@@ -19,6 +19,7 @@
 //! periods).
 
 mod common;
+mod options;
 
 use std::path::Path;
 use std::process::Child;
@@ -293,20 +294,24 @@ impl Run {
     }
 }
 
-/// `--frames N` (default 300, 30 with `--smoke`), `--out DIR` (default bench/results).
-fn args() -> (u64, String, bool) {
-    let args: Vec<String> = std::env::args().collect();
-    let smoke = args.iter().any(|a| a == "--smoke");
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1))
-    };
-    let frames = value("--frames")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(if smoke { 30 } else { 300 });
-    let out = value("--out").map_or("bench/results".to_string(), |s| s.clone());
-    (frames, out, smoke)
+#[derive(Debug, clap::Parser)]
+#[command(about = "The scorer's CPU and latency at steady detector rates, per wait mode")]
+struct Args {
+    /// Frames per row [default: 300, 30 with --smoke].
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    frames: Option<u64>,
+    /// A short run whose figures mean nothing (CI).
+    #[arg(long)]
+    smoke: bool,
+    #[command(flatten)]
+    common: options::Common,
+}
+
+/// Frames per row, the results directory, and whether this is a smoke run.
+fn args() -> (u64, std::path::PathBuf, bool) {
+    let a = <Args as clap::Parser>::parse();
+    let frames = a.frames.unwrap_or(if a.smoke { 30 } else { 300 });
+    (frames, a.common.out, a.smoke)
 }
 
 fn machine() -> String {
@@ -490,10 +495,10 @@ fn main() {
         "smoke": smoke, "results": json_rows, "goals_30hz": goals_json,
     });
     std::fs::write(
-        format!("{out_dir}/rate.json"),
+        out_dir.join("rate.json"),
         serde_json::to_string_pretty(&json).expect("json"),
     )
     .expect("write");
-    std::fs::write(format!("{out_dir}/rate.md"), &md).expect("write");
+    std::fs::write(out_dir.join("rate.md"), &md).expect("write");
     println!("{md}");
 }

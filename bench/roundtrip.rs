@@ -14,6 +14,7 @@
 //! roundtrip.md and roundtrip.png (latency CDFs) to DIR (default bench/results).
 
 mod common;
+mod options;
 
 use std::io::{BufRead, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -274,22 +275,26 @@ fn plot(path: &str, series: &[(String, Histogram<u64>)]) -> Result<(), Box<dyn s
     Ok(())
 }
 
-/// `--frames N` (default 100000, 2000 with `--quick`) and `--out DIR` (default bench/results).
-fn frames_and_out_dir(args: &[String]) -> (u64, String) {
-    let quick = args.iter().any(|a| a == "--quick");
-    let n: u64 = args
-        .iter()
-        .position(|a| a == "--frames")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(if quick { 2000 } else { 100_000 });
-    let out_dir = args
-        .iter()
-        .position(|a| a == "--out")
-        .and_then(|i| args.get(i + 1))
-        .map_or("bench/results", |s| s.as_str())
-        .to_string();
-    (n, out_dir)
+#[derive(Debug, clap::Parser)]
+#[command(
+    about = "Detector to gmmdet serve to detector over iceoryx2, against the transport floor"
+)]
+struct Args {
+    /// Frames per row [default: 100000, 2000 with --quick].
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    frames: Option<u64>,
+    /// Fewer frames: a smoke run whose figures mean nothing.
+    #[arg(long)]
+    quick: bool,
+    #[command(flatten)]
+    common: options::Common,
+}
+
+/// Frames per row and the results directory.
+fn frames_and_out_dir() -> (u64, std::path::PathBuf) {
+    let a = <Args as clap::Parser>::parse();
+    let n = a.frames.unwrap_or(if a.quick { 2000 } else { 100_000 });
+    (n, a.common.out)
 }
 
 /// Every round trip of one model, labelled, and the least of the in-process kernel medians.
@@ -366,7 +371,7 @@ fn main() {
     if let Some(i) = args.iter().position(|a| a == "--uds-server") {
         return uds_server(&args[i + 1], &args[i + 2]);
     }
-    let (n, out_dir) = frames_and_out_dir(&args);
+    let (n, out_dir) = frames_and_out_dir();
     let dir = tempfile::tempdir().expect("temp dir");
     let mut rows = Vec::new();
     let mut md = format!("{n} frames per row, 100 detections each.\n\n| model | path | p50 us | p99 us | p99.9 us | max us |\n|---|---|---|---|---|---|\n");
@@ -396,13 +401,13 @@ fn main() {
     }
     std::fs::create_dir_all(&out_dir).expect("results dir");
     std::fs::write(
-        format!("{out_dir}/roundtrip.json"),
+        out_dir.join("roundtrip.json"),
         serde_json::to_string_pretty(&json!({"frames": n, "results": rows, "summary": summary}))
             .expect("json"),
     )
     .expect("write");
-    std::fs::write(format!("{out_dir}/roundtrip.md"), &md).expect("write");
-    if let Err(e) = plot(&format!("{out_dir}/roundtrip.png"), &curves) {
+    std::fs::write(out_dir.join("roundtrip.md"), &md).expect("write");
+    if let Err(e) = plot(&out_dir.join("roundtrip.png").to_string_lossy(), &curves) {
         eprintln!("no plot: {e}");
     }
     println!("{md}");
