@@ -6,6 +6,7 @@
 
 use std::time::Duration;
 
+use gmmdet_core::kernel::MAX_DIM;
 use gmmdet_core::model::Head;
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Frame, Qos};
 
@@ -28,8 +29,8 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let frames: u64 = frames
         .parse()
         .map_err(|e| format!("FRAMES {frames:?}: {e}"))?;
-    if dim < 2 {
-        return Err("DIM: a softmax head has at least two logits".into());
+    if !(2..=MAX_DIM).contains(&dim) {
+        return Err(format!("DIM {dim}: a softmax head has 2 to {MAX_DIM} logits").into());
     }
 
     let detector = DetectorPublisher::new(service, 1, Head::Softmax, dim as u32, Qos::default())?;

@@ -134,8 +134,7 @@ fn text(out: &Output) -> String {
 
 /// valgrind memcheck: every error and every definite or indirect leak fails (exit 97).
 fn memcheck() -> Vec<String> {
-    let supp = Path::new(env!("CARGO_MANIFEST_DIR")).join("bindings/c/tests/valgrind.supp");
-    let mut v = vec![
+    vec![
         "valgrind".to_string(),
         "--quiet".into(),
         "--leak-check=full".into(),
@@ -143,11 +142,7 @@ fn memcheck() -> Vec<String> {
         "--errors-for-leak-kinds=definite,indirect".into(),
         "--error-exitcode=97".into(),
         "--track-origins=yes".into(),
-    ];
-    if supp.exists() {
-        v.push(format!("--suppressions={}", supp.display()));
-    }
-    v
+    ]
 }
 
 /// The scikit-learn k=5 model with a threshold, as tests/service/serve.rs makes it (D = 7, softmax).

@@ -61,10 +61,21 @@ fn the_rust_detector_and_subscriber_examples_meet_through_the_scorer() {
 
 #[test]
 fn the_rust_examples_name_a_bad_argument() {
-    let cases: [(&str, &[&str], &str); 4] = [
+    let cases: [(&str, &[&str], &str); 5] = [
         ("detector", &[], "usage: detector SERVICE DIM FRAMES"),
         ("detector", &["s", "x", "1"], "DIM \"x\""),
-        ("detector", &["s", "1", "1"], "at least two logits"),
+        (
+            "detector",
+            &["s", "1", "1"],
+            "DIM 1: a softmax head has 2 to 4096 logits",
+        ),
+        // Past the scorer's limit (and past u32, which the header holds): refused before any
+        // publisher or buffer is made.
+        (
+            "detector",
+            &["s", "8589934592", "1"],
+            "DIM 8589934592: a softmax",
+        ),
         ("subscriber", &["s", "-1"], "FRAMES \"-1\""),
     ];
     for (name, args, needle) in cases {

@@ -17,10 +17,7 @@ pub(super) struct Fields {
 
 /// Parses the header text (after the preamble); every error names what is wrong.
 pub(super) fn parse(text: &str) -> Result<Fields, String> {
-    let mut c = Cursor {
-        s: text.as_bytes(),
-        at: 0,
-    };
+    let mut c = Cursor { text, at: 0 };
     let (mut descr, mut fortran, mut shape) = (None, None, None);
     c.expect(b'{')?;
     loop {
@@ -69,20 +66,28 @@ pub(super) fn parse(text: &str) -> Result<Fields, String> {
 
 /// A position in the header text; every method skips the whitespace before its token.
 struct Cursor<'a> {
-    s: &'a [u8],
+    text: &'a str,
     at: usize,
 }
 
-impl Cursor<'_> {
+impl<'a> Cursor<'a> {
+    fn bytes(&self) -> &'a [u8] {
+        self.text.as_bytes()
+    }
+
     fn skip_space(&mut self) {
-        while self.s.get(self.at).is_some_and(u8::is_ascii_whitespace) {
+        while self
+            .bytes()
+            .get(self.at)
+            .is_some_and(u8::is_ascii_whitespace)
+        {
             self.at += 1;
         }
     }
 
     fn peek(&mut self) -> Option<u8> {
         self.skip_space();
-        self.s.get(self.at).copied()
+        self.bytes().get(self.at).copied()
     }
 
     fn eat(&mut self, byte: u8) -> bool {
@@ -139,23 +144,23 @@ impl Cursor<'_> {
             _ => return Err(self.unexpected("a quoted string")),
         };
         let start = self.at + 1;
-        let len = self.s[start..]
+        let len = self.bytes()[start..]
             .iter()
             .position(|&b| b == quote)
             .ok_or("npy header: a string is not closed")?;
-        let body = &self.s[start..start + len];
-        if body.contains(&b'\\') {
+        // The quotes are ASCII, so both ends are character boundaries.
+        let body = &self.text[start..start + len];
+        if body.contains('\\') {
             return Err("npy header: escapes in strings are not supported".into());
         }
         self.at = start + len + 1;
-        // The input is a &str and the quotes are ASCII, so the body is valid UTF-8.
-        Ok(String::from_utf8_lossy(body).into_owned())
+        Ok(body.to_string())
     }
 
     fn word(&mut self, w: &str) -> bool {
-        let hit = self.s[self.at..].starts_with(w.as_bytes())
+        let hit = self.bytes()[self.at..].starts_with(w.as_bytes())
             && !self
-                .s
+                .bytes()
                 .get(self.at + w.len())
                 .is_some_and(|b| b.is_ascii_alphanumeric() || *b == b'_');
         if hit {
@@ -193,17 +198,17 @@ impl Cursor<'_> {
     fn int(&mut self) -> Result<u64, String> {
         self.skip_space();
         let start = self.at;
-        while self.s.get(self.at).is_some_and(u8::is_ascii_digit) {
+        while self.bytes().get(self.at).is_some_and(u8::is_ascii_digit) {
             self.at += 1;
         }
         if self.at == start {
             return Err("npy header: shape is not a tuple of non-negative integers".into());
         }
-        let digits = std::str::from_utf8(&self.s[start..self.at]).unwrap_or_default();
+        let digits = &self.text[start..self.at];
         let value = digits
             .parse::<u64>()
             .map_err(|_| format!("npy header: dimension {digits} does not fit 64 bits"))?;
-        if self.s.get(self.at) == Some(&b'L') {
+        if self.bytes().get(self.at) == Some(&b'L') {
             self.at += 1;
         }
         Ok(value)
