@@ -14,19 +14,18 @@
 //! [--frames N] [--rounds R] [--calls C] [--smoke] [--out DIR]` prints the markdown table and
 //! writes c_side_by_side.{json,md} to DIR (default bench/results).
 
-mod common;
-mod options;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{hist, start_serve, stop, us, Frames};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_core::Frame;
 use gmmdet_core::{Model, Scorer, Verdict};
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::frames::{hist, us, Frames};
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::{options, ServeProcess};
 use hdrhistogram::Histogram;
 use serde_json::json;
 
@@ -44,7 +43,7 @@ struct Options {
     frames: u64,
     rounds: usize,
     calls: usize,
-    out: PathBuf,
+    out: options::Common,
 }
 
 #[derive(Debug, clap::Parser)]
@@ -86,7 +85,7 @@ fn options() -> Options {
         frames: pick(a.frames, 20_000, 300),
         rounds: pick(a.rounds, 3, 1) as usize,
         calls: pick(a.calls, 3000, 200) as usize,
-        out: a.common.out.clone(),
+        out: a.common.clone(),
     }
 }
 
@@ -226,7 +225,7 @@ fn round_trips(
 ) -> (Vec<Histogram<u64>>, Vec<Vec<f64>>) {
     let service = format!("gmmdet-cbench-{}-{}", std::process::id(), monotonic_ns());
     let extra: &[&str] = if spin { &["--wait", "spin"] } else { &[] };
-    let (serve, _) = start_serve(model, &service, extra);
+    let serve = ServeProcess::start(model, &service, extra);
     let mut hs: Vec<Histogram<u64>> = CLIENTS.iter().map(|_| hist()).collect();
     let mut p50s = Vec::with_capacity(o.rounds);
     for round in 0..o.rounds {
@@ -248,7 +247,7 @@ fn round_trips(
         }
         p50s.push(p50);
     }
-    stop(serve);
+    serve.stop();
     (hs, p50s)
 }
 
@@ -392,13 +391,15 @@ fn main() {
         .map(|(name, classes)| measure(&o, name, *classes, dir.path(), &mut md))
         .collect();
     md += &kernel_table(&results);
-    std::fs::create_dir_all(&o.out).expect("results dir");
+    let machine = Machine::this();
+    let md = format!("{}\n\n{md}", machine.describe());
+    let run = o.out.run_dir(&machine);
     let doc = json!({"frames_per_round": o.frames, "rounds": o.rounds, "kernel_calls": o.calls, "results": results});
-    std::fs::write(
-        o.out.join("c_side_by_side.json"),
+    run.write(
+        "c_side_by_side.json",
         serde_json::to_string_pretty(&doc).expect("json"),
     )
     .expect("write");
-    std::fs::write(o.out.join("c_side_by_side.md"), &md).expect("write");
+    run.write("c_side_by_side.md", &md).expect("write");
     print!("{md}");
 }

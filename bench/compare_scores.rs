@@ -9,8 +9,8 @@
 //! difference. An old binary that does not read `GMMDET_ISA` scores on the best ISA whatever
 //! it is told, so pass `--isas` to compare only the ones it runs (e.g. `--isas avx2`).
 
-mod options;
-
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::options;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -43,7 +43,7 @@ fn frames() -> impl Iterator<Item = usize> {
 struct Args {
     old: PathBuf,
     new: PathBuf,
-    out: PathBuf,
+    out: options::Common,
     isas: Vec<Isa>,
 }
 
@@ -77,7 +77,7 @@ fn args() -> Option<Args> {
     Some(Args {
         old: f.old?,
         new: f.new?,
-        out: f.common.out,
+        out: f.common,
         isas: isas.into_iter().filter(|i| i.supported()).collect(),
     })
 }
@@ -183,15 +183,17 @@ fn main() {
         a.old.display(),
         names.join(", ")
     );
-    std::fs::create_dir_all(&a.out).expect("creating the results directory");
-    std::fs::write(a.out.join("compare_scores.md"), summary.clone() + &md)
+    let machine = Machine::this();
+    let run = a.out.run_dir(&machine);
+    let written = run
+        .write(
+            "compare_scores.md",
+            format!("{}\n\n{summary}{md}", machine.describe()),
+        )
         .expect("writing compare_scores.md");
     print!("{summary}");
     if differ > 0 || same == 0 {
-        eprintln!(
-            "compare_scores: outputs differ (see {}/compare_scores.md)",
-            a.out.display()
-        );
+        eprintln!("compare_scores: outputs differ (see {})", written.display());
         std::process::exit(1);
     }
 }

@@ -4,7 +4,8 @@
 # in a temporary worktree (a cold release build), or OLD_BIN=PATH bench/compare_scores.sh.
 # OLD_ISAS: the ISAs the base can be forced to (a base older than GMMDET_ISA runs only the best
 # one: pass OLD_ISAS=avx2 on an AVX2 machine, avx512 on an AVX-512 one).
-# Writes ${OUT:-bench/results}/compare_scores.md; exits 1 on any difference.
+# Writes compare_scores.md into its dated run directory under ${OUT:-bench/results}; exits 1 on
+# any difference.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 old="${OLD_BIN:-}"

@@ -11,6 +11,8 @@
 //! DIR/kernel.md (default bench/results). Its own harness: the targets are per-frame
 //! percentiles, which criterion and divan summarise away.
 
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::options;
 use std::time::{Duration, Instant};
 
 use gmmdet_core::kernel::Isa;
@@ -20,7 +22,6 @@ use gmmdet_toolkit::synthetic::World;
 use hdrhistogram::Histogram;
 use serde_json::json;
 
-mod options;
 mod peak;
 
 mod loop_shape {
@@ -292,17 +293,6 @@ fn supported_isas() -> Vec<Isa> {
         .collect()
 }
 
-fn cpu_name() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_default()
-}
-
 const MODELS: [(&str, usize, usize); 4] = [
     ("VOC-sized (15 classes, D=16, k=5)", 15, 5),
     ("VOC-sized, k=15", 15, 15),
@@ -474,7 +464,8 @@ fn shape_table(
 
 fn main() {
     let o = <Options as clap::Parser>::parse();
-    let cpu = cpu_name();
+    let machine = Machine::this();
+    let cpu = machine.describe();
     println!("cpu: {cpu}; best kernel: {}", Isa::detect().name());
     let mut peaks = Peaks::new(o.quick);
     let measured = sweep(&o, &mut peaks);
@@ -509,15 +500,15 @@ fn main() {
     } else {
         probe.join(", ")
     };
-    std::fs::create_dir_all(&o.common.out).expect("creating the results directory");
     let peaks_json: serde_json::Map<String, serde_json::Value> = peaks
         .best
         .iter()
         .map(|(isa, g)| (isa.name().to_string(), json!(g)))
         .collect();
     let result = json!({ "cpu": cpu, "best_kernel": Isa::detect().name(), "fma_peak_gflops": peaks_json, "quick": o.quick, "results": rows, "loop_shape": shape_rows });
-    std::fs::write(
-        o.common.out.join("kernel.json"),
+    let run = o.common.run_dir(&machine);
+    run.write(
+        "kernel.json",
         serde_json::to_string_pretty(&result).expect("json"),
     )
     .expect("writing kernel.json");
@@ -525,6 +516,7 @@ fn main() {
         "Kernel benchmark on {cpu}, one thread (\"x 2 cores\" rows: two, against twice one core's peak); FMA peak of one core per instruction set, measured in the same run (best of the measurements before each model and at the end): {probe}.\n\n"
     );
     let md = md + &shape_md;
-    std::fs::write(o.common.out.join("kernel.md"), header + &md).expect("writing kernel.md");
+    run.write("kernel.md", header + &md)
+        .expect("writing kernel.md");
     println!("{md}");
 }

@@ -13,9 +13,6 @@
 //! `cargo bench --bench ops [-- --smoke] [--rounds R] [--frames N] [--out DIR]` writes ops.json and
 //! ops.md to DIR (default bench/results).
 
-mod common;
-mod options;
-
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
@@ -24,10 +21,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use common::{hist, start_serve, stop, us, Frames};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_ipc::{control, monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::frames::{hist, us, Frames};
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::{options, ServeProcess};
 use serde_json::json;
 
 const BATCH: usize = 100;
@@ -38,7 +37,7 @@ struct Options {
     rounds: usize,
     frames: u64,
     reloads: usize,
-    out: PathBuf,
+    out: options::Common,
 }
 
 #[derive(Debug, clap::Parser)]
@@ -63,7 +62,7 @@ fn options() -> Options {
         rounds: a.rounds.unwrap_or(if a.smoke { 2 } else { 6 }) as usize,
         frames: a.frames.unwrap_or(if a.smoke { 300 } else { 5000 }),
         reloads: if a.smoke { 4 } else { 20 },
-        out: a.common.out,
+        out: a.common,
     }
 }
 
@@ -104,7 +103,7 @@ fn reload_under_load(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
     random_model(CLASSES, 5, 1).save(&a).expect("model a");
     random_model(CLASSES, 5, 2).save(&b).expect("model b");
     let svc = service("reload");
-    let (serve, _) = start_serve(&a, &svc, &[]);
+    let serve = ServeProcess::start(&a, &svc, &[]);
     let stop_flag = AtomicBool::new(false);
     let (seen, asked) = std::thread::scope(|scope| {
         let detector = scope.spawn(|| {
@@ -136,7 +135,7 @@ fn reload_under_load(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
         stop_flag.store(true, Ordering::Relaxed);
         (detector.join().expect("detector thread"), asked)
     });
-    stop(serve);
+    serve.stop();
     let mut to_first = hist();
     let mut to_reply = hist();
     let mut switch_ms = Vec::new();
@@ -178,13 +177,11 @@ fn metrics_scrape(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
     let model = dir.join("m.safetensors");
     random_model(CLASSES, 5, 1).save(&model).expect("model");
     let svc = service("metrics");
-    let (serve, ready) = start_serve(&model, &svc, &["--metrics", "127.0.0.1:0"]);
-    let addr = ready
-        .split("metrics on http://")
-        .nth(1)
-        .expect("metrics address")
-        .trim()
-        .trim_end_matches("/metrics")
+    let serve = ServeProcess::start(&model, &svc, &["--metrics", "127.0.0.1:0"]);
+    let addr = serve
+        .ready
+        .metrics_addr()
+        .expect("serve names its metrics address")
         .to_string();
     let (det, mut sub) = clients(&svc);
     let mut h = [hist(), hist()];
@@ -225,7 +222,7 @@ fn metrics_scrape(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
     }
     assert_eq!(sub.lost(), 0);
     drop((det, sub));
-    stop(serve);
+    serve.stop();
     // Rounds run in pairs (without, with): each pair's difference of p50s.
     let diffs: Vec<f64> = paired.chunks_exact(2).map(|p| p[1] - p[0]).collect();
     json!({
@@ -271,7 +268,7 @@ fn recording(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
     let fs = Tmpfs::try_mount(&rec, "4m");
     let svc = service("record");
     let rec_arg = rec.to_str().expect("utf-8").to_string();
-    let (serve, _) = start_serve(
+    let serve = ServeProcess::start(
         &model,
         &svc,
         &["--record", &rec_arg, "--record-all", "--record-max-mb", "2"],
@@ -292,7 +289,7 @@ fn recording(o: &Options, dir: &Path, f: &Frames) -> serde_json::Value {
         .expect("status")
         .expect("an answer");
     drop((det, sub));
-    stop(serve);
+    serve.stop();
     let t = |k: &str| status.totals.get(k).copied().unwrap_or(0);
     json!({
         "on_tmpfs": fs.0.is_some(),
@@ -350,13 +347,15 @@ fn main() {
     eprintln!("recording at full rate");
     let c = recording(&o, dir.path(), &f);
     let md = markdown(&r, &m, &c);
-    std::fs::create_dir_all(&o.out).expect("results dir");
+    let machine = Machine::this();
+    let md = format!("{}\n\n{md}", machine.describe());
+    let run = o.out.run_dir(&machine);
     let doc = json!({"reload": r, "metrics": m, "recording": c});
-    std::fs::write(
-        o.out.join("ops.json"),
+    run.write(
+        "ops.json",
         serde_json::to_string_pretty(&doc).expect("json"),
     )
     .expect("write ops.json");
-    std::fs::write(o.out.join("ops.md"), &md).expect("write ops.md");
+    run.write("ops.md", &md).expect("write ops.md");
     print!("{md}");
 }

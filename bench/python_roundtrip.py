@@ -28,6 +28,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "python"))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
+import run_dir  # noqa: E402
 from python_side_by_side import fit_models, logits_for  # noqa: E402
 
 from gmmdet import Head, model_file  # noqa: E402
@@ -98,7 +99,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=os.path.join(ROOT, "bench", "results"))
+    ap.add_argument(
+        "--out", default=os.path.join(ROOT, "bench", "results"), help="results root (a dated run dir is made in it)"
+    )
     ap.add_argument("--client", metavar="SERVICE", help="one client run against a running serve")
     ap.add_argument("--pool")
     ap.add_argument("--dim", type=int)
@@ -129,9 +132,9 @@ def main():
                 f"p99.9 {r['p999_us']:.1f} us",
                 flush=True,
             )
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "python_roundtrip.json"), "w") as f:
-        json.dump({"frames": frames, "batch": BATCH, "results": rows}, f, indent=2)
+    out = run_dir.run_dir(a.out)
+    doc = {"frames": frames, "batch": BATCH, "results": rows}
+    run_dir.write(out, "python_roundtrip.json", json.dumps(doc, indent=2))
     md = [
         f"{frames} frames of {BATCH} detections from the Python client.",
         "",
@@ -143,8 +146,7 @@ def main():
         f"| {r['max_us']:.1f} |"
         for r in rows
     ]
-    with open(os.path.join(a.out, "python_roundtrip.md"), "w") as f:
-        f.write("\n".join(md) + "\n")
+    run_dir.write(out, "python_roundtrip.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

@@ -27,6 +27,8 @@ from sklearn.mixture import GaussianMixture  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "python"))
+import run_dir  # noqa: E402  (bench/, this file's directory)
+
 from gmmdet import Head, model_file  # noqa: E402
 
 MODELS = [("VOC-sized k=5", 15, 5), ("VOC-sized k=15", 15, 15), ("COCO-sized k=5", 50, 5), ("COCO-sized k=15", 50, 15)]
@@ -289,14 +291,15 @@ def main():
     ap.add_argument("--quick", action="store_true", help="short timings (CI smoke)")
     ap.add_argument("--fit", action="store_true", help="also compare fitting (VOC-sized)")
     ap.add_argument("--fit-coco", action="store_true", help="also the COCO-sized fits (minutes in scikit-learn)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "bench", "results"))
+    ap.add_argument(
+        "--out", default=os.path.join(ROOT, "bench", "results"), help="results root (a dated run dir is made in it)"
+    )
     a = ap.parse_args()
     result = {"scoring": scoring(a.quick)}
     if a.fit or a.fit_coco:
         result["fitting"] = fitting(a.fit_coco, a.quick) + large_class(a.quick)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "python_side_by_side.json"), "w") as f:
-        json.dump(result, f, indent=2)
+    out = run_dir.run_dir(a.out)
+    run_dir.write(out, "python_side_by_side.json", json.dumps(result, indent=2))
     md = [
         "| model (batch 100) | scikit-learn us | numpy f32 us | gmmdet us | x vs scikit-learn | x vs numpy |",
         "|---|---|---|---|---|---|",
@@ -319,8 +322,7 @@ def main():
             f"| {r['chosen_k']} | {r['worst_class_ll_minus_sklearn']:+.1e} |"
             for r in result["fitting"]
         ]
-    with open(os.path.join(a.out, "python_side_by_side.md"), "w") as f:
-        f.write("\n".join(md) + "\n")
+    run_dir.write(out, "python_side_by_side.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

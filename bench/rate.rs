@@ -18,18 +18,17 @@
 //! 2 s of them), after warm-up frames at the same rate (the adaptive predictor needs eight
 //! periods).
 
-mod common;
-mod options;
-
 use std::path::Path;
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use common::{hist, start_serve, stop, us, Frames};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_core::Frame;
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::frames::{hist, us, Frames};
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::{options, ServeProcess};
 use hdrhistogram::Histogram;
 use serde_json::json;
 
@@ -189,8 +188,8 @@ fn measure(
     smoke: bool,
 ) -> Run {
     let service = format!("gmmdet-rate-{}-{}", std::process::id(), monotonic_ns());
-    let (child, _) = start_serve(model, &service, &["--wait", mode]);
-    let affinity = (placement == Placement::Apart).then(|| pin_apart(&child));
+    let child = ServeProcess::start(model, &service, &["--wait", mode]);
+    let affinity = (placement == Placement::Apart).then(|| pin_apart(&child.proc.child));
     let det = DetectorPublisher::new(
         &service,
         1,
@@ -209,7 +208,7 @@ fn measure(
     let (mut round_trip, mut scoring, mut rest) = (hist(), hist(), hist());
     let load_before = loadavg();
     let start = Instant::now();
-    let (mut cpu0, mut wall0) = (cpu_time(child.id()), Instant::now());
+    let (mut cpu0, mut wall0) = (cpu_time(child.proc.child.id()), Instant::now());
     // At least `min_wall` of timed frames, so that the CPU counters' granularity (a scheduler
     // tick) is a small part of the time measured.
     let min_wall = Duration::from_secs_f64(if smoke { 0.2 } else { 2.0 });
@@ -219,7 +218,7 @@ fn measure(
             wait_until(start + p * i as u32);
         }
         if i == warm_up {
-            (cpu0, wall0) = (cpu_time(child.id()), Instant::now());
+            (cpu0, wall0) = (cpu_time(child.proc.child.id()), Instant::now());
         }
         let t0 = monotonic_ns();
         det.publish(&Frame {
@@ -250,10 +249,10 @@ fn measure(
         }
         i += 1;
     }
-    let (cpu1, wall) = (cpu_time(child.id()), wall0.elapsed());
+    let (cpu1, wall) = (cpu_time(child.proc.child.id()), wall0.elapsed());
     let load_after = loadavg();
     assert_eq!(sub.lost(), 0, "no verdict lost");
-    stop(child);
+    child.stop();
     if let Some(all) = affinity {
         rustix::thread::sched_setaffinity(None, &all).expect("restoring the affinity");
     }
@@ -308,29 +307,10 @@ struct Args {
 }
 
 /// Frames per row, the results directory, and whether this is a smoke run.
-fn args() -> (u64, std::path::PathBuf, bool) {
+fn args() -> (u64, options::Common, bool) {
     let a = <Args as clap::Parser>::parse();
     let frames = a.frames.unwrap_or(if a.smoke { 30 } else { 300 });
-    (frames, a.common.out, a.smoke)
-}
-
-fn machine() -> String {
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpuinfo
-        .lines()
-        .find_map(|l| l.strip_prefix("model name"))
-        .and_then(|l| l.split(':').nth(1))
-        .map_or("unknown CPU", str::trim)
-        .to_string();
-    let avx = if cpuinfo.contains(" avx512f") {
-        "AVX-512"
-    } else if cpuinfo.contains(" avx2") {
-        "AVX2"
-    } else {
-        "no AVX2"
-    };
-    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{model}, {cpus} vCPUs, {avx}")
+    (frames, a.common, a.smoke)
 }
 
 /// One measured setting.
@@ -454,7 +434,7 @@ fn table(rows: &[Row]) -> (String, Vec<serde_json::Value>) {
 }
 
 fn main() {
-    let (frames, out_dir, smoke) = args();
+    let (frames, out, smoke) = args();
     let dir = tempfile::tempdir().expect("temp dir");
     let model_path = dir.path().join("voc.safetensors");
     random_model(CLASSES, 5, 1)
@@ -475,7 +455,8 @@ fn main() {
         );
         std::process::exit(1);
     }
-    let machine = machine();
+    let this = Machine::this();
+    let machine = this.describe();
     let (table_md, json_rows) = table(&rows);
     let mut md = format!(
         "{machine}; {frames} timed frames per row (at least 2 s of them), {DETECTIONS} detections \
@@ -488,17 +469,17 @@ fn main() {
         md += &format!("\n{g}");
         goals_json.push(j);
     }
-    std::fs::create_dir_all(&out_dir).expect("results dir");
+    let run = out.run_dir(&this);
     let json = json!({
         "machine": machine, "frames": frames, "detections": DETECTIONS, "classes": CLASSES,
         "components": 5, "dim": CLASSES + 1, "loadavg_start": load_start, "loadavg_end": load_end,
         "smoke": smoke, "results": json_rows, "goals_30hz": goals_json,
     });
-    std::fs::write(
-        out_dir.join("rate.json"),
+    run.write(
+        "rate.json",
         serde_json::to_string_pretty(&json).expect("json"),
     )
     .expect("write");
-    std::fs::write(out_dir.join("rate.md"), &md).expect("write");
+    run.write("rate.md", &md).expect("write");
     println!("{md}");
 }

@@ -13,21 +13,20 @@
 //! `cargo bench --bench roundtrip [-- --frames N | --quick] [--out DIR]` writes roundtrip.json,
 //! roundtrip.md and roundtrip.png (latency CDFs) to DIR (default bench/results).
 
-mod common;
-mod options;
-
-use std::io::{BufRead, Read, Write};
+use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{hist, start_serve, stop, us, Frames};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_core::Frame;
 use gmmdet_core::{Model, Scorer, Verdict};
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::frames::{hist, us, Frames};
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::{options, Child, ServeProcess, Stderr};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -57,7 +56,7 @@ fn over_iceoryx(
     spin: bool,
 ) -> Histogram<u64> {
     let service = format!("gmmdet-bench-{}-{}", std::process::id(), monotonic_ns());
-    let (child, _) = start_serve(model, &service, serve_args);
+    let child = ServeProcess::start(model, &service, serve_args);
     let det = DetectorPublisher::new(&service, 1, Head::Softmax, f.d as u32, Qos::default())
         .expect("publisher");
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).expect("subscriber");
@@ -95,7 +94,7 @@ fn over_iceoryx(
         }
     }
     assert_eq!(sub.lost(), 0);
-    stop(child);
+    child.stop();
     h
 }
 
@@ -121,7 +120,7 @@ fn uds_server(path: &str, model: &str) {
     let model = Model::load(Path::new(model)).expect("model");
     let mut scorer = Scorer::new(&model).expect("kernel");
     let listener = UnixListener::bind(path).expect("bind");
-    println!("ready");
+    println!("ready: scoring on {path}");
     std::io::stdout().flush().expect("stdout");
     let (mut s, _) = listener.accept().expect("accept");
     let mut len = [0u8; 4];
@@ -152,19 +151,19 @@ fn uds_server(path: &str, model: &str) {
 fn over_uds(model: &Path, f: &Frames, n: u64) -> Histogram<u64> {
     let path = std::env::temp_dir().join(format!("gmmdet-bench-{}.sock", std::process::id()));
     let _ = std::fs::remove_file(&path);
-    let mut child = Command::new(std::env::current_exe().expect("self"))
-        .args([
+    let mut child = Child::spawn(
+        Command::new(std::env::current_exe().expect("self")).args([
             "--uds-server",
             path.to_str().expect("utf-8"),
             model.to_str().expect("utf-8"),
-        ])
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("uds server");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready");
+        ]),
+        Stderr::AsSet,
+        "the Unix-socket scorer",
+    )
+    .expect("starting the Unix-socket scorer");
+    child
+        .wait_ready(Duration::from_secs(30))
+        .expect("the Unix-socket scorer ready");
     let mut s = UnixStream::connect(&path).expect("connect");
     let mut h = hist();
     let mut len = [0u8; 4];
@@ -190,7 +189,7 @@ fn over_uds(model: &Path, f: &Frames, n: u64) -> Histogram<u64> {
         }
     }
     drop(s);
-    let _ = child.wait();
+    let _ = child.reap();
     let _ = std::fs::remove_file(&path);
     h
 }
@@ -290,11 +289,11 @@ struct Args {
     common: options::Common,
 }
 
-/// Frames per row and the results directory.
-fn frames_and_out_dir() -> (u64, std::path::PathBuf) {
+/// Frames per row and where the results go.
+fn frames_and_out() -> (u64, options::Common) {
     let a = <Args as clap::Parser>::parse();
     let n = a.frames.unwrap_or(if a.quick { 2000 } else { 100_000 });
-    (n, a.common.out)
+    (n, a.common)
 }
 
 /// Every round trip of one model, labelled, and the least of the in-process kernel medians.
@@ -371,7 +370,7 @@ fn main() {
     if let Some(i) = args.iter().position(|a| a == "--uds-server") {
         return uds_server(&args[i + 1], &args[i + 2]);
     }
-    let (n, out_dir) = frames_and_out_dir();
+    let (n, out) = frames_and_out();
     let dir = tempfile::tempdir().expect("temp dir");
     let mut rows = Vec::new();
     let mut md = format!("{n} frames per row, 100 detections each.\n\n| model | path | p50 us | p99 us | p99.9 us | max us |\n|---|---|---|---|---|---|\n");
@@ -399,15 +398,17 @@ fn main() {
         md += &format!("| {name} | kernel alone (in process) | {kernel:.1} | | | |\n");
         println!("{line}");
     }
-    std::fs::create_dir_all(&out_dir).expect("results dir");
-    std::fs::write(
-        out_dir.join("roundtrip.json"),
+    let machine = Machine::this();
+    md = format!("{}\n\n{md}", machine.describe());
+    let run = out.run_dir(&machine);
+    run.write(
+        "roundtrip.json",
         serde_json::to_string_pretty(&json!({"frames": n, "results": rows, "summary": summary}))
             .expect("json"),
     )
     .expect("write");
-    std::fs::write(out_dir.join("roundtrip.md"), &md).expect("write");
-    if let Err(e) = plot(&out_dir.join("roundtrip.png").to_string_lossy(), &curves) {
+    run.write("roundtrip.md", &md).expect("write");
+    if let Err(e) = plot(&run.path().join("roundtrip.png").to_string_lossy(), &curves) {
         eprintln!("no plot: {e}");
     }
     println!("{md}");

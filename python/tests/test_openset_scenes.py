@@ -1,4 +1,4 @@
-"""The open-set scene benchmark's mini version, end to end (bench/openset_scenes.py --mini).
+"""The open-set scene experiment's mini version, end to end (experiments/openset_scenes/ --mini).
 
 Tiny scenes and a short training: the figures mean little, so the bounds are loose; what is
 checked is that the whole chain runs (scenes, `gmmdet dataset split`, two detectors trained with
@@ -17,8 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 DETECTORS = ("faster_rcnn", "faster_rcnn+anchor", "fcos", "fcos+anchor")
-sys.path.insert(0, str(ROOT / "bench/openset"))
-sys.path.insert(0, str(ROOT / "bench"))
+SCRIPT = ROOT / "experiments/openset_scenes/openset_scenes.py"
+sys.path.insert(0, str(SCRIPT.parent))
 import openset_scenes  # noqa: E402
 import scenes  # noqa: E402
 
@@ -96,7 +96,7 @@ def test_a_scorer_that_does_not_start_is_reported_with_its_log(tmp_path, gmmdet_
 def test_ctrl_c_stops_the_benchmark_cleanly(tmp_path, gmmdet_bin_path):
     out = tmp_path / "out"
     p = subprocess.Popen(
-        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(out),
+        [sys.executable, str(SCRIPT), "--mini", "--out", str(out),
          "--work", str(tmp_path / "work"), "--gmmdet", gmmdet_bin_path],
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -133,7 +133,7 @@ def test_render_refuses_what_is_not_its_json_and_never_writes_over_an_input(
 def mini(tmp_path_factory, gmmdet_bin_path):
     out, work = tmp_path_factory.mktemp("results"), tmp_path_factory.mktemp("work")
     p = subprocess.run(
-        [sys.executable, str(ROOT / "bench/openset_scenes.py"), "--mini", "--out", str(out), "--work", str(work),
+        [sys.executable, str(SCRIPT), "--mini", "--out", str(out), "--work", str(work),
          "--gmmdet", gmmdet_bin_path],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip

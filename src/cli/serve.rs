@@ -22,7 +22,7 @@ pub enum WaitArg {
     /// Busy-poll for the lowest latency (one core at 100%).
     Spin,
     /// As event, but for a detector at a steady rate wake a little before its next frame is
-    /// due, warm the kernel and spin over its arrival (bench/results/rate.md).
+    /// due, warm the kernel and spin over its arrival (docs/performance.md).
     Adaptive,
 }
 

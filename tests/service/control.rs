@@ -107,7 +107,7 @@ fn status_answers_with_the_scorer_and_exits_3_without_one() {
         o.status.success() && s["latency_us"]["p50"].as_f64().unwrap_or(0.0) > 0.0
     }));
     assert_eq!(s["up"], true);
-    assert_eq!(s["pid"], serve.child.id());
+    assert_eq!(s["pid"], serve.proc.child.id());
     assert_eq!(s["service"], service.as_str());
     assert_eq!(
         Path::new(s["model_path"].as_str().unwrap()),
@@ -138,7 +138,7 @@ fn status_answers_with_the_scorer_and_exits_3_without_one() {
     assert!(o.status.success());
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(
-        text.contains(&format!("pid {}", serve.child.id())) && text.contains(id),
+        text.contains(&format!("pid {}", serve.proc.child.id())) && text.contains(id),
         "{text}"
     );
 
@@ -472,7 +472,7 @@ fn a_wrong_or_large_reload_never_stops_status() {
     let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
     let service = unique_service("big-reload");
     let serve = ServeProcess::start(&a, &service, &[]);
-    let pid = serve.child.id();
+    let pid = serve.proc.child.id();
     // 3 GiB of "weights", no gmmdet metadata.
     let checkpoint = dir.path().join("detector.safetensors");
     let n: u64 = 3 << 30;
@@ -570,7 +570,7 @@ fn an_oversized_control_request_gets_a_bounded_error() {
     let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
     let service = unique_service("oversized");
     let serve = ServeProcess::start(&a, &service, &[]);
-    let before = peak_rss_kb(serve.child.id());
+    let before = peak_rss_kb(serve.proc.child.id());
     let path = "x".repeat(128 << 20);
     let request = format!("{{\"op\":\"reload\",\"model\":\"{path}\"}}");
     let reply = gmmdet_ipc::control::ask_raw(
@@ -585,7 +585,7 @@ fn an_oversized_control_request_gets_a_bounded_error() {
     let v: Value = serde_json::from_slice(&reply).unwrap();
     assert_eq!(v["ok"], false);
     assert!(v["error"].as_str().unwrap().contains("larger than"), "{v}");
-    let grew = peak_rss_kb(serve.child.id()).saturating_sub(before);
+    let grew = peak_rss_kb(serve.proc.child.id()).saturating_sub(before);
     assert!(grew < 32 << 10, "the scorer's peak RSS grew by {grew} kB");
     // gmmdet's own client refuses such a request before sending it.
     let e = gmmdet_ipc::control::reload(

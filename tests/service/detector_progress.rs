@@ -4,42 +4,31 @@
 
 use crate::common;
 
-use std::io::BufRead;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc::Receiver;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::{gmmdet, sklearn_fixtures, unique_service, ServeProcess};
 use gmmdet_ipc::{Qos, VerdictSubscriber};
-use rustix::process::{kill_process, Pid, Signal};
-
-fn signal(child: &Child, sig: Signal) {
-    kill_process(Pid::from_child(child), sig).unwrap();
-}
+use gmmdet_testkit::{gmmdet_bin, Child, Stderr};
+use rustix::process::{kill_process, Signal};
 
 /// A `synthetic-detector` (D = 7, the fixture model's) writing its progress into `progress`;
 /// returns once it printed `ready:`.
-fn start_detector(service: &str, first: u64, progress: &Path) -> (Child, Receiver<String>) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["synthetic-detector", "--service", service, "--classes", "6"])
-        .args(["--detections", "4", "--rate", "500"])
-        .args(["--first-frame", &first.to_string()])
-        .arg("--progress")
-        .arg(progress)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let out = child.stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let ready = rx.recv_timeout(Duration::from_secs(20)).unwrap();
-    assert!(ready.starts_with("ready:"), "{ready}");
-    (child, rx)
+fn start_detector(service: &str, first: u64, progress: &Path) -> Child {
+    let mut child = Child::spawn(
+        Command::new(gmmdet_bin())
+            .args(["synthetic-detector", "--service", service, "--classes", "6"])
+            .args(["--detections", "4", "--rate", "500"])
+            .args(["--first-frame", &first.to_string()])
+            .arg("--progress")
+            .arg(progress),
+        Stderr::AsSet,
+        "gmmdet synthetic-detector",
+    )
+    .unwrap();
+    child.wait_ready(Duration::from_secs(20)).unwrap();
+    child
 }
 
 fn read_progress(path: &Path) -> u64 {
@@ -78,23 +67,21 @@ fn a_killed_detector_leaves_its_last_id_and_a_successor_continues_from_it() {
     let progress = dir.path().join("progress");
     let mut received = 0;
 
-    let (mut first, _) = start_detector(&service, 0, &progress);
+    let mut first = start_detector(&service, 0, &progress);
     receive_until(&mut sub, &mut received, |f| f >= 100);
     // With the scorer stopped, the detector's last frames queue up and overflow there, so the
     // kill leaves a gap between the two instances' ids that only --first-frame makes visible.
     kill_process(serve.pid(), Signal::STOP).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    signal(&first, Signal::KILL);
-    first.wait().unwrap();
+    first.end(Signal::KILL).unwrap();
     kill_process(serve.pid(), Signal::CONT).unwrap();
     let last = read_progress(&progress);
     assert!(last >= 100, "the last id attempted: {last}");
 
-    let (mut second, out) = start_detector(&service, last + 1, &progress);
+    let mut second = start_detector(&service, last + 1, &progress);
     receive_until(&mut sub, &mut received, |f| f > last + 50);
-    signal(&second, Signal::TERM);
-    assert!(second.wait().unwrap().success());
-    let line = out.recv_timeout(Duration::from_secs(5)).unwrap();
+    assert!(second.end(Signal::TERM).unwrap().success());
+    let line = second.stdout.recv_timeout(Duration::from_secs(5)).unwrap();
     let published: u64 = line
         .strip_prefix("published ")
         .and_then(|s| s.strip_suffix(" frames"))

@@ -12,6 +12,7 @@ use common::{unique_service, wait_until, ServeProcess};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::{Child, Stderr};
 use gmmdet_toolkit::synthetic::{FrameArrays, World};
 use serde_json::Value;
 
@@ -494,13 +495,12 @@ fn segments_fit_a_small_disk() {
 /// small enough to be written, instead of every record being lost to EFBIG.
 #[test]
 fn segments_fit_a_file_size_limit() {
-    use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     let model = model_rejecting_half(dir.path());
     let rec = dir.path().join("limited");
     let service = unique_service("harvest-fsize");
-    let mut child = Command::new("prlimit")
-        .args(["--fsize=3000000", "--"])
+    let mut cmd = Command::new("prlimit");
+    cmd.args(["--fsize=3000000", "--"])
         .arg(env!("CARGO_BIN_EXE_gmmdet"))
         .args([
             "serve",
@@ -510,26 +510,18 @@ fn segments_fit_a_file_size_limit() {
             &service,
         ])
         .args(["--record", rec.to_str().unwrap(), "--record-all"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("prlimit (util-linux)");
-    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
-    let mut ready = String::new();
-    out.read_line(&mut ready).unwrap();
-    assert!(ready.starts_with("ready:"), "{ready:?}");
+        .stderr(std::process::Stdio::null());
+    let mut child =
+        Child::spawn(&mut cmd, Stderr::AsSet, "prlimit (util-linux) gmmdet serve").unwrap();
+    child.wait_ready(Duration::from_secs(30)).unwrap();
     // About 4 MB of records, more than one file may hold.
     publish_paced(&service, 1000, 40);
     let t = settled(&service);
     let n = |k: &str| t[k].as_u64().unwrap();
     assert_eq!(n("records_lost_writing"), 0, "{t}");
     assert_eq!(n("records_written"), n("recorded"), "{t}");
-    rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    )
-    .unwrap();
-    assert!(child.wait().unwrap().success());
+    let status = child.end(rustix::process::Signal::TERM).unwrap();
+    assert!(status.success());
     for (path, len) in gmmdet_serve::harvest::segment::segments(&rec) {
         assert!(len <= 3_000_000, "{} is {len} bytes", path.display());
     }

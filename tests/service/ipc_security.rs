@@ -402,20 +402,18 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
             .stderr(std::process::Stdio::piped());
         c
     };
-    let mut serve = as_victim(&format!(
-        "serve --model {} --service {service}",
-        model.display()
-    ))
-    .spawn()
+    let mut serve = gmmdet_testkit::Child::spawn(
+        &mut as_victim(&format!(
+            "serve --model {} --service {service}",
+            model.display()
+        )),
+        gmmdet_testkit::Stderr::Keep,
+        "the victim's gmmdet serve",
+    )
     .unwrap();
-    let mut serve_out = std::io::BufReader::new(serve.stdout.take().unwrap());
-    let mut ready = String::new();
-    std::io::BufRead::read_line(&mut serve_out, &mut ready).unwrap();
-    if !ready.starts_with("ready:") {
-        let mut err = String::new();
-        let _ = std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut err);
-        panic!("serve said {ready:?}: {err}");
-    }
+    serve
+        .wait_ready(std::time::Duration::from_secs(30))
+        .unwrap();
     let det = as_victim(&format!(
         "synthetic-detector --service {service} --classes 6 --frames 30 --rate 1000"
     ))
@@ -456,9 +454,7 @@ fn a_squatted_tmp_directory_gets_its_owner_a_working_fallback() {
         rustix::process::Signal::TERM,
     )
     .unwrap();
-    assert!(serve.wait().unwrap().success());
-    let mut said = String::new();
-    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut said).unwrap();
+    let said = serve.finish(std::time::Duration::from_secs(10)).unwrap();
     assert!(
         said.contains(&format!(
             "{squatted}: not usable: owned by uid {}",

@@ -92,12 +92,10 @@ fn value(m: &Value, name: &str) -> f64 {
 }
 
 /// The address in serve's ready line.
-fn metrics_addr(ready: &str) -> String {
-    let at = ready
-        .find("metrics on http://")
-        .expect("ready line names the metrics address");
-    ready[at + "metrics on http://".len()..]
-        .trim_end_matches("/metrics")
+fn metrics_addr(ready: &gmmdet_testkit::Ready) -> String {
+    ready
+        .metrics_addr()
+        .unwrap_or_else(|| panic!("ready line names no metrics address: {}", ready.line()))
         .to_string()
 }
 
@@ -239,7 +237,7 @@ fn without_the_flag_nothing_listens() {
     random_model(6, 3, 1).save(&model).unwrap();
     let serve = ServeProcess::start(&model, &unique_service("no-metrics"), &[]);
     let listening = listening_inodes();
-    let fds = std::fs::read_dir(format!("/proc/{}/fd", serve.child.id())).unwrap();
+    let fds = std::fs::read_dir(format!("/proc/{}/fd", serve.proc.child.id())).unwrap();
     for fd in fds.map_while(Result::ok) {
         let target = std::fs::read_link(fd.path()).unwrap_or_default();
         let t = target.to_string_lossy();
@@ -250,7 +248,11 @@ fn without_the_flag_nothing_listens() {
             );
         }
     }
-    assert!(!serve.ready.contains("metrics on"), "{}", serve.ready);
+    assert!(
+        serve.ready.metrics_addr().is_none(),
+        "{}",
+        serve.ready.line()
+    );
     serve.stop();
 }
 

@@ -103,7 +103,7 @@ fn dead_detectors_and_a_restarted_scorer_wedge_nothing() {
         dead.pid().as_raw_nonzero().get(),
     ];
     kill9(dead.pid());
-    dead.child.wait().unwrap();
+    dead.proc.child.wait().unwrap();
     for f in 51..60 {
         publish(f);
     }

@@ -3,6 +3,7 @@
 //! across scorer and detector restarts.
 
 use crate::common;
+use gmmdet_testkit::Ready;
 
 use std::io::BufRead;
 use std::process::{Child, Command, Stdio};
@@ -49,22 +50,12 @@ fn spawn_serve(service: &str, extra: &[&str]) -> (Child, Receiver<String>) {
         .pipe_lines()
 }
 
-fn lines(out: std::process::ChildStdout) -> Receiver<String> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    rx
-}
-
 trait PipeLines {
     fn pipe_lines(self) -> (Child, Receiver<String>);
 }
 impl PipeLines for Child {
     fn pipe_lines(mut self) -> (Child, Receiver<String>) {
-        let rx = lines(self.stdout.take().expect("piped"));
+        let rx = gmmdet_testkit::child::lines_of(self.stdout.take().expect("piped"));
         (self, rx)
     }
 }
@@ -97,7 +88,7 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_every_wait_mode() {
         ];
         for signals in others {
             for s in &signals {
-                signal(&serve.child, *s);
+                signal(&serve.proc.child, *s);
                 std::thread::sleep(Duration::from_millis(30));
             }
             assert!(
@@ -124,7 +115,7 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_every_wait_mode() {
             libc::SIGRTMAX(),
         ];
         for sig in raw {
-            raw_signal(&serve.child, sig);
+            raw_signal(&serve.proc.child, sig);
             std::thread::sleep(Duration::from_millis(30));
             assert!(
                 round_trip(&det, &mut sub, frame),
@@ -146,11 +137,15 @@ fn only_sigint_and_sigterm_stop_the_scorer_in_every_wait_mode() {
             let service = unique_service("signals-int");
             let mut serve = ServeProcess::start(&model(), &service, &["--wait", wait]);
             for s in &last {
-                signal(&serve.child, *s);
+                signal(&serve.proc.child, *s);
             }
-            let status = serve.child.wait().unwrap();
+            let status = serve.proc.child.wait().unwrap();
             assert!(status.success(), "{wait} {last:?}: {status}");
-            let line = serve.stdout.recv_timeout(Duration::from_secs(5)).unwrap();
+            let line = serve
+                .proc
+                .stdout
+                .recv_timeout(Duration::from_secs(5))
+                .unwrap();
             assert!(line.starts_with("stopped:"), "{line}");
         }
     }
@@ -301,7 +296,7 @@ fn a_second_scorer_is_refused_naming_the_live_one() {
         &service,
     ]);
     assert_eq!(second.code, 1, "{}", second.stderr);
-    let pid = first.child.id().to_string();
+    let pid = first.proc.child.id().to_string();
     assert!(
         second.stderr.contains(&service) && second.stderr.contains(&format!("pid {pid}")),
         "{}",
@@ -326,16 +321,16 @@ fn a_standby_takes_over_when_the_live_scorer_is_killed() {
     let (mut standby, out) = spawn_serve(&service, &["--standby"]);
     let line = next_line(&out);
     assert!(
-        line.starts_with("standby:") && line.contains(&first.child.id().to_string()),
+        line.starts_with("standby:") && line.contains(&first.proc.child.id().to_string()),
         "{line}"
     );
     let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(round_trip(&det, &mut sub, 0));
     assert!(round_trip(&det, &mut sub, 1));
-    signal(&first.child, Signal::KILL);
+    signal(&first.proc.child, Signal::KILL);
     let line = next_line(&out);
-    assert!(line.starts_with("ready:"), "{line}");
+    assert!(Ready::parse(&line).is_some(), "{line}");
     let mut f = 2;
     assert!(
         (0..50).any(|_| {
@@ -382,7 +377,7 @@ fn a_closed_stdout_does_not_lose_the_totals() {
     let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
     let mut first = String::new();
     out.read_line(&mut first).unwrap();
-    assert!(first.starts_with("ready:"), "{first}");
+    assert!(Ready::parse(&first).is_some(), "{first}");
     // `serve | head -1`. Another test thread forking at this moment holds a copy of the read end
     // until its child execs (pipes are close-on-exec, not close-on-fork), and a write then still
     // succeeds. Such copies last well under a millisecond: after the pause the pipe is closed.
@@ -469,7 +464,7 @@ impl Detector {
             .spawn()
             .unwrap()
             .pipe_lines();
-        assert!(next_line(&out).starts_with("ready:"));
+        assert!(Ready::parse(&next_line(&out)).is_some());
         Self { child, out }
     }
 
@@ -546,8 +541,8 @@ fn every_published_frame_is_answered_or_counted_lost_across_restarts() {
             wait_until(20.0, || received() > before + 500),
             "round {round} flows"
         );
-        signal(&serve.child, Signal::KILL);
-        serve.child.wait().unwrap();
+        signal(&serve.proc.child, Signal::KILL);
+        serve.proc.child.wait().unwrap();
         std::thread::sleep(Duration::from_millis(100)); // frames published to no scorer
         serve = ServeProcess::start(&model(), &service, &deep);
         if round == 0 {
@@ -703,8 +698,8 @@ fn a_removed_lock_file_never_gives_a_service_two_scorers() {
     );
     assert!(lock.exists(), "the lock file is there again");
     // The live one dies: the standby takes over, alone.
-    signal(&first.child, Signal::KILL);
-    assert!(next_line(&out).starts_with("ready:"));
+    signal(&first.proc.child, Signal::KILL);
+    assert!(Ready::parse(&next_line(&out)).is_some());
     let mut f = 10;
     assert!(
         (0..50).any(|_| {
@@ -756,13 +751,13 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
     let det = DetectorPublisher::new(&service, 1, Head::Softmax, 7, Qos::default()).unwrap();
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(round_trip(&det, &mut sub, 0));
-    signal(&first.child, Signal::KILL);
+    signal(&first.proc.child, Signal::KILL);
     let said = next_line(&out);
     assert!(
         said.starts_with("standby: taking over with") && said.contains("m2.safetensors"),
         "{said}"
     );
-    assert!(next_line(&out).starts_with("ready:"));
+    assert!(Ready::parse(&next_line(&out)).is_some());
     let mut f = 0;
     let model_id = (0..50).find_map(|_| {
         f += 1;

@@ -3,14 +3,14 @@
 
 use crate::common;
 
-use std::io::BufRead;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use common::{gmmdet, unique_service, ServeProcess};
 use gmmdet_core::model::Head;
 use gmmdet_core::random_model;
 use gmmdet_ipc::{monotonic_ns, DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::{gmmdet_bin, Child, Stderr};
 use gmmdet_toolkit::synthetic::{FrameArrays, World};
 
 #[test]
@@ -20,16 +20,13 @@ fn tail_prints_each_batch_as_a_subscriber_receives_it() {
     random_model(6, 3, 5).save(&model).unwrap();
     let service = unique_service("tail");
     let _serve = ServeProcess::start(&model, &service, &[]);
-    let mut tail = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["tail", "--service", &service, "--count", "12"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut err = std::io::BufReader::new(tail.stderr.take().unwrap());
-    let mut ready = String::new();
-    err.read_line(&mut ready).unwrap();
-    assert!(ready.starts_with("ready:"), "{ready}");
+    let mut tail = Child::spawn(
+        Command::new(gmmdet_bin()).args(["tail", "--service", &service, "--count", "12"]),
+        Stderr::Keep,
+        "gmmdet tail",
+    )
+    .unwrap();
+    tail.wait_ready_on_stderr(Duration::from_secs(20)).unwrap();
 
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     let det = DetectorPublisher::new(&service, 3, Head::Softmax, 7, Qos::default()).unwrap();
@@ -46,11 +43,9 @@ fn tail_prints_each_batch_as_a_subscriber_receives_it() {
             .expect("a verdict");
         mine.push((b.header().sequence, b.verdicts().to_vec()));
     }
-    let out = tail.wait_with_output().unwrap();
-    assert!(out.status.success());
-    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
+    let out = tail.lines_until_exit(Duration::from_secs(20)).unwrap();
+    let lines: Vec<serde_json::Value> = out
+        .iter()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), 12);

@@ -13,42 +13,45 @@
 //! tunnels and both subscribers compete, so the figures are this machine's, with its load.
 //!
 //! `cargo bench -p gmmdet-tunnel --bench cross_host [-- --smoke] [--out DIR]` writes
-//! tunnel.json and tunnel.md to DIR (default bench/results). Needs root (ip netns).
+//! tunnel.json and tunnel.md into the run's dated directory under DIR (default bench/results).
+//! Needs root (ip netns).
 
 #[path = "../tests/common/mod.rs"]
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use std::time::Duration;
 
 use common::{batch, detector, model, through, Net, Proc, PROBE};
+use gmmdet_testkit::machine::Machine;
 use serde_json::{json, Value};
 
+/// The bench's flags, parsed by clap (a bad one is an error naming it, exit 2).
+#[derive(clap::Parser)]
 struct Options {
+    /// A short run whose figures mean nothing (CI).
+    #[arg(long)]
     smoke: bool,
     /// Only the latency part.
+    #[arg(long)]
     latency_only: bool,
     /// A Zenoh file both tunnels are given (to compare Zenoh settings).
+    #[arg(long, value_name = "FILE")]
     zenoh_config: Option<String>,
-    out: PathBuf,
+    #[command(flatten)]
+    common: gmmdet_testkit::options::Common,
 }
 
 fn options() -> Options {
-    let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1))
-    };
-    Options {
-        smoke: args.iter().any(|a| a == "--smoke"),
-        latency_only: args.iter().any(|a| a == "--latency-only"),
-        zenoh_config: value("--zenoh-config").cloned(),
-        // Relative to the workspace root, where the other benches write (cargo runs this one in
-        // tunnel/).
-        out: Path::new(env!("CARGO_MANIFEST_DIR"))
+    let mut o = <Options as clap::Parser>::parse();
+    // Relative to the workspace root, where the other benches write (cargo runs this one in
+    // tunnel/).
+    if o.common.out.is_relative() {
+        o.common.out = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("..")
-            .join(value("--out").map_or("bench/results", String::as_str)),
+            .join(&o.common.out);
     }
+    o
 }
 
 /// Two hosts with a scorer and a tunnel each way set up; `tails` says what subscribes.
@@ -74,7 +77,8 @@ fn setup(tag: &str, zenoh_config: Option<&str>) -> Setup {
     }
     let ta = a.tunnel(&[&["--service", &service, "--listen", &listen][..], &extra].concat());
     let tb = b.tunnel(&[&["--service", &service, "--connect", &listen][..], &extra].concat());
-    tb.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     Setup {
         net,
         _serve: serve,
@@ -101,9 +105,13 @@ fn latency(detections: usize, frames: u64, zenoh_config: Option<&str>) -> Value 
     let mut remote = b.tail(&s.service, &["--idle", "3"]);
     through(a, &s.service, &mut [&mut local, &mut remote]);
     let mut det = detector(a, &s.service, frames, detections, 100.0);
-    assert!(det.wait_exit(frames as f64 / 100.0 + 60.0).success());
+    assert!(det
+        .wait_exit(Duration::from_secs_f64(frames as f64 / 100.0 + 60.0))
+        .unwrap()
+        .success());
     let since_publish = |p: &mut Proc| -> std::collections::BTreeMap<u64, f64> {
-        p.lines_until_exit(60.0)
+        p.lines_until_exit(Duration::from_secs(60))
+            .unwrap()
             .iter()
             .map(|l| batch(l))
             .filter(|b| b["detector_id"] != PROBE)
@@ -135,7 +143,7 @@ fn latency(detections: usize, frames: u64, zenoh_config: Option<&str>) -> Value 
 
 /// Frames `gmmdet monitor --json` counted for detector 1, and the batches it counted lost.
 fn monitor_counts(p: &mut Proc) -> (u64, u64) {
-    let lines = p.lines_until_exit(30.0);
+    let lines = p.lines_until_exit(Duration::from_secs(30)).unwrap();
     let last: Value = serde_json::from_str(lines.last().expect("a monitor line")).unwrap();
     let t = &last["totals"];
     let frames = t["detectors"]
@@ -171,7 +179,10 @@ fn drops(detections: usize, rate: f64, secs: f64, zenoh_config: Option<&str>) ->
     through(a, &s.service, &mut [&mut ta, &mut tb]);
     let frames = (rate * secs).round() as u64;
     let mut det = detector(a, &s.service, frames, detections, rate);
-    assert!(det.wait_exit(secs + 60.0).success());
+    assert!(det
+        .wait_exit(Duration::from_secs_f64(secs + 60.0))
+        .unwrap()
+        .success());
     let (got_a, lost_a) = monitor_counts(&mut ma);
     let (got_b, lost_b) = monitor_counts(&mut mb);
     json!({
@@ -202,37 +213,22 @@ fn main() {
             drop_rows.push(r);
         }
     }
-    let machine = machine();
+    let this = Machine::this();
+    let machine = format!(
+        "{}, loadavg at start {}",
+        this.describe(),
+        gmmdet_testkit::machine::load_average().0
+    );
     let report =
         json!({ "machine": machine, "smoke": o.smoke, "latency": lat, "drops": drop_rows });
-    std::fs::create_dir_all(&o.out).unwrap();
-    std::fs::write(
-        o.out.join("tunnel.json"),
+    let run = o.common.run_dir(&this);
+    run.write(
+        "tunnel.json",
         serde_json::to_string_pretty(&report).unwrap(),
     )
     .unwrap();
-    std::fs::write(o.out.join("tunnel.md"), markdown(&report)).unwrap();
-    eprintln!("wrote {}", o.out.join("tunnel.md").display());
-}
-
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| {
-            l.strip_prefix("model name")
-                .map(|v| v.trim_start_matches([' ', '\t', ':']).to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    format!(
-        "{cpu}, {cores} cores, loadavg at start {}",
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" ")
-    )
+    let md = run.write("tunnel.md", markdown(&report)).unwrap();
+    eprintln!("wrote {}", md.display());
 }
 
 fn markdown(r: &Value) -> String {

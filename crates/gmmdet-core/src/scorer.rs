@@ -56,7 +56,7 @@ impl Scorer {
     /// two at a chunk boundary and the second half is scored on a scoped thread, so two cores
     /// share a large frame. The rows' results are bit-identical to one core's. That path spawns
     /// a thread per frame (an allocation and syscalls), so it is off by default and meant for
-    /// frames where the kernel's time dwarfs a thread start (bench/README.md).
+    /// frames where the kernel's time dwarfs a thread start (docs/performance.md).
     pub fn with_second_core(mut self, min_batch: usize) -> Self {
         self.second_core = Some((self.kernel.clone(), min_batch));
         self

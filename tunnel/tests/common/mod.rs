@@ -10,13 +10,13 @@
 
 #![allow(dead_code)] // each test binary uses part of it
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::mpsc::{channel, Receiver};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use gmmdet_testkit::Stderr;
 
 const PREFIX: &str = "gmt-";
 
@@ -174,43 +174,18 @@ pub fn netns_exists(name: &str) -> bool {
 }
 
 impl Host {
-    /// Starts `program args` in this host's namespace and domain.
+    /// Starts `program args` in this host's namespace and domain, its stderr kept.
     pub fn spawn(&self, program: &Path, args: &[&str]) -> Proc {
-        let mut child = Command::new("ip")
-            .args(["netns", "exec", &self.ns])
+        let mut cmd = Command::new("ip");
+        cmd.args(["netns", "exec", &self.ns])
             .arg(program)
             .args(args)
             .env("XDG_RUNTIME_DIR", self.run_dir.path())
             .env_remove("GMMDET_IPC_DOMAIN")
             .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("starting {}: {e}", program.display()));
-        let (tx, stdout) = channel();
-        let out = child.stdout.take().unwrap();
-        std::thread::spawn(move || {
-            for line in BufReader::new(out).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        let stderr = Arc::new(Mutex::new(String::new()));
-        let err = child.stderr.take().unwrap();
-        let sink = Arc::clone(&stderr);
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
-        Proc {
-            child,
-            stdout,
-            stderr,
-            what: format!("{} {}", program.display(), args.join(" ")),
-        }
+            .stdin(Stdio::null());
+        let what = format!("{} {} on {}", program.display(), args.join(" "), self.ns);
+        Proc::spawn(&mut cmd, Stderr::Keep, what).unwrap()
     }
 
     /// `gmmdet args` on this host.
@@ -220,8 +195,8 @@ impl Host {
 
     /// `gmmdet-tunnel args` on this host, once it is ready.
     pub fn tunnel(&self, args: &[&str]) -> Proc {
-        let p = self.spawn(&tunnel_bin(), args);
-        p.wait_stderr("ready:", 30.0);
+        let mut p = self.spawn(&tunnel_bin(), args);
+        p.wait_ready_on_stderr(READY).unwrap();
         p
     }
 
@@ -235,12 +210,8 @@ impl Host {
             service,
         ];
         args.extend_from_slice(extra);
-        let p = self.gmmdet(&args);
-        let first = p
-            .stdout
-            .recv_timeout(Duration::from_secs(30))
-            .unwrap_or_else(|_| panic!("serve printed nothing: {}", p.stderr()));
-        assert!(first.starts_with("ready:"), "{first}");
+        let mut p = self.gmmdet(&args);
+        p.wait_ready(READY).unwrap();
         p
     }
 
@@ -248,8 +219,8 @@ impl Host {
     pub fn tail(&self, service: &str, extra: &[&str]) -> Proc {
         let mut args = vec!["tail", "--service", service];
         args.extend_from_slice(extra);
-        let p = self.gmmdet(&args);
-        p.wait_stderr("ready:", 30.0);
+        let mut p = self.gmmdet(&args);
+        p.wait_ready_on_stderr(READY).unwrap();
         p
     }
 
@@ -285,101 +256,24 @@ impl Host {
     }
 }
 
-/// A process on a host; killed when dropped.
-pub struct Proc {
-    pub child: Child,
-    pub stdout: Receiver<String>,
-    stderr: Arc<Mutex<String>>,
-    what: String,
-}
+/// A process on a host: the test kit's child (killed when dropped).
+pub type Proc = gmmdet_testkit::Child;
 
-impl Proc {
-    pub fn pid(&self) -> u32 {
-        self.child.id()
-    }
+/// How long a process may take to print `ready:` (half a dozen processes on two cores).
+const READY: Duration = Duration::from_secs(30);
 
-    pub fn stderr(&self) -> String {
-        self.stderr.lock().unwrap().clone()
-    }
-
-    /// Waits until stderr holds `needle`; fails the test after `secs`.
-    pub fn wait_stderr(&self, needle: &str, secs: f64) {
-        let end = Instant::now() + Duration::from_secs_f64(secs);
-        while Instant::now() < end {
-            if self.stderr().contains(needle) {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        panic!(
-            "{}: no {needle:?} in {secs} s; stderr:\n{}",
-            self.what,
-            self.stderr()
-        );
-    }
-
-    /// Sends `signal` (SIGKILL, SIGTERM, ...).
-    pub fn signal(&self, signal: rustix::process::Signal) {
-        let pid = rustix::process::Pid::from_raw(self.pid() as i32).unwrap();
-        let _ = rustix::process::kill_process(pid, signal);
-    }
-
-    /// The exit status within `secs`, or the test fails.
-    pub fn wait_exit(&mut self, secs: f64) -> std::process::ExitStatus {
-        let end = Instant::now() + Duration::from_secs_f64(secs);
-        loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                return s;
-            }
-            if Instant::now() >= end {
-                panic!(
-                    "{} still running after {secs} s; stderr:\n{}",
-                    self.what,
-                    self.stderr()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
-
-    /// SIGTERM, then a clean exit.
-    pub fn stop(mut self) -> String {
-        self.signal(rustix::process::Signal::TERM);
-        let s = self.wait_exit(10.0);
-        assert!(s.success(), "{} exited {s}: {}", self.what, self.stderr());
-        self.stderr()
-    }
-
-    /// Every stdout line until the process exits (within `secs`).
-    pub fn lines_until_exit(&mut self, secs: f64) -> Vec<String> {
-        let s = self.wait_exit(secs);
-        assert!(s.success(), "{} exited {s}: {}", self.what, self.stderr());
-        // The reader thread ends at EOF, after the last line.
-        self.stdout.iter().collect()
-    }
-
-    /// The shared-memory files this process has mapped (`/dev/shm/...` in its maps).
-    pub fn shm_mapped(&self) -> Vec<String> {
-        let maps = std::fs::read_to_string(format!("/proc/{}/maps", self.pid())).unwrap();
-        let mut files: Vec<String> = maps
-            .lines()
-            .filter_map(|l| l.split_whitespace().nth(5))
-            .filter(|p| p.starts_with("/dev/shm/"))
-            .map(str::to_string)
-            .collect();
-        files.sort();
-        files.dedup();
-        files
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if matches!(self.child.try_wait(), Ok(None)) {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
+/// The shared-memory files `p` has mapped (`/dev/shm/...` in its maps).
+pub fn shm_mapped(p: &Proc) -> Vec<String> {
+    let maps = std::fs::read_to_string(format!("/proc/{}/maps", p.child.id())).unwrap();
+    let mut files: Vec<String> = maps
+        .lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .filter(|p| p.starts_with("/dev/shm/"))
+        .map(str::to_string)
+        .collect();
+    files.sort();
+    files.dedup();
+    files
 }
 
 /// Known classes of the tests' synthetic detector (`gmmdet synthetic-detector --classes`).
@@ -561,7 +455,7 @@ pub const PROBE: u64 = 99;
 /// is declared, and a batch sent before that reaches no one, as one sent before a local
 /// subscriber exists does).
 pub fn through(host: &Host, service: &str, tails: &mut [&mut Proc]) {
-    let probe = host.gmmdet(&[
+    let mut probe = host.gmmdet(&[
         "synthetic-detector",
         "--service",
         service,
@@ -579,14 +473,15 @@ pub fn through(host: &Host, service: &str, tails: &mut [&mut Proc]) {
             .recv_timeout(std::time::Duration::from_secs(30))
             .unwrap_or_else(|_| panic!("no probe batch came through; {}", t.stderr()));
     }
-    probe.stop();
+    probe.stop(Duration::from_secs(10)).unwrap();
     // The probe's last batches are on their way; they are told apart by detector id.
     std::thread::sleep(std::time::Duration::from_millis(300));
 }
 
 /// Every batch of detector 1 a `gmmdet tail` printed until it stopped on its own, as JSON.
 pub fn batches(tail: &mut Proc, secs: f64) -> Vec<serde_json::Value> {
-    tail.lines_until_exit(secs)
+    tail.lines_until_exit(Duration::from_secs_f64(secs))
+        .unwrap()
         .iter()
         .map(|l| batch(l))
         .filter(|b| b["detector_id"] != PROBE)

@@ -2,10 +2,11 @@
 //! and `gmmdet tail` subscribers on separate hosts, each host with its own iceoryx2 domain.
 
 use crate::common;
+use std::time::Duration;
 
 use common::{
-    assert_scored, batch, batches, counted_losses, detector, expected, missing, model, through,
-    Net, Proc, PROBE,
+    assert_scored, batch, batches, counted_losses, detector, expected, missing, model, shm_mapped,
+    through, Net, Proc, PROBE,
 };
 use rustix::process::Signal;
 
@@ -66,7 +67,8 @@ fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_scor
     let _serve = a.serve(&model, &s, &[]);
     let _ta = a.tunnel(&["--service", &s, "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
-    tb.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     let mut remote = b.tail(&s, &["--idle", "3"]);
     let mut local = a.tail(&s, &["--idle", "3"]);
     through(a, &s, &mut [&mut remote, &mut local]);
@@ -83,7 +85,7 @@ fn a_subscriber_on_another_host_gets_every_verdict_in_order_equal_to_gmmdet_scor
 
     let remote_batches = batches(&mut remote, 60.0);
     let local_batches = batches(&mut local, 60.0);
-    assert!(det.wait_exit(30.0).success());
+    assert!(det.wait_exit(Duration::from_secs(30)).unwrap().success());
     assert_eq!(
         remote_batches.len() as u64,
         FRAMES,
@@ -123,7 +125,7 @@ fn separate_shared_memory(net: &Net, on_b: &[&Proc]) {
     let (pa, pb) = (net.host(0).shm_prefix(), net.host(1).shm_prefix());
     assert_ne!(pa, pb);
     for p in on_b {
-        let mapped = p.shm_mapped();
+        let mapped = shm_mapped(p);
         assert!(
             !mapped.is_empty(),
             "B's process maps no shared memory at all"
@@ -161,7 +163,8 @@ fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
     let tc = c.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
     for t in [&tb, &tc] {
-        t.wait_stderr("peer connected", 30.0);
+        t.wait_stderr("peer connected", Duration::from_secs(30))
+            .unwrap();
     }
     let mut on_b = b.tail(&s, &["--idle", "3"]);
     let mut on_c = c.tail(&s, &["--idle", "3"]);
@@ -171,7 +174,7 @@ fn two_subscribers_on_two_other_hosts_each_get_every_verdict() {
     for tail in [&mut on_b, &mut on_c] {
         every_frame_in_order(&batches(tail, 60.0), &want);
     }
-    assert!(det.wait_exit(30.0).success());
+    assert!(det.wait_exit(Duration::from_secs(30)).unwrap().success());
 }
 
 /// Runs a detector at 100 Hz on `a` while `during` acts (after 0.8 s), until 50 batches
@@ -207,7 +210,7 @@ fn stream_with(
         got.push(b);
     }
     det.signal(Signal::TERM);
-    let out = det.lines_until_exit(10.0);
+    let out = det.lines_until_exit(Duration::from_secs(10)).unwrap();
     let published: u64 = out
         .iter()
         .find_map(|l| {
@@ -247,7 +250,8 @@ fn a_link_cut_for_two_seconds_loses_only_counted_batches_then_goes_on() {
     let _serve = a.serve(&model, &s, &[]);
     let _ta = a.tunnel(&["--service", &s, "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--connect", &common_listen(a)]);
-    tb.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     let mut tail = b.tail(&s, &["--idle", "10"]);
     through(a, &s, &mut [&mut tail]);
     let (received, lost) = stream_with(a, &s, dir.path(), &model, &mut tail, || {
@@ -269,7 +273,8 @@ fn tunnels_killed_and_restarted_lose_only_counted_batches() {
     let _serve = a.serve(&model, &s, &[]);
     let ta = a.tunnel(&["--service", &s, "--listen", &listen]);
     let tb = b.tunnel(&["--service", &s, "--connect", &listen]);
-    tb.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     let mut tail = b.tail(&s, &["--idle", "10"]);
     through(a, &s, &mut [&mut tail]);
     let mut restarted = Vec::new();
@@ -282,7 +287,9 @@ fn tunnels_killed_and_restarted_lose_only_counted_batches() {
         tb.signal(Signal::KILL);
         std::thread::sleep(std::time::Duration::from_millis(500));
         let again = b.tunnel(&["--service", &s, "--connect", &listen]);
-        again.wait_stderr("peer connected", 30.0);
+        again
+            .wait_stderr("peer connected", Duration::from_secs(30))
+            .unwrap();
         restarted.push(again);
     });
     assert!(
@@ -304,17 +311,19 @@ fn a_scorer_on_another_host_than_its_detector() {
     let ta = a.tunnel(&["--service", &s, "--logits", "--listen", &common_listen(a)]);
     let tb = b.tunnel(&["--service", &s, "--logits", "--connect", &common_listen(a)]);
     let mut serve = b.serve(&model, &s, &[]);
-    ta.wait_stderr("peer connected", 30.0);
-    tb.wait_stderr("peer connected", 30.0);
+    ta.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     let mut tail = a.tail(&s, &["--idle", "3"]);
     through(a, &s, &mut [&mut tail]);
     let mut det = detector(a, &s, FRAMES, DETECTIONS, 100.0);
     let got = batches(&mut tail, 60.0);
-    assert!(det.wait_exit(30.0).success());
+    assert!(det.wait_exit(Duration::from_secs(30)).unwrap().success());
     every_frame_in_order(&got, &expected(dir.path(), &model, FRAMES, DETECTIONS));
     // The scorer on B saw every logit batch: no gap in any detector's frame ids.
     serve.signal(Signal::TERM);
-    let out = serve.lines_until_exit(10.0);
+    let out = serve.lines_until_exit(Duration::from_secs(10)).unwrap();
     let totals = out
         .iter()
         .find(|l| l.starts_with("stopped:"))

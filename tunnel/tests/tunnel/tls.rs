@@ -4,6 +4,7 @@
 //! to the TLS port, get none.
 
 use crate::common;
+use std::time::Duration;
 
 use std::path::Path;
 use std::process::Command;
@@ -113,7 +114,8 @@ fn tls_with_mutual_authentication_admits_only_hosts_the_ca_signed() {
     ]);
     // Plain TCP to the TLS port.
     let td = d.tunnel(&["--service", &s, "--connect", &format!("tcp/{}:7448", a.ip)]);
-    tb.wait_stderr("peer connected", 30.0);
+    tb.wait_stderr("peer connected", Duration::from_secs(30))
+        .unwrap();
     let mut on_b = b.tail(&s, &["--idle", "3"]);
     let mut on_c = c.tail(&s, &["--idle", "3"]);
     let mut on_d = d.tail(&s, &["--idle", "3"]);
@@ -122,7 +124,7 @@ fn tls_with_mutual_authentication_admits_only_hosts_the_ca_signed() {
     const FRAMES: u64 = 300;
     let mut det = detector(a, &s, FRAMES, 10, 100.0);
     let got = batches(&mut on_b, 60.0);
-    assert!(det.wait_exit(30.0).success());
+    assert!(det.wait_exit(Duration::from_secs(30)).unwrap().success());
     assert_eq!(
         got.len() as u64,
         FRAMES,
@@ -131,7 +133,7 @@ fn tls_with_mutual_authentication_admits_only_hosts_the_ca_signed() {
     );
     assert_eq!(counted_losses(&got), 0);
     for (name, tail, tunnel) in [("C", &mut on_c, &tc), ("D", &mut on_d, &td)] {
-        let lines = tail.lines_until_exit(30.0);
+        let lines = tail.lines_until_exit(Duration::from_secs(30)).unwrap();
         assert!(lines.is_empty(), "{name} got {} batches", lines.len());
         assert!(
             !tunnel.stderr().contains("peer connected"),

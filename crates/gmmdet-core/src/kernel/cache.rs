@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 /// Assumed where the OS does not say: the smallest of the above, so that a model which may not
 /// fit takes the path that does not need it to (the quad; a component-lane packing streamed
-/// from L3 costs more than the quad's wasted lanes: bench/README.md).
+/// from L3 costs more than the quad's wasted lanes: docs/performance.md).
 const FALLBACK: usize = 1 << 20;
 
 /// One core's L2 in bytes: Linux's description of CPU 0's caches, else [`FALLBACK`].

@@ -8,7 +8,7 @@
 //! work depends on the number of detections and the model only; the stored zeros below each
 //! diagonal block are multiplied here (they share vectors with real values). The detection-lane
 //! product keeps its own per-component packing: interleaved, its broadcasts would touch four
-//! times the cache lines (measured slower, bench/README.md).
+//! times the cache lines (measured slower, docs/performance.md).
 //!
 //! Two loop orders (`plan::held` decides): up to `plan::HELD_BLOCKS` column blocks every
 //! block's accumulators of a pass's detections fit the registers, so rows are centred in
@@ -252,7 +252,7 @@ const DISPATCHED: [(usize, usize); 10] = [
 /// Lanes `first..first + R` of the tile against every component group. Per packed row one
 /// factor load feeds R FMAs; the `SPLIT` rows of a step accumulate apart (`R SPLIT` chains),
 /// so a single detection is not bound by FMA latency alone. (Several column blocks per pass,
-/// so one loaded row of `d` feeds several FMAs, measured slower: bench/README.md; `held_rows`
+/// so one loaded row of `d` feeds several FMAs, measured slower: docs/performance.md; `held_rows`
 /// holds them all where they fit the registers.)
 #[inline(always)]
 fn streamed_rows<S: Simd, const R: usize, const SPLIT: usize>(

@@ -106,7 +106,7 @@ fn pad<V: Copy, const T: usize>(v: [V; T]) -> [V; 6] {
 /// (`[dp][L]`): lane `4a + c` holds detection `a` (for every column `c` of a block). One quad
 /// per group: on AVX-512 six tiles' 24 accumulators, the row's four broadcasts and one load
 /// leave registers for one quad's accumulator and its row. (A second quad, in the last two
-/// registers, measured no faster than a tile of its own: bench/README.md.)
+/// registers, measured no faster than a tile of its own: docs/performance.md.)
 pub(crate) fn spread_quad(tile: &[f32], l: usize, quad: &mut [f32]) {
     for (i, row) in quad.chunks_exact_mut(l).enumerate() {
         for (j, v) in row.iter_mut().enumerate() {

@@ -62,7 +62,7 @@
 //! 1e-3 + 1e-5 |log-likelihood|, on every path (`tests.rs`).
 //!
 //! The environment variable `GMMDET_ISA` (`avx512`, `avx2` or `portable`) makes [`Kernel::new`]
-//! use that instruction set instead of the best the CPU has (comparisons, bench/README.md).
+//! use that instruction set instead of the best the CPU has (comparisons, docs/performance.md).
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;

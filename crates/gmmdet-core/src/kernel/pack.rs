@@ -84,7 +84,7 @@ struct Line([f32; 16]);
 
 /// Zeroed f32 memory starting on a cache line. Every lane vector of the scratch starts at a
 /// multiple of its width, so no vector load splits a line (with `Vec<f32>`'s 16-byte alignment
-/// they did, and the triangular product slowed: bench/README.md, `loop_shape`).
+/// they did, and the triangular product slowed: docs/performance.md, `loop_shape`).
 #[derive(Debug, Clone)]
 pub(crate) struct Lines(Vec<Line>);
 

@@ -34,7 +34,7 @@ pub(crate) enum Path {
     /// columns for each detection) riding with the first tile group: one FMA per packed row
     /// while the component's factor is in L1 for the whole tiles anyway. (Where the
     /// component-lane packing fits the L2 that path keeps these frames: measured faster for the
-    /// short column blocks of small models, bench/README.md.)
+    /// short column blocks of small models, docs/performance.md.)
     Quad,
     /// As a tile of its own.
     OwnTile,
@@ -131,7 +131,7 @@ impl Plan {
     /// (`slots * lane_fmas(dim)`) against, per detection, every component group's packed rows
     /// times a margin for the component-lane path's centring and loads per FMA. The margins
     /// (6/5 held, 33/20 streamed) put the limit at or just below the break-even measured on the
-    /// benchmark models (bench/README.md, "component-lane limit").
+    /// benchmark models (docs/performance.md, "component-lane limit").
     ///
     /// The L2 condition: a frame's whole tiles have just streamed the detection-lane packing
     /// through L2; the component-lane packing after them must still be there, else it streams

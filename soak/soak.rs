@@ -7,25 +7,26 @@
 //! longest-lived instance.
 //!
 //! `cargo bench --bench soak -- [--frames N] [--rate HZ] [--model PATH] [--out DIR]` writes
-//! soak.json and soak.md to DIR (default bench/results); exits 1 when a check fails.
+//! soak.json and soak.md into the run's dated directory under DIR (default bench/results);
+//! exits 1 when a check fails.
 
 use std::collections::BTreeMap;
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, ExitStatus, Stdio};
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::process::{Command, ExitCode};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use gmmdet_ipc::signals::Signals;
 use gmmdet_ipc::{monotonic_ns, Qos, VerdictSubscriber};
+use gmmdet_testkit::machine::Machine;
+use gmmdet_testkit::options;
+use gmmdet_testkit::results::RunDir;
+use gmmdet_testkit::Stderr;
 use hdrhistogram::Histogram;
-use rustix::process::{kill_process, Pid, Signal};
+use rustix::process::{Pid, Signal};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-const USAGE: &str = "usage: soak [--frames N] [--rate HZ] [--model PATH] [--out DIR]\n       \
-                     soak --subscriber SERVICE --name NAME --phases FILE [--expect N]";
 const DETECTORS: usize = 2;
 const SUBSCRIBERS: usize = 3;
 /// The subscriber that is SIGSTOPped for a while.
@@ -65,19 +66,15 @@ enum Fault {
 }
 
 fn main() -> ExitCode {
-    match parse_args(std::env::args().skip(1)) {
-        Err(e) => {
-            eprintln!("soak: {e}\n{USAGE}");
-            ExitCode::from(2)
-        }
-        Ok(Mode::Subscriber(a)) => match run_subscriber(&a) {
+    match mode(<Args as clap::Parser>::parse()) {
+        Mode::Subscriber(a) => match run_subscriber(&a) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("soak subscriber {}: {e:#}", a.name);
                 ExitCode::FAILURE
             }
         },
-        Ok(Mode::Soak(a)) => match run_soak(&a) {
+        Mode::Soak(a) => match run_soak(&a) {
             Ok(true) => ExitCode::SUCCESS,
             Ok(false) => {
                 eprintln!("soak: a check failed (see the report above)");
@@ -93,6 +90,41 @@ fn main() -> ExitCode {
 
 // ---------------------------------------------------------------------------------------------
 // Arguments
+
+/// The soak's flags, parsed by clap (a bad one is an error naming it, exit 2). The soak runs
+/// its subscribers as this binary again with the hidden `--subscriber` flags.
+#[derive(clap::Parser)]
+#[command(name = "soak")]
+struct Args {
+    /// Frames the two detectors publish together.
+    #[arg(long, value_name = "N", default_value_t = 1_000_000,
+          value_parser = clap::value_parser!(u64).range(1000..=10_000_000_000))]
+    frames: u64,
+    /// Frames per second of each detector, 1 to 100000.
+    #[arg(long, value_name = "HZ", default_value_t = 2000.0, value_parser = rate)]
+    rate: f64,
+    /// The model served [default: the scikit-learn fixture model, sk_k5].
+    #[arg(long, value_name = "PATH")]
+    model: Option<PathBuf>,
+    #[command(flatten)]
+    common: options::Common,
+    /// Run as the soak's subscriber of SERVICE (the soak starts these).
+    #[arg(long, value_name = "SERVICE", hide = true, requires_all = ["name", "phases"])]
+    subscriber: Option<String>,
+    #[arg(long, hide = true)]
+    name: Option<String>,
+    #[arg(long, hide = true)]
+    phases: Option<PathBuf>,
+    #[arg(long, hide = true, default_value_t = 0)]
+    expect: usize,
+}
+
+fn rate(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (1.0..=100_000.0).contains(&v) => Ok(v),
+        _ => Err("must be a number from 1 to 100000".into()),
+    }
+}
 
 enum Mode {
     Soak(SoakArgs),
@@ -113,66 +145,21 @@ struct SubscriberArgs {
     expect: usize,
 }
 
-fn parse_args(mut args: impl Iterator<Item = String>) -> Result<Mode, String> {
-    let mut flags = BTreeMap::new();
-    while let Some(flag) = args.next() {
-        // cargo bench passes --bench to every harness = false target.
-        if flag == "--bench" {
-            continue;
-        }
-        let known = [
-            "--frames",
-            "--rate",
-            "--model",
-            "--out",
-            "--subscriber",
-            "--name",
-            "--phases",
-            "--expect",
-        ];
-        if !known.contains(&flag.as_str()) {
-            return Err(format!("unknown argument {flag:?}"));
-        }
-        let value = args.next().ok_or(format!("{flag} needs a value"))?;
-        flags.insert(flag, value);
+fn mode(a: Args) -> Mode {
+    match (a.subscriber, a.name, a.phases) {
+        (Some(service), Some(name), Some(phases)) => Mode::Subscriber(SubscriberArgs {
+            service,
+            name,
+            phases,
+            expect: a.expect,
+        }),
+        _ => Mode::Soak(SoakArgs {
+            frames: a.frames,
+            rate: a.rate,
+            model: a.model.unwrap_or_else(default_model),
+            out: a.common.out,
+        }),
     }
-    let number = |flag: &str, min: f64, max: f64| -> Result<Option<f64>, String> {
-        flags
-            .get(flag)
-            .map(|s| match s.parse::<f64>() {
-                Ok(v) if v.is_finite() && (min..=max).contains(&v) => Ok(v),
-                _ => Err(format!("{flag} {s}: must be a number in [{min}, {max}]")),
-            })
-            .transpose()
-    };
-    if let Some(service) = flags.get("--subscriber") {
-        let need = |f: &str| {
-            flags
-                .get(f)
-                .cloned()
-                .ok_or(format!("--subscriber needs {f}"))
-        };
-        return Ok(Mode::Subscriber(SubscriberArgs {
-            service: service.clone(),
-            name: need("--name")?,
-            phases: need("--phases")?.into(),
-            expect: number("--expect", 0.0, 1e9)?.unwrap_or(0.0) as usize,
-        }));
-    }
-    let frames = number("--frames", 1000.0, 1e10)?.unwrap_or(1e6);
-    if frames.fract() != 0.0 {
-        return Err(format!("--frames {frames}: not a whole number"));
-    }
-    Ok(Mode::Soak(SoakArgs {
-        frames: frames as u64,
-        rate: number("--rate", 1.0, 100_000.0)?.unwrap_or(2000.0),
-        model: flags
-            .get("--model")
-            .map_or_else(default_model, PathBuf::from),
-        out: flags
-            .get("--out")
-            .map_or_else(|| "bench/results".into(), PathBuf::from),
-    }))
 }
 
 /// The scikit-learn fixture model (D = 7, 6 classes, softmax head), as the tests find it.
@@ -269,7 +256,7 @@ fn run_subscriber(a: &SubscriberArgs) -> Result<()> {
     let signals = Signals::install()?;
     let mut sub = VerdictSubscriber::new(&a.service, Qos::default())?;
     wait_for_scorer(&sub)?;
-    say("ready")?;
+    say(&format!("ready: subscribed to {}/verdicts", a.service))?;
     // Every batch is kept: the phases are known only at the end.
     let mut samples: Vec<Sample> = Vec::with_capacity(a.expect + a.expect / 8);
     let mut seen = counts(&sub, 0);
@@ -410,83 +397,12 @@ fn say(line: &str) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // Child processes
 
-/// A child whose stdout lines arrive on a channel.
-struct Proc {
-    child: Child,
-    lines: Receiver<String>,
-    what: String,
-}
+/// A child whose stdout lines arrive on a channel: the test kit's.
+type Proc = gmmdet_testkit::Child;
 
-impl Proc {
-    fn spawn(mut cmd: Command, what: String) -> Result<Self> {
-        let mut child = cmd
-            .stdout(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("starting {what}"))?;
-        let out = child.stdout.take().context("a piped stdout")?;
-        let (tx, lines) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Ok(Self { child, lines, what })
-    }
-
-    fn pid(&self) -> Pid {
-        Pid::from_child(&self.child)
-    }
-
-    fn signal(&self, sig: Signal) -> Result<()> {
-        kill_process(self.pid(), sig).with_context(|| format!("signalling {}", self.what))
-    }
-
-    /// The next line starting with `prefix`, skipping others.
-    fn line_starting(&self, prefix: &str) -> Result<String> {
-        let end = Instant::now() + LINE_TIMEOUT;
-        loop {
-            match self
-                .lines
-                .recv_timeout(end.saturating_duration_since(Instant::now()))
-            {
-                Ok(line) if line.starts_with(prefix) => return Ok(line),
-                Ok(_) => {}
-                Err(RecvTimeoutError::Timeout) => {
-                    bail!("{}: no {prefix:?} line within {LINE_TIMEOUT:?}", self.what)
-                }
-                Err(RecvTimeoutError::Disconnected) => {
-                    bail!("{}: exited before printing {prefix:?}", self.what)
-                }
-            }
-        }
-    }
-
-    /// Waits for the child's line starting with `prefix`; SIGKILLs it when none comes.
-    fn wait_ready(&mut self, prefix: &str) -> Result<()> {
-        let r = self.line_starting(prefix);
-        if r.is_err() {
-            let _ = self.end(Signal::KILL);
-        }
-        r.map(drop)
-    }
-
-    /// Sends `sig` and reaps the child.
-    fn end(&mut self, sig: Signal) -> Result<ExitStatus> {
-        self.signal(sig)?;
-        self.reap()
-    }
-
-    fn reap(&mut self) -> Result<ExitStatus> {
-        self.child
-            .wait()
-            .with_context(|| format!("waiting for {}", self.what))
-    }
-
-    fn exited(&mut self) -> Option<ExitStatus> {
-        self.child.try_wait().ok().flatten()
-    }
+/// Starts `cmd`, its stderr as `cmd` set it.
+fn spawn(mut cmd: Command, what: String) -> Result<Proc> {
+    Ok(Proc::spawn(&mut cmd, Stderr::AsSet, what)?)
 }
 
 /// VmRSS and its parts, kB as /proc reports them (KiB).
@@ -548,8 +464,8 @@ impl Serve {
             .arg(model)
             .args(["--service", service])
             .stderr(std::fs::File::create(stderr).context("serve's stderr file")?);
-        let mut proc = Proc::spawn(cmd, format!("gmmdet serve #{instance}"))?;
-        if let Err(e) = proc.wait_ready("ready:") {
+        let mut proc = spawn(cmd, format!("gmmdet serve #{instance}"))?;
+        if let Err(e) = proc.wait_ready(LINE_TIMEOUT) {
             let log = std::fs::read_to_string(stderr).unwrap_or_default();
             bail!("{e:#}: {log}");
         }
@@ -581,9 +497,9 @@ impl Serve {
         } else {
             if !status.success() {
                 let log = std::fs::read_to_string(&self.stderr).unwrap_or_default();
-                bail!("{} exited with {status}: {log}", self.proc.what);
+                bail!("{} exited with {status}: {log}", self.proc.what());
             }
-            Some(self.proc.line_starting("stopped:")?)
+            Some(self.proc.line_starting("stopped:", LINE_TIMEOUT)?)
         };
         Ok(ServeRecord {
             instance,
@@ -668,8 +584,8 @@ impl Detector {
             .args(["--first-frame", &first.to_string()])
             .arg("--progress")
             .arg(&progress);
-        let mut proc = Proc::spawn(cmd, format!("detector {id} #{instance}"))?;
-        proc.wait_ready("ready:")?;
+        let mut proc = spawn(cmd, format!("detector {id} #{instance}"))?;
+        proc.wait_ready(LINE_TIMEOUT)?;
         Ok(Self {
             proc,
             id,
@@ -717,19 +633,19 @@ impl Detector {
     fn reap_stopped(mut self) -> Result<DetectorRecord> {
         let status = self.proc.reap()?;
         if !status.success() {
-            bail!("{} exited with {status}", self.proc.what);
+            bail!("{} exited with {status}", self.proc.what());
         }
-        let line = self.proc.line_starting("published ")?;
+        let line = self.proc.line_starting("published ", LINE_TIMEOUT)?;
         let published: u64 = line
             .strip_prefix("published ")
             .and_then(|s| s.strip_suffix(" frames"))
             .and_then(|s| s.parse().ok())
-            .with_context(|| format!("{}: {line:?}", self.proc.what))?;
+            .with_context(|| format!("{}: {line:?}", self.proc.what()))?;
         let last = read_progress(&self.progress)?;
         if last.map_or(0, |id| id + 1 - self.first) != published {
             bail!(
                 "{}: published {published} frames from id {} but its progress file says {last:?}",
-                self.proc.what,
+                self.proc.what(),
                 self.first
             );
         }
@@ -773,8 +689,8 @@ impl Subscriber {
             .arg("--phases")
             .arg(phases)
             .args(["--expect", &expect.to_string()]);
-        let mut proc = Proc::spawn(cmd, format!("subscriber {name}"))?;
-        proc.wait_ready("ready")?;
+        let mut proc = spawn(cmd, format!("subscriber {name}"))?;
+        proc.wait_ready(LINE_TIMEOUT)?;
         Ok(Self {
             proc,
             name: name.into(),
@@ -784,7 +700,7 @@ impl Subscriber {
 
     /// Takes the progress lines that arrived; keeps the latest counts.
     fn update(&mut self) {
-        while let Ok(line) = self.proc.lines.try_recv() {
+        while let Ok(line) = self.proc.stdout.try_recv() {
             if let Some(p) = line
                 .strip_prefix("progress: ")
                 .and_then(|j| serde_json::from_str(j).ok())
@@ -796,8 +712,8 @@ impl Subscriber {
 
     /// SIGTERM; returns its final line.
     fn stop(mut self) -> Result<SubscriberReport> {
-        self.proc.signal(Signal::TERM)?;
-        let line = self.proc.line_starting("{")?;
+        self.proc.signal(Signal::TERM);
+        let line = self.proc.line_starting("{", LINE_TIMEOUT)?;
         let status = self.proc.reap()?;
         if !status.success() {
             bail!("subscriber {} exited with {status}", self.name);
@@ -839,11 +755,13 @@ fn run_soak(args: &SoakArgs) -> Result<bool> {
             args.model.display()
         );
     }
-    let machine = machine();
+    let machine = Machine::this();
     let load_before = load_average();
     println!(
-        "soak: {} frames at {} frames/s per detector on {} (L2 {}), load {load_before}",
-        args.frames, args.rate, machine.0, machine.1
+        "soak: {} frames at {} frames/s per detector on {}, load {load_before}",
+        args.frames,
+        args.rate,
+        machine.describe()
     );
     let mut soak = Soak::new(args)?;
     let ended = soak
@@ -940,13 +858,13 @@ impl<'a> Soak<'a> {
             };
             if Instant::now() > end {
                 let name = missing.name.clone();
-                let _ = d.proc.signal(Signal::TERM);
+                d.proc.signal(Signal::TERM);
                 let _ = d.reap_stopped();
                 bail!("subscriber {name} did not receive frame {frame} of detector {id}, published alone, within {LINE_TIMEOUT:?}");
             }
             std::thread::sleep(POLL);
         }
-        d.proc.signal(Signal::TERM)?;
+        d.proc.signal(Signal::TERM);
         let mut record = d.reap_stopped()?;
         record.role = if frame == 0 {
             "opening frame"
@@ -1029,8 +947,14 @@ impl<'a> Soak<'a> {
         match fault {
             Fault::KillServe => self.restart_serve(),
             Fault::KillDetector(i) => self.restart_detector(i),
-            Fault::StopSubscriber => self.subscribers[STALLED].proc.signal(Signal::STOP),
-            Fault::ContinueSubscriber => self.subscribers[STALLED].proc.signal(Signal::CONT),
+            Fault::StopSubscriber => {
+                self.subscribers[STALLED].proc.signal(Signal::STOP);
+                Ok(())
+            }
+            Fault::ContinueSubscriber => {
+                self.subscribers[STALLED].proc.signal(Signal::CONT);
+                Ok(())
+            }
         }
     }
 
@@ -1080,17 +1004,17 @@ impl<'a> Soak<'a> {
         if let Some(s) = self.serve.as_mut() {
             if let Some(status) = s.proc.exited() {
                 let log = std::fs::read_to_string(&s.stderr).unwrap_or_default();
-                bail!("{} exited with {status}: {log}", s.proc.what);
+                bail!("{} exited with {status}: {log}", s.proc.what());
             }
         }
         for d in self.detectors.iter_mut().flatten() {
             if let Some(status) = d.proc.exited() {
-                bail!("{} exited with {status}", d.proc.what);
+                bail!("{} exited with {status}", d.proc.what());
             }
         }
         for s in &mut self.subscribers {
             if let Some(status) = s.proc.exited() {
-                bail!("{} exited with {status}", s.proc.what);
+                bail!("{} exited with {status}", s.proc.what());
             }
         }
         Ok(())
@@ -1102,7 +1026,7 @@ impl<'a> Soak<'a> {
         self.mark("detectors stopped, closing frames");
         // Both signals before either wait, so neither detector runs on alone for long.
         for d in self.detectors.iter().flatten() {
-            d.proc.signal(Signal::TERM)?;
+            d.proc.signal(Signal::TERM);
         }
         let mut closing = Vec::new();
         for d in std::mem::take(&mut self.detectors).into_iter().flatten() {
@@ -1159,7 +1083,7 @@ impl<'a> Soak<'a> {
         procs.extend(self.subscribers.iter_mut().map(|s| &mut s.proc));
         for p in procs {
             if p.exited().is_none() {
-                let _ = p.signal(Signal::CONT);
+                p.signal(Signal::CONT);
                 let _ = p.end(Signal::KILL);
             }
         }
@@ -1173,28 +1097,13 @@ fn is_stalled(r: &SubscriberReport) -> bool {
     r.name == (STALLED + 1).to_string()
 }
 
-/// `lscpu`'s model name and L2 line.
-fn machine() -> (String, String) {
-    let text = Command::new("lscpu")
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-        .unwrap_or_default();
-    let field = |name: &str| {
-        text.lines()
-            .find_map(|l| l.strip_prefix(name))
-            .map_or("unknown".to_string(), |v| v.trim().to_string())
-    };
-    (field("Model name:"), field("L2 cache:"))
-}
-
+/// The three load averages.
 fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|_| "unknown".into())
+    gmmdet_testkit::machine::load_average().0
 }
 
 struct Report<'a> {
-    machine: (String, String),
+    machine: Machine,
     load_before: String,
     load_after: String,
     args: &'a SoakArgs,
@@ -1269,14 +1178,12 @@ impl Report<'_> {
     }
 
     fn write(&self, out: &Path) -> Result<()> {
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let run = RunDir::new(out, &self.machine)
+            .with_context(|| format!("making a run directory under {}", out.display()))?;
         let md = self.markdown();
-        std::fs::write(out.join("soak.md"), &md).context("writing soak.md")?;
-        std::fs::write(
-            out.join("soak.json"),
-            serde_json::to_string_pretty(&self.json())?,
-        )
-        .context("writing soak.json")?;
+        run.write("soak.md", &md).context("writing soak.md")?;
+        run.write("soak.json", serde_json::to_string_pretty(&self.json())?)
+            .context("writing soak.json")?;
         println!("{md}");
         Ok(())
     }
@@ -1284,7 +1191,7 @@ impl Report<'_> {
     fn json(&self) -> serde_json::Value {
         let s = self.soak;
         json!({
-            "machine": {"model_name": self.machine.0, "l2": self.machine.1,
+            "machine": {"model_name": self.machine.cpu, "l2": self.machine.l2, "isa": self.machine.isa,
                         "load_before": self.load_before, "load_after": self.load_after},
             "frames_requested": self.args.frames,
             "frames_published": self.published,
@@ -1312,12 +1219,11 @@ impl Report<'_> {
     fn markdown(&self) -> String {
         let s = self.soak;
         let mut md = format!(
-            "Soak on {} (L2 {}), load average {} before, {} after. {} frames published \
+            "Soak on {}, load average {} before, {} after. {} frames published \
              ({} requested) by {DETECTORS} `synthetic-detector` processes at {} frames/s each, \
              4 detections per frame, scored by `gmmdet serve` with {}; {SUBSCRIBERS} subscriber \
              processes, subscriber {} the stalled one. {:.1} s. Result: **{}**.\n\n",
-            self.machine.0,
-            self.machine.1,
+            self.machine.describe(),
             self.load_before,
             self.load_after,
             self.published,

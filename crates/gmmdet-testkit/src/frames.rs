@@ -1,15 +1,7 @@
-//! What the service benches (roundtrip, rate, ops, c_side_by_side) share: a pool of synthetic
-//! frames, their latency histograms and a `gmmdet serve` child. Each includes it with
-//! `mod common;` and uses part of it.
-#![allow(dead_code)]
-
-use std::io::BufRead;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
-
-use gmmdet_ipc::monotonic_ns;
+//! The benches' traffic: a pool of synthetic frames, and histograms of their latencies.
 
 use gmmdet_core::Frame;
+use gmmdet_ipc::monotonic_ns;
 use gmmdet_toolkit::synthetic::World;
 use hdrhistogram::Histogram;
 
@@ -65,31 +57,4 @@ pub fn hist() -> Histogram<u64> {
 /// The quantile `q` of a histogram of nanoseconds, in microseconds.
 pub fn us(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1000.0
-}
-
-/// A `gmmdet serve` child (this build's binary) once it is ready, and its `ready:` line.
-pub fn start_serve(model: &Path, service: &str, extra: &[&str]) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args(["serve", "--model", model.to_str().expect("utf-8")])
-        .args(["--service", service])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting gmmdet serve");
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.as_mut().expect("piped"))
-        .read_line(&mut line)
-        .expect("ready line");
-    assert!(line.starts_with("ready"), "{line}");
-    (child, line)
-}
-
-/// SIGTERM, as a supervisor stops it, and the wait for its exit.
-pub fn stop(mut child: Child) {
-    let _ = rustix::process::kill_process(
-        rustix::process::Pid::from_child(&child),
-        rustix::process::Signal::TERM,
-    );
-    let _ = child.wait();
 }
