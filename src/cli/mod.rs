@@ -13,6 +13,7 @@ mod control;
 mod dataset;
 mod demo;
 mod detector;
+mod domain;
 mod eval;
 mod fit;
 mod inspect;
@@ -61,6 +62,9 @@ enum Command {
     Eval(eval::Args),
     /// Score logit batches arriving over iceoryx2 shared memory; publish verdicts.
     Serve(serve::Args),
+    /// Where this user's gmmdet processes meet (iceoryx2 root path and prefix); with
+    /// --iceoryx2-config, the file a plain iceoryx2 client loads to meet them.
+    Domain(domain::Args),
     /// Whether a scorer serves a service: pid, model, uptime, totals, latency (exit 3: none).
     Status(control::StatusArgs),
     /// Switch a running scorer to a new model (or re-read its own) between two batches.
@@ -87,6 +91,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Domain(a) => domain::run(a),
         Command::Status(a) => control::status(a),
         Command::Reload(a) => control::reload(a),
         Command::Monitor(a) => monitor::run(a),

@@ -186,13 +186,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let metrics_line = metrics.as_ref().map_or(String::new(), |m| {
         format!(", metrics on http://{}/metrics", m.addr())
     });
-    // Tests and scripts wait for this line.
+    // Tests and scripts wait for this line (docs/service.md gives its form).
+    let threshold = model.threshold().map_or_else(
+        || "none: every valid detection accepted".into(),
+        |t| t.to_string(),
+    );
     say(&format!(
-        "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {:?}){metrics_line}",
+        "ready: {s}/logits -> {s}/verdicts, model {} (D = {}, {} classes, threshold {threshold}){metrics_line}",
         shown.display(),
         model.dim(),
         model.num_classes(),
-        model.threshold(),
         s = a.service
     ));
     let totals = server.run()?;

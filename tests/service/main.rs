@@ -7,6 +7,7 @@ mod common;
 mod control;
 mod deploy;
 mod detector_progress;
+mod domain;
 mod examples;
 mod harvest;
 mod ipc_schema;

@@ -770,3 +770,22 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
     signal(&standby, Signal::TERM);
     assert!(standby.wait().unwrap().success());
 }
+
+/// The `ready:` line a supervisor reads says the threshold as a number, or that there is none
+/// (not Rust's `Some(..)`).
+#[test]
+fn the_ready_line_says_the_threshold_plainly() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = gmmdet_core::random_model(6, 3, 5);
+    let none = dir.path().join("none.safetensors");
+    m.save(&none).unwrap();
+    m.set_threshold(Some(-7.25)).unwrap();
+    let set = dir.path().join("set.safetensors");
+    m.save(&set).unwrap();
+    for (path, want) in [(&none, "threshold none"), (&set, "threshold -7.25)")] {
+        let serve = ServeProcess::start(path, &unique_service("ready-threshold"), &[]);
+        let line = serve.ready.line().to_string();
+        assert!(line.contains(want) && !line.contains("Some("), "{line}");
+        serve.stop();
+    }
+}

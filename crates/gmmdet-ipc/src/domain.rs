@@ -84,6 +84,24 @@ impl Domain {
         self.node_counter.as_deref()
     }
 
+    /// Whether this is gmmdet's private domain (else iceoryx2's own configuration).
+    pub fn is_private(&self) -> bool {
+        self.node_counter.is_some()
+    }
+
+    /// The file holding a private domain's token (the prefix's secret part).
+    pub fn token_file(&self) -> Option<PathBuf> {
+        self.is_private()
+            .then(|| self.root().with_file_name(DOMAIN_FILE))
+    }
+
+    /// The domain as an iceoryx2 configuration file, in iceoryx2's own TOML format: a plain
+    /// iceoryx2 client (its Rust, C, C++ or Python bindings) that loads it joins the domain.
+    pub fn iceoryx2_toml(&self) -> Result<String, IpcError> {
+        toml::to_string(&self.config)
+            .map_err(|e| IpcError::Domain(format!("writing its iceoryx2 configuration: {e}")))
+    }
+
     fn resolve() -> Result<Domain, String> {
         match std::env::var(DOMAIN_VAR).as_deref() {
             Ok("iceoryx2") => Ok(Domain {
@@ -559,6 +577,22 @@ fn read_token(file: &Path) -> Result<Option<String>, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_iceoryx2_configuration_file_reads_back_as_the_same_configuration() {
+        let mut config = Config::global_config().clone();
+        let root = iceoryx2::prelude::Path::new(b"/run/user/1000/gmmdet/iceoryx2/").unwrap();
+        config.global.set_root_path(&root);
+        config.global.prefix = iceoryx2::prelude::FileName::new(b"iox2_0123456789abcdef_").unwrap();
+        let domain = Domain {
+            config: config.clone(),
+            node_counter: Some(node_counter_path("iox2_0123456789abcdef_")),
+        };
+        let text = domain.iceoryx2_toml().unwrap();
+        assert!(text.contains("iox2_0123456789abcdef_"), "{text}");
+        let back: Config = toml::from_str(&text).unwrap();
+        assert_eq!(back, config);
+    }
 
     #[test]
     fn a_directory_someone_else_could_enter_is_refused() {
