@@ -32,6 +32,7 @@ import errno
 import fcntl
 import hashlib
 import importlib.metadata
+import json
 import math
 import numbers
 import operator
@@ -60,9 +61,12 @@ __all__ = [
     "DomainError",
     "Head",
     "Qos",
+    "ServedModel",
     "VerdictBatch",
     "VerdictSubscriber",
     "configure_logging",
+    "served_model",
+    "status",
 ]
 
 
@@ -831,3 +835,118 @@ def _run_signal_handlers() -> None:
     """Runs the Python handlers of the signals that arrived (in the main thread; elsewhere
     nothing): their exceptions, KeyboardInterrupt among them, come out of here."""
     ctypes.pythonapi.PyErr_CheckSignals()
+
+
+# ---- The control service: asking the scorer ------------------------------------------------
+
+# The control service's QoS (crates/gmmdet-ipc/src/qos.rs): clients and servers at once, and the
+# requests and responses each client may have in flight.
+CONTROL_CLIENTS, CONTROL_SERVERS, CONTROL_IN_FLIGHT = 16, 2, 2
+MAX_CONTROL_REQUEST = 64 << 10
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    """What a scorer serves: what a publisher's frames must match, without the model file."""
+
+    logit_dim: int
+    head: Head
+    num_classes: int
+    threshold: float | None  # theta_OSE, None when the model carries none
+    model_id: int  # FNV-1a 64 of the model file, as in verdict headers
+
+
+def _control_client(service: str, qos: Qos, deadline: float) -> Any | None:
+    """A client of NAME/control once a scorer has made it and a client slot is free; None if not
+    before `deadline` (time.monotonic())."""
+    node = _node()
+    name = iox2.ServiceName.new(f"{service}/control")
+    while True:
+        try:
+            rr = (
+                node.service_builder(name)
+                .request_response(iox2.Slice[ctypes.c_uint8], iox2.Slice[ctypes.c_uint8])
+                .max_clients(CONTROL_CLIENTS)
+                .max_servers(CONTROL_SERVERS)
+                .max_active_requests_per_client(CONTROL_IN_FLIGHT)
+                .max_response_buffer_size(CONTROL_IN_FLIGHT)
+                .max_nodes(qos.max_nodes)
+                .open()
+            )
+            return rr.client_builder().initial_max_slice_len(4096).create()
+        except (iox2.RequestResponseOpenError, iox2.ClientCreateError) as e:
+            # No scorer has made the service yet, or every client slot is taken: wait for one.
+            if time.monotonic() >= deadline:
+                if isinstance(e, iox2.RequestResponseOpenError) and e.args != ("DoesNotExist",):
+                    raise
+                return None
+            time.sleep(0.02)
+
+
+def _ask(service: str, request: bytes, timeout: float, qos: Qos | None) -> bytes | None:
+    """The scorer's reply to `request`, or None when none answered within `timeout` seconds. A
+    request that reached no scorer is sent again; one that reached a scorer is not (as the Rust
+    client: a reload happens once)."""
+    if len(request) > MAX_CONTROL_REQUEST:
+        raise ValueError(f"a control request of {len(request)} bytes: a scorer answers at most {MAX_CONTROL_REQUEST}")
+    if not timeout >= 0:
+        raise ValueError(f"timeout must be a number of seconds >= 0, got {timeout!r}")
+    deadline = time.monotonic() + timeout
+    client = _control_client(service, Qos() if qos is None else qos, deadline)
+    if client is None:
+        return None
+    while time.monotonic() < deadline:
+        loan = client.loan_slice_uninit(len(request))
+        ctypes.memmove(loan.payload_ptr, request, len(request))
+        pending = loan.assume_init().send()
+        heard = pending.number_of_server_connections > 0
+        try:
+            while time.monotonic() < deadline:
+                reply = pending.receive()
+                if reply is not None:
+                    # A slice of u8: its len() (bytes, iceoryx2 issue #1533) is its length.
+                    data = ctypes.string_at(reply.payload_ptr, reply.payload().len())
+                    reply.delete()
+                    return data
+                if not heard or not pending.is_connected:
+                    break  # no scorer got it, or it went away: send again, to whichever comes
+                time.sleep(0.001)
+        finally:
+            pending.delete()
+        time.sleep(0.02)
+    return None
+
+
+def status(service: str = "gmmdet", timeout: float = 1.0, qos: Qos | None = None) -> dict[str, Any] | None:
+    """The scorer's status reply (docs/schema.md, "The control service"), as `gmmdet status
+    --json` prints it; None when no scorer answered within `timeout` seconds. It makes an
+    iceoryx2 client for the question (milliseconds): not for every frame."""
+    reply = _ask(service, b'{"op":"status"}', timeout, qos)
+    if reply is None:
+        return None
+    try:
+        answer = json.loads(reply)
+    except ValueError as e:
+        raise RuntimeError(f"the scorer of {service} replied with something not JSON ({e}): {reply[:200]!r}") from None
+    if not isinstance(answer, dict):
+        raise RuntimeError(f"the scorer of {service} replied with {answer!r}, not a status")
+    return answer
+
+
+def served_model(service: str = "gmmdet", timeout: float = 1.0, qos: Qos | None = None) -> ServedModel | None:
+    """What the scorer of `service` serves (D, head, classes, threshold, model id), so a
+    publisher learns its `logit_dim` and `head` without the model file; None when no scorer
+    answered within `timeout` seconds. A scorer too old to say raises RuntimeError."""
+    s = status(service, timeout, qos)
+    if s is None:
+        return None
+    m = s.get("model")
+    if not isinstance(m, dict):
+        raise RuntimeError(f"the scorer of {service} (version {s.get('version')}) does not say what it serves")
+    return ServedModel(
+        logit_dim=int(m["logit_dim"]),
+        head=Head.parse(int(m["head"])),
+        num_classes=int(m["num_classes"]),
+        threshold=None if m["threshold"] is None else float(m["threshold"]),
+        model_id=int(s["model_id"], 16),
+    )

@@ -213,3 +213,44 @@ def test_slice_len_counts_bytes_on_loaned_and_received_slices():
         assert received is not None
         assert received.payload().len() == 4 * words
         del received
+
+
+def fnv1a64(data: bytes) -> int:
+    """docs/schema.md's model id: FNV-1a 64 of the model file's bytes."""
+    h = 0xCBF29CE484222325
+    for b in data:
+        h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
+def test_a_publisher_learns_what_the_scorer_serves_without_the_model_file(served):
+    m = gmmdet.ipc.served_model(served.service, timeout=10)
+    meta = served.model["meta"]
+    assert (m.logit_dim, m.head, m.num_classes, m.threshold) == (
+        meta["dim"],
+        meta["head"],
+        meta["num_classes"],
+        meta["threshold"],
+    )
+    assert m.model_id == fnv1a64(served.model_path.read_bytes())
+    s = gmmdet.ipc.status(served.service, timeout=10)
+    assert s["up"] and s["model_id"] == f"{m.model_id:016x}" and s["model"]["logit_dim"] == m.logit_dim
+    # A publisher made from the answer alone gets verdicts.
+    det = DetectorPublisher(served.service, detector_id=3, logit_dim=m.logit_dim, head=m.head)
+    sub = VerdictSubscriber(served.service)
+    assert connected(det, sub)
+    det.publish(0, [[0, 0, 1, 1]], [0.9], [0], np.zeros((1, m.logit_dim)))
+    b = next_batch(sub)
+    assert b.header.frame_id == 0 and b.header.batch_flags & ~schema.BATCH_NO_THRESHOLD == 0
+    b.release()
+
+
+def test_asking_with_no_scorer_is_none_after_the_timeout():
+    t0 = time.monotonic()
+    assert gmmdet.ipc.served_model(unique_service("nobody"), timeout=0.3) is None
+    assert 0.3 <= time.monotonic() - t0 < 5
+    assert gmmdet.ipc.status(unique_service("nobody"), timeout=0) is None
+    with pytest.raises(ValueError, match="timeout"):
+        gmmdet.ipc.status("x", timeout=-1)
+    with pytest.raises(ValueError, match="timeout"):
+        gmmdet.ipc.status("x", timeout=float("nan"))

@@ -116,8 +116,20 @@ fn readable(s: &Status) -> String {
         .iter()
         .map(|(k, v)| format!("{k} {v:.1} us"))
         .collect();
+    let shape = s.model.map_or(String::new(), |m| {
+        let head = if m.head == gmmdet_ipc::schema::HEAD_SOFTMAX {
+            "softmax"
+        } else {
+            "sigmoid"
+        };
+        let threshold = m.threshold.map_or("none".into(), |t| t.to_string());
+        format!(
+            ", D = {}, {head}, {} classes, threshold {threshold}",
+            m.logit_dim, m.num_classes
+        )
+    });
     format!(
-        "up: {} served by pid {} for {:.0} s ({} wait{})\nmodel: {} (model {})\nconnected: {} detectors, {} subscribers\ntotals: {}\nscoring latency: {}",
+        "up: {} served by pid {} for {:.0} s ({} wait{})\nmodel: {} (model {}{shape})\nconnected: {} detectors, {} subscribers\ntotals: {}\nscoring latency: {}",
         s.service,
         s.pid,
         s.uptime_s,

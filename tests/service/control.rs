@@ -645,3 +645,55 @@ fn status_waits_for_a_free_client_slot() {
     assert_eq!(json_line(&o)["up"], true);
     serve.stop();
 }
+
+/// A publisher learns what the scorer serves (D, head, classes, threshold) without the model
+/// file, and a reload's new threshold shows at once.
+#[test]
+fn a_client_asks_what_the_scorer_serves() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = save(&random_model(CLASSES, 3, 1), dir.path(), "a.safetensors");
+    let mut m = random_model(CLASSES, 3, 2);
+    m.set_threshold(Some(-5.5)).unwrap();
+    let b = save(&m, dir.path(), "b.safetensors");
+    let service = unique_service("served-model");
+    let serve = ServeProcess::start(&a, &service, &[]);
+    let ask = || {
+        gmmdet_ipc::control::served_model(&service, &Qos::default(), Duration::from_secs(5))
+            .unwrap()
+            .expect("an answer")
+    };
+    let served = ask();
+    assert_eq!(
+        (
+            served.logit_dim,
+            served.head,
+            served.num_classes,
+            served.threshold
+        ),
+        (7, gmmdet_ipc::schema::HEAD_SOFTMAX, CLASSES as u32, None)
+    );
+    let r =
+        gmmdet_ipc::control::reload(&service, &Qos::default(), Some(&b), Duration::from_secs(10))
+            .unwrap()
+            .unwrap();
+    assert!(r.ok, "{r:?}");
+    assert_eq!(ask().threshold, Some(-5.5));
+    let o = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+        .args(["status", "--service", &service])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("D = 7, softmax, 6 classes, threshold -5.5"),
+        "{text}"
+    );
+    serve.stop();
+    // No scorer: no answer, after the timeout.
+    let none = gmmdet_ipc::control::served_model(
+        &unique_service("served-none"),
+        &Qos::default(),
+        Duration::from_millis(200),
+    )
+    .unwrap();
+    assert_eq!(none, None);
+}

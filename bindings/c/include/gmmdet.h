@@ -48,7 +48,7 @@ extern "C" {
 #endif
 
 #define GMMDET_ABI_VERSION_MAJOR 1u
-#define GMMDET_ABI_VERSION_MINOR 0u
+#define GMMDET_ABI_VERSION_MINOR 1u
 #define GMMDET_ABI_VERSION ((GMMDET_ABI_VERSION_MAJOR << 16) | GMMDET_ABI_VERSION_MINOR)
 /* True when a library reporting `lib` serves a program built against this header. (The minor
  * is compared as `minor + 1 > MINOR`, not `minor >= MINOR`: with MINOR 0 the latter is always
@@ -253,6 +253,16 @@ gmmdet_status gmmdet_scorer_score(gmmdet_scorer *scorer, const float *logits,
                                   size_t records_len, float *per_class, size_t per_class_len);
 
 gmmdet_status gmmdet_scorer_close(gmmdet_scorer **scorer);
+
+/* ---- Asking the scorer (ABI 1.1) ------------------------------------------------------ */
+
+/* What the scorer of `service` serves (D, head, classes, threshold, model id), so a publisher
+ * learns it without the model file: GMMDET_OK with *out filled, GMMDET_TIMEOUT when no scorer
+ * answered within `timeout_ns` (*out untouched), GMMDET_ERR_TRANSPORT when one answered without
+ * saying (an older scorer). `qos` may be NULL for the defaults. It makes an iceoryx2 node for the
+ * question (milliseconds): ask once at start, not per frame. Any thread. */
+gmmdet_status gmmdet_served_model(const char *service, const gmmdet_qos *qos,
+                                  uint64_t timeout_ns, gmmdet_model_info *out);
 
 #ifdef __cplusplus
 }

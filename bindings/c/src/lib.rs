@@ -29,6 +29,7 @@
 #![warn(clippy::undocumented_unsafe_blocks)]
 
 mod args;
+pub mod control;
 mod handle;
 pub mod publisher;
 pub mod qos;

@@ -108,7 +108,7 @@ fn scorer(path: &CStr) -> *mut gmmdet_scorer {
 
 #[test]
 fn versions_names_and_defaults() {
-    assert_eq!(gmmdet_abi_version(), 1 << 16);
+    assert_eq!(gmmdet_abi_version(), (1 << 16) | 1);
     assert_eq!(gmmdet_schema_version(), gmmdet_ipc::schema::SCHEMA_VERSION);
     // SAFETY: static strings.
     unsafe {

@@ -972,6 +972,27 @@ static void check_ports_with_scorer(const char *service) {
     EXPECT_OK(gmmdet_subscriber_close(&other));
 }
 
+/* What the scorer serves, asked over the control service, is what the model file says. */
+static void check_served_model(const char *model, const char *service, const char *idle) {
+    gmmdet_scorer *s = NULL;
+    gmmdet_model_info served, file;
+    memset(&served, 0xab, sizeof served);
+    EXPECT(gmmdet_served_model(NULL, NULL, SECOND, &served), GMMDET_ERR_NULL, "service");
+    EXPECT(gmmdet_served_model(service, NULL, SECOND, NULL), GMMDET_ERR_NULL, "out");
+    EXPECT(gmmdet_served_model("", NULL, SECOND, &served), GMMDET_ERR_ARGUMENT, "service");
+    /* No scorer on the idle service: a timeout, *out untouched. */
+    EXPECT(gmmdet_served_model(idle, NULL, SECOND / 5, &served), GMMDET_TIMEOUT, "");
+    CHECK(served.logit_dim == 0xabababab);
+    EXPECT_OK(gmmdet_served_model(service, NULL, 10 * SECOND, &served));
+    EXPECT_OK(gmmdet_scorer_open(model, &s));
+    EXPECT_OK(gmmdet_scorer_info(s, &file));
+    CHECK(served.logit_dim == file.logit_dim && served.head == file.head);
+    CHECK(served.num_classes == file.num_classes && served.model_id == file.model_id);
+    CHECK(served.has_threshold == file.has_threshold && served.threshold == file.threshold);
+    CHECK(served.reserved == 0);
+    EXPECT_OK(gmmdet_scorer_close(&s));
+}
+
 static int run_checks(const char *model, const char *service, const char *version) {
     char idle[256];
     snprintf(idle, sizeof idle, "%s-idle", service);
@@ -980,6 +1001,7 @@ static int run_checks(const char *model, const char *service, const char *versio
     check_signals(idle);
     check_ports_on_idle_service(idle);
     check_ports_with_scorer(service);
+    check_served_model(model, service, idle);
     check_wrong_kinds(idle, model);
     check_scorer(model);
     printf("contract: %d checks, %d failed\n", checks, failures);

@@ -608,6 +608,27 @@ private:
     ModelInfo info_{};
 };
 
+// ---- Asking the scorer ----------------------------------------------------------------------
+
+/// What the scorer of `service` serves (D, head, classes, threshold, model id), so a publisher
+/// learns it without the model file; std::nullopt when no scorer answered within `timeout`.
+/// It makes an iceoryx2 node for the question (milliseconds): ask once at start.
+template <class Rep, class Period>
+std::optional<ModelInfo> served_model(const std::string &service,
+                                      std::chrono::duration<Rep, Period> timeout,
+                                      const std::optional<Qos> &qos = std::nullopt) {
+    detail::require_compatible_library();
+    ModelInfo info{};
+    const gmmdet_status s =
+        detail::check(gmmdet_served_model(service.c_str(), qos ? &qos->raw : nullptr,
+                                          detail::to_ns(timeout, "served_model"), &info),
+                      "gmmdet_served_model");
+    if (s != GMMDET_OK) {
+        return std::nullopt;
+    }
+    return info;
+}
+
 } // namespace gmmdet
 
 #endif // GMMDET_HPP

@@ -121,6 +121,11 @@ void publisher_checks(const std::string &service) {
     gmmdet::Publisher p(service, 1, 7, gmmdet::Head::softmax, gmmdet::Qos::defaults());
     expect(!p.wait_for_scorer(20ms) && p.scorers() == 0, "nobody serves " + service);
     expect_error(GMMDET_ERR_ARGUMENT, "wait_for_scorer", [&] { p.wait_for_scorer(-1ns); });
+    expect(!gmmdet::served_model(service, 50ms), "no scorer says what it serves on " + service);
+    expect_error(GMMDET_ERR_ARGUMENT, "served_model",
+                 [&] { (void)gmmdet::served_model(service, -1ns); });
+    expect_error(GMMDET_ERR_ARGUMENT, "gmmdet_served_model",
+                 [&] { (void)gmmdet::served_model("", 1ms); });
     loan_checks(p, 7);
     std::vector<gmmdet::DetectionMeta> metas(2);
     std::vector<float> logits(2 * 7);

@@ -48,6 +48,33 @@ pub struct Status {
     /// Receive-to-publish time: p50, p99, p999 and max, microseconds, over the whole run.
     pub latency_us: BTreeMap<String, f64>,
     pub version: String,
+    /// What it serves; `None` from a scorer older than this field.
+    #[serde(default)]
+    pub model: Option<ServedModel>,
+}
+
+/// What a scorer serves: what a publisher's frames must match, without the model file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ServedModel {
+    /// D, the logits per detection.
+    pub logit_dim: u32,
+    /// The head's wire code (docs/schema.md: 0 softmax, 1 sigmoid).
+    pub head: u32,
+    /// C, the length of the per-class vectors.
+    pub num_classes: u32,
+    /// theta_OSE, when the model carries one.
+    pub threshold: Option<f64>,
+}
+
+impl ServedModel {
+    pub fn of(model: &gmmdet_core::Model) -> ServedModel {
+        ServedModel {
+            logit_dim: model.dim() as u32,
+            head: crate::schema::head_code(model.meta().head),
+            num_classes: model.num_classes() as u32,
+            threshold: model.threshold(),
+        }
+    }
 }
 
 /// The scorer's answer to a reload request.
@@ -193,6 +220,16 @@ pub fn status(service: &str, qos: &Qos, timeout: Duration) -> Result<Option<Stat
     ask(service, qos, &Request::Status, timeout)?
         .map(|b| parse(&b))
         .transpose()
+}
+
+/// Asks what the scorer serves; `None` when none answered within `timeout` (or it is older
+/// than [`Status::model`]).
+pub fn served_model(
+    service: &str,
+    qos: &Qos,
+    timeout: Duration,
+) -> Result<Option<ServedModel>, IpcError> {
+    Ok(status(service, qos, timeout)?.and_then(|s| s.model))
 }
 
 /// Asks the scorer to reload (`model`, or the file it serves); `None` when none answered.

@@ -18,7 +18,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use gmmdet_ipc::control::{
-    model_id_hex, ReloadReply, Request, Status, INITIAL_SLICE, MAX_REPLY, MAX_REQUEST,
+    model_id_hex, ReloadReply, Request, ServedModel, Status, INITIAL_SLICE, MAX_REPLY, MAX_REQUEST,
 };
 use gmmdet_ipc::qos::{ControlService, LogitService, VerdictService};
 use gmmdet_ipc::signals::Signals;
@@ -49,6 +49,7 @@ pub(crate) struct ControlContext {
     pub recipe: ModelRecipe,
     pub model_path: PathBuf,
     pub model_id: u64,
+    pub served: ServedModel,
     /// `event` or `spin`.
     pub wait: &'static str,
     pub per_class: bool,
@@ -239,6 +240,7 @@ impl Controller {
                 .map(|(k, v)| (k.to_string(), *v))
                 .collect(),
             version: env!("CARGO_PKG_VERSION").into(),
+            model: Some(self.ctx.served),
         }
     }
 
@@ -336,9 +338,11 @@ impl Controller {
     ) -> ReloadReply {
         let previous = self.ctx.model_id;
         let mut offered = previous;
+        let mut served = self.ctx.served;
         let switched = match loaded {
             Ok(m) => {
                 offered = m.model_id;
+                served = m.served;
                 self.ctx
                     .swap
                     .switch(Box::new(m), SWITCH_TIMEOUT)
@@ -351,6 +355,7 @@ impl Controller {
             Ok((id, s)) => {
                 drop(s.retired); // freed here, not on the hot loop
                 self.serving(path.clone(), id);
+                self.ctx.served = served;
                 tracing::info!(
                     "reloaded ({why}): {} (model {}), from verdict batch {} on; was model {}",
                     path.display(),

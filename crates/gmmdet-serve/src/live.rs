@@ -6,6 +6,7 @@
 //! relaxed atomic stores: no lock, no syscall, no allocation. A reader sees each value exactly as
 //! it was after some batch; two values read one after the other may straddle a batch.
 
+use gmmdet_ipc::control::ServedModel;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError, TrySendError};
@@ -343,6 +344,8 @@ pub struct LoadedModel {
     pub batches: BatchScorer,
     pub model_id: u64,
     pub path: PathBuf,
+    /// What status says it serves.
+    pub served: ServedModel,
 }
 
 /// How the serving model was packed, so that a reloaded one is packed alike and checked
@@ -427,6 +430,7 @@ impl ModelRecipe {
             batches,
             model_id,
             path: path.into(),
+            served: ServedModel::of(model),
         })
     }
 

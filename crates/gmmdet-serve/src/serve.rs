@@ -234,6 +234,7 @@ impl Server {
             recipe,
             model_path: opts.model_path.clone(),
             model_id,
+            served: loaded.served,
             wait: opts.wait.name(),
             per_class: opts.per_class,
             live: Arc::clone(&live),
