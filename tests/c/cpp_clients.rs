@@ -1072,3 +1072,49 @@ fn the_examples_and_install_c_refuse_bad_arguments_by_name() {
     ];
     refusals(&repo().join("scripts/install-c"), &install_c);
 }
+
+/// A program built against a newer header than the library it runs with is refused by the C++
+/// wrapper with GMMDET_ERR_VERSION, naming both ABIs, before any call.
+#[test]
+fn a_library_older_than_the_header_is_a_version_error() {
+    let dir = scratch("older-library");
+    let (major, minor) = abi_version();
+    let include = dir.join("include/gmmdet");
+    std::fs::create_dir_all(&include).unwrap();
+    for name in ["gmmdet.h", "gmmdet_ipc.h", "gmmdet.hpp"] {
+        let text = std::fs::read_to_string(prefix().join("include/gmmdet").join(name)).unwrap();
+        let text = text.replace(
+            &format!("#define GMMDET_ABI_VERSION_MINOR {minor}u"),
+            &format!("#define GMMDET_ABI_VERSION_MINOR {}u", minor + 1),
+        );
+        std::fs::write(include.join(name), text).unwrap();
+    }
+    let source = dir.join("newer.cpp");
+    std::fs::write(
+        &source,
+        "#include <gmmdet/gmmdet.hpp>\n#include <cstdio>\nint main() {\n\
+         try { gmmdet::Publisher p(\"older-library\", 1, 7, gmmdet::Head::softmax); return 3; }\n\
+         catch (const gmmdet::Error &e) { std::printf(\"%s: %s\\n\", e.status_name(), e.what());\n\
+         return e.status() == GMMDET_ERR_VERSION ? 0 : 1; }\n}\n",
+    )
+    .unwrap();
+    let exe = dir.join("newer");
+    let libs = pkg_config(&["--libs"]);
+    run_ok(
+        Command::new("g++")
+            .args(["-std=c++17", "-Wall", "-Wextra", "-Werror"])
+            .arg(format!("-I{}", dir.join("include").display()))
+            .arg(&source)
+            .args(libs)
+            .arg(format!("-Wl,-rpath,{}", prefix().join("lib").display()))
+            .arg("-o")
+            .arg(&exe),
+    );
+    let out = run_ok(&mut Command::new(&exe));
+    assert!(
+        out.contains("GMMDET_ERR_VERSION")
+            && out.contains(&format!("has ABI {major}.{minor}"))
+            && out.contains(&format!("needs {major}.x with x >= {}", minor + 1)),
+        "{out}"
+    );
+}

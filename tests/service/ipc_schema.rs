@@ -247,7 +247,7 @@ int main(void) {
     F(gmmdet_model_info, threshold, 0); F(gmmdet_model_info, reserved, 0); F(gmmdet_model_info, model_id, 1);
     S(GMMDET_OK); S(GMMDET_TIMEOUT); S(GMMDET_INTERRUPTED); S(GMMDET_ERR_NULL); S(GMMDET_ERR_ARGUMENT);
     S(GMMDET_ERR_SIZE); S(GMMDET_ERR_HANDLE); S(GMMDET_ERR_THREAD); S(GMMDET_ERR_LIMIT);
-    S(GMMDET_ERR_TRANSPORT); S(GMMDET_ERR_MODEL); S(GMMDET_ERR_PANIC);
+    S(GMMDET_ERR_TRANSPORT); S(GMMDET_ERR_MODEL); S(GMMDET_ERR_PANIC); S(GMMDET_ERR_VERSION);
     printf("status_type %zu\n", sizeof(gmmdet_status));
     printf("abi %u %u %u\n", GMMDET_ABI_VERSION_MAJOR, GMMDET_ABI_VERSION_MINOR, GMMDET_ABI_VERSION);
     printf("max_detections %u\n", GMMDET_MAX_DETECTIONS);

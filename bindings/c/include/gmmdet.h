@@ -87,6 +87,9 @@ typedef int32_t gmmdet_status;
 #define GMMDET_ERR_MODEL (-8)
 /* A bug in gmmdet, caught at the boundary; the handle should be closed. */
 #define GMMDET_ERR_PANIC (-9)
+/* The library's ABI does not serve this header (ABI 1.1): what the C++ wrapper raises when
+ * GMMDET_ABI_COMPATIBLE(gmmdet_abi_version()) is false; a C program checks that macro itself. */
+#define GMMDET_ERR_VERSION (-10)
 
 /* "GMMDET_OK", "GMMDET_ERR_NULL", ...; "unknown status" for other values. Static storage. */
 const char *gmmdet_status_name(gmmdet_status status);

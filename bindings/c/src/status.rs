@@ -26,9 +26,12 @@ pub const GMMDET_ERR_LIMIT: gmmdet_status = -6;
 pub const GMMDET_ERR_TRANSPORT: gmmdet_status = -7;
 pub const GMMDET_ERR_MODEL: gmmdet_status = -8;
 pub const GMMDET_ERR_PANIC: gmmdet_status = -9;
+/// Raised by the C++ wrapper for a library whose ABI does not serve its header; the library
+/// itself never returns it (it cannot know the caller's header).
+pub const GMMDET_ERR_VERSION: gmmdet_status = -10;
 
 /// Every status and its name, as gmmdet.h defines them.
-pub const STATUSES: [(gmmdet_status, &CStr); 12] = [
+pub const STATUSES: [(gmmdet_status, &CStr); 13] = [
     (GMMDET_OK, c"GMMDET_OK"),
     (GMMDET_TIMEOUT, c"GMMDET_TIMEOUT"),
     (GMMDET_INTERRUPTED, c"GMMDET_INTERRUPTED"),
@@ -41,6 +44,7 @@ pub const STATUSES: [(gmmdet_status, &CStr); 12] = [
     (GMMDET_ERR_TRANSPORT, c"GMMDET_ERR_TRANSPORT"),
     (GMMDET_ERR_MODEL, c"GMMDET_ERR_MODEL"),
     (GMMDET_ERR_PANIC, c"GMMDET_ERR_PANIC"),
+    (GMMDET_ERR_VERSION, c"GMMDET_ERR_VERSION"),
 ];
 
 /// Why a call failed; each kind is one status code. The message names the argument or the

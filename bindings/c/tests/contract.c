@@ -127,8 +127,9 @@ static void check_status_names(void) {
         {GMMDET_ERR_TRANSPORT, "GMMDET_ERR_TRANSPORT"},
         {GMMDET_ERR_MODEL, "GMMDET_ERR_MODEL"},
         {GMMDET_ERR_PANIC, "GMMDET_ERR_PANIC"},
+        {GMMDET_ERR_VERSION, "GMMDET_ERR_VERSION"},
         {3, "unknown status"},
-        {-10, "unknown status"},
+        {-11, "unknown status"},
         {INT32_MIN, "unknown status"},
         {INT32_MAX, "unknown status"},
     };

@@ -122,7 +122,7 @@ inline std::uint32_t to_count(std::size_t n, const char *what) {
 inline void require_compatible_library() {
     const std::uint32_t lib = gmmdet_abi_version();
     if (!GMMDET_ABI_COMPATIBLE(lib)) {
-        fail(GMMDET_ERR_ARGUMENT,
+        fail(GMMDET_ERR_VERSION,
              "libgmmdet_c has ABI " + std::to_string(lib >> 16) + "." +
                  std::to_string(lib & 0xffffu) + ", this header needs " +
                  std::to_string(GMMDET_ABI_VERSION_MAJOR) + ".x with x >= " +
