@@ -8,6 +8,7 @@ mod control;
 mod deploy;
 mod detector_progress;
 mod domain;
+mod event_loop;
 mod examples;
 mod harvest;
 mod ipc_schema;

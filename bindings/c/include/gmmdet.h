@@ -221,6 +221,18 @@ gmmdet_status gmmdet_subscriber_counters(const gmmdet_subscriber *subscriber,
 /* Scorers publishing to NAME/verdicts now. */
 gmmdet_status gmmdet_subscriber_scorers(const gmmdet_subscriber *subscriber, uint32_t *out);
 
+/* For an event loop (ABI 1.1): a file descriptor for poll/epoll/select (or a ROS executor's
+ * wait set) that is readable while wake-ups are pending. When it is readable, call
+ * gmmdet_subscriber_clear_wakeups, then gmmdet_subscriber_wait with a zero timeout until it
+ * returns GMMDET_TIMEOUT: clearing first means a batch arriving meanwhile makes the descriptor
+ * readable again, so none is left unseen (a level-triggered loop does not spin). Several
+ * subscribers are waited on together by polling their descriptors. The descriptor belongs to
+ * the subscriber: never close it, nor use it after gmmdet_subscriber_close. Any thread may poll
+ * it; the calls on the subscriber stay on the thread that opened it (GMMDET_ERR_THREAD). */
+gmmdet_status gmmdet_subscriber_fd(const gmmdet_subscriber *subscriber, int *out);
+
+gmmdet_status gmmdet_subscriber_clear_wakeups(const gmmdet_subscriber *subscriber);
+
 gmmdet_status gmmdet_subscriber_close(gmmdet_subscriber **subscriber);
 
 /* ---- In-process scorer ---------------------------------------------------------------- */

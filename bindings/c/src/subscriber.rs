@@ -252,6 +252,37 @@ pub unsafe extern "C" fn gmmdet_subscriber_scorers(
 }
 
 /// # Safety
+/// `subscriber` as [`gmmdet_subscriber_wait`]; `out` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn gmmdet_subscriber_fd(
+    subscriber: *const gmmdet_subscriber,
+    out: *mut std::ffi::c_int,
+) -> gmmdet_status {
+    guard("gmmdet_subscriber_fd", || {
+        // SAFETY: as this function's contract.
+        let st = unsafe { live(subscriber) }?;
+        // SAFETY: as this function's contract.
+        let out = unsafe { args::out(out, "out") }?;
+        *out = std::os::fd::AsRawFd::as_raw_fd(&std::os::fd::AsFd::as_fd(&st.port));
+        Ok(GMMDET_OK)
+    })
+}
+
+/// # Safety
+/// `subscriber` as [`gmmdet_subscriber_wait`].
+#[no_mangle]
+pub unsafe extern "C" fn gmmdet_subscriber_clear_wakeups(
+    subscriber: *const gmmdet_subscriber,
+) -> gmmdet_status {
+    guard("gmmdet_subscriber_clear_wakeups", || {
+        // SAFETY: as this function's contract.
+        let st = unsafe { live(subscriber) }?;
+        st.port.clear_wakeups()?;
+        Ok(GMMDET_OK)
+    })
+}
+
+/// # Safety
 /// `subscriber` is NULL or points to a pointer that is NULL or a handle from
 /// [`gmmdet_subscriber_open`].
 #[no_mangle]

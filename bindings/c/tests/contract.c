@@ -21,6 +21,7 @@
 #include <ctype.h>
 #include <errno.h>
 #include <inttypes.h>
+#include <poll.h>
 #include <pthread.h>
 #include <signal.h>
 #include <stdio.h>
@@ -418,6 +419,44 @@ static void check_view_tokens(gmmdet_publisher *p, gmmdet_subscriber *s, gmmdet_
     /* Closing releases views: one held here. */
     publish_frame(p, 103, 1);
     next_view(s, 103, 1, &a);
+}
+
+/* Whether `fd` is readable within `ms` milliseconds. */
+static int readable(int fd, int ms) {
+    struct pollfd pfd;
+    pfd.fd = fd;
+    pfd.events = POLLIN;
+    pfd.revents = 0;
+    return poll(&pfd, 1, ms) == 1 && (pfd.revents & POLLIN) != 0;
+}
+
+/* An event loop's use: the descriptor is readable exactly while a batch waits, and quiet once
+ * the wake-ups are cleared and the batches taken. */
+static void check_event_loop(const char *service) {
+    gmmdet_publisher *p = NULL;
+    gmmdet_subscriber *s = NULL;
+    gmmdet_verdict_view v;
+    int fd = -1;
+    EXPECT_OK(gmmdet_subscriber_open(service, NULL, &s));
+    EXPECT_OK(gmmdet_publisher_open(service, 9, DIM, GMMDET_HEAD_SOFTMAX, NULL, &p));
+    if (!p || !s)
+        return;
+    EXPECT_OK(gmmdet_publisher_wait_for_scorer(p, 10 * SECOND));
+    EXPECT(gmmdet_subscriber_fd(NULL, &fd), GMMDET_ERR_NULL, "subscriber");
+    EXPECT(gmmdet_subscriber_fd(s, NULL), GMMDET_ERR_NULL, "out");
+    EXPECT(gmmdet_subscriber_clear_wakeups(NULL), GMMDET_ERR_NULL, "subscriber");
+    EXPECT_OK(gmmdet_subscriber_fd(s, &fd));
+    CHECK(fd >= 0);
+    CHECK(!readable(fd, 50));
+    publish_frame(p, 0, 3);
+    CHECK(readable(fd, 10000));
+    EXPECT_OK(gmmdet_subscriber_clear_wakeups(s));
+    if (next_view(s, 0, 3, &v) == GMMDET_OK)
+        EXPECT_OK(gmmdet_subscriber_release(s, &v));
+    EXPECT(gmmdet_subscriber_wait(s, 0, &v), GMMDET_TIMEOUT, "");
+    CHECK(!readable(fd, 50));
+    EXPECT_OK(gmmdet_publisher_close(&p));
+    EXPECT_OK(gmmdet_subscriber_close(&s));
 }
 
 /* A subscriber asking for a deeper queue than the running scorer created: the QoS does not
@@ -1003,6 +1042,7 @@ static int run_checks(const char *model, const char *service, const char *versio
     check_ports_on_idle_service(idle);
     check_ports_with_scorer(service);
     check_served_model(model, service, idle);
+    check_event_loop(service);
     check_wrong_kinds(idle, model);
     check_scorer(model);
     printf("contract: %d checks, %d failed\n", checks, failures);

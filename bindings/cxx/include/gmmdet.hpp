@@ -534,6 +534,20 @@ public:
         return n;
     }
 
+    /// For an event loop: a descriptor readable while wake-ups are pending. When it is,
+    /// clear_wakeups(), then wait(0ns) until std::nullopt (gmmdet.h, gmmdet_subscriber_fd).
+    /// Owned by the subscriber: never close it.
+    int fd() const {
+        int fd = -1;
+        detail::check(gmmdet_subscriber_fd(handle_, &fd), "gmmdet_subscriber_fd");
+        return fd;
+    }
+
+    /// Takes the pending wake-ups: fd() is quiet until the next batch.
+    void clear_wakeups() const {
+        detail::check(gmmdet_subscriber_clear_wakeups(handle_), "gmmdet_subscriber_clear_wakeups");
+    }
+
     /// Closes now (the destructor does it otherwise); no Batch of it may be used afterwards.
     void close() { detail::check(gmmdet_subscriber_close(&handle_), "gmmdet_subscriber_close"); }
 

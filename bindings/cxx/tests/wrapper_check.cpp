@@ -203,6 +203,10 @@ void subscriber_checks(const std::string &service) {
     gmmdet::Subscriber t = std::move(s);
     expect_error(GMMDET_ERR_NULL, "gmmdet_subscriber_wait", [&] { (void)s.wait(0ns); });
     expect(!t.wait(0ns).has_value(), "a moved subscriber works");
+    expect(t.fd() >= 0, "a subscriber has a descriptor");
+    t.clear_wakeups();
+    expect_error(GMMDET_ERR_NULL, "gmmdet_subscriber_fd", [&] { (void)s.fd(); });
+    expect_error(GMMDET_ERR_NULL, "gmmdet_subscriber_clear_wakeups", [&] { s.clear_wakeups(); });
 }
 
 void span_checks() {

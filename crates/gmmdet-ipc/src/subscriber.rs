@@ -1,12 +1,14 @@
 //! The consumer side: receive verdict batches from every scorer of a service, with the
 //! batches lost on the way counted.
 
+use std::os::fd::{AsFd, BorrowedFd};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
 
 use crate::detectors::DetectorTable;
 use crate::qos::{EventService, VerdictService};
@@ -201,6 +203,28 @@ impl VerdictSubscriber {
     /// Publishers (scorers) connected to the verdict service.
     pub fn scorers(&self) -> usize {
         self._services.0.dynamic_config().number_of_publishers()
+    }
+
+    /// Takes the pending wake-ups, so [`VerdictSubscriber::as_fd`] is no longer readable until
+    /// the next batch; returns how many there were. Call it when the descriptor is readable,
+    /// before [`VerdictSubscriber::receive`]-ing until `None`: a batch arriving in between
+    /// makes the descriptor readable again, so none is left unseen.
+    pub fn clear_wakeups(&self) -> Result<u64, IpcError> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(iox("taking the verdict wake-ups"))
+    }
+}
+
+/// For an event loop (epoll, poll, select, a ROS executor, asyncio's `add_reader`): readable
+/// while wake-ups are pending ([`VerdictSubscriber::clear_wakeups`] says what to do then).
+/// Several subscribers are waited on together by polling their descriptors. The descriptor
+/// belongs to the subscriber: do not close it, or use it after the subscriber is dropped.
+impl AsFd for VerdictSubscriber {
+    fn as_fd(&self) -> BorrowedFd<'_> {
+        // SAFETY: the listener owns the descriptor and keeps it open, unchanged, for its life,
+        // which is this subscriber's; the borrow cannot outlive `self`.
+        unsafe { BorrowedFd::borrow_raw(self.listener.file_descriptor().native_handle()) }
     }
 }
 
