@@ -9,14 +9,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def run_dir(root):
-    """This machine's dated run directory under `root` (made), as the Rust benches name it."""
-    out = subprocess.run(
-        ["cargo", "run", "-q", "--locked", "-p", "gmmdet-testkit", "--bin", "run-dir", "--", os.path.abspath(root)],
-        cwd=ROOT,
-        check=True,
-        capture_output=True,
-        text=True,
-    )
+    """This machine's dated run directory under `root` (made), as the Rust benches name it: by
+    the kit's `run-dir` binary that `cargo build --workspace` made, else built now."""
+    built = [os.path.join(ROOT, "target", p, "run-dir") for p in ("debug", "release")]
+    found = [b for b in built if os.access(b, os.X_OK)]
+    cmd = found[:1] or ["cargo", "run", "-q", "--locked", "-p", "gmmdet-testkit", "--bin", "run-dir", "--"]
+    out = subprocess.run([*cmd, os.path.abspath(root)], cwd=ROOT, check=True, capture_output=True, text=True)
     return out.stdout.strip()
 
 
