@@ -71,10 +71,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The configuration, written whole (a temporary file renamed over the target), 0600.
+/// The configuration, written whole (a temporary file renamed over the target), 0600; never
+/// over the domain's own files (its token, its node counter), nor into its iceoryx2 root.
 fn write_config(domain: &Domain, path: &std::path::Path) -> anyhow::Result<()> {
     let text = domain.iceoryx2_toml()?;
-    let out = OutputFile::check(path, &[])?;
+    let own: Vec<PathBuf> = domain
+        .token_file()
+        .into_iter()
+        .chain(domain.node_counter().map(PathBuf::from))
+        .collect();
+    let own: Vec<&std::path::Path> = own.iter().map(PathBuf::as_path).collect();
+    let out = OutputFile::check(path, &own)?;
+    let root = std::fs::canonicalize(domain.root()).unwrap_or_else(|_| domain.root());
+    if out.target().starts_with(&root) {
+        anyhow::bail!(
+            "{} is inside the domain's iceoryx2 root {}: write it elsewhere",
+            path.display(),
+            root.display()
+        );
+    }
     let mut pending = out.begin()?;
     let file = pending.file();
     file.set_permissions(std::fs::Permissions::from_mode(0o600))

@@ -34,6 +34,7 @@ fn the_domain_printed_is_where_the_scorer_is() {
     );
     // This process finds the same domain, and the scorer's lock is in its root under its
     // prefix: the domain printed is the scorer's.
+    gmmdet_ipc::quiet_iceoryx_logs();
     let mine = gmmdet_ipc::domain::Domain::get().unwrap();
     assert_eq!(mine.root().to_str().unwrap(), root);
     assert_eq!(mine.prefix(), prefix);
@@ -122,4 +123,52 @@ fn iceoryx2s_own_domain_is_said_and_a_bad_choice_named() {
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("GMMDET_IPC_DOMAIN=\"shared\""), "{err}");
+}
+
+/// The configuration file is never written over the domain's own files (its token, its node
+/// counter) nor into its iceoryx2 root: either would cut every process of the user off.
+#[test]
+fn the_config_file_never_replaces_the_domains_own_files() {
+    let run = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(run.path(), std::fs::Permissions::from_mode(0o700)).unwrap();
+    let domain = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_gmmdet"))
+            .arg("domain")
+            .args(args)
+            .env("XDG_RUNTIME_DIR", run.path())
+            .env_remove("GMMDET_IPC_DOMAIN")
+            .output()
+            .unwrap()
+    };
+    let out = domain(&["--json"]);
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let token_file = v["token_file"].as_str().unwrap().to_string();
+    let token = std::fs::read(&token_file).unwrap();
+    let counter = v["node_counter"].as_str().unwrap().to_string();
+    let counter_bytes = std::fs::read(&counter).unwrap();
+    let inside = format!("{}iox2.toml", v["root_path"].as_str().unwrap());
+    for target in [&token_file, &counter, &inside] {
+        let out = domain(&["--iceoryx2-config", target]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{target}: {err}");
+        assert!(
+            err.contains("--iceoryx2-config") && err.contains(target.as_str()),
+            "{err}"
+        );
+    }
+    assert_eq!(
+        std::fs::read(&token_file).unwrap(),
+        token,
+        "the token is intact"
+    );
+    assert_eq!(
+        std::fs::read(&counter).unwrap(),
+        counter_bytes,
+        "the counter is intact"
+    );
+    assert!(!std::path::Path::new(&inside).exists());
+    let again = domain(&["--json"]);
+    assert_eq!(again.stdout, out.stdout, "the same domain afterwards");
+    let _ = std::fs::remove_file(&counter);
 }
