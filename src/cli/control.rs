@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use gmmdet_core::model::Head;
 use gmmdet_ipc::control::{self, ReloadReply, Status};
 
 use super::serve::QosArgs;
@@ -117,10 +118,10 @@ fn readable(s: &Status) -> String {
         .map(|(k, v)| format!("{k} {v:.1} us"))
         .collect();
     let shape = s.model.map_or(String::new(), |m| {
-        let head = if m.head == gmmdet_ipc::schema::HEAD_SOFTMAX {
-            "softmax"
-        } else {
-            "sigmoid"
+        let head = match gmmdet_ipc::schema::head_of_code(m.head) {
+            Some(Head::Softmax) => "softmax".to_string(),
+            Some(Head::Sigmoid) => "sigmoid".to_string(),
+            None => format!("head code {}", m.head),
         };
         let threshold = m.threshold.map_or("none".into(), |t| t.to_string());
         format!(

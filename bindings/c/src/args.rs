@@ -165,13 +165,11 @@ pub(crate) unsafe fn path<'a>(
 }
 
 pub(crate) fn head(h: u32) -> Result<Head, Error> {
-    match h {
-        HEAD_SOFTMAX => Ok(Head::Softmax),
-        HEAD_SIGMOID => Ok(Head::Sigmoid),
-        _ => Err(Error::Argument(format!(
+    gmmdet_ipc::schema::head_of_code(h).ok_or_else(|| {
+        Error::Argument(format!(
             "head {h}: expected GMMDET_HEAD_SOFTMAX ({HEAD_SOFTMAX}) or GMMDET_HEAD_SIGMOID ({HEAD_SIGMOID})"
-        ))),
-    }
+        ))
+    })
 }
 
 pub(crate) fn logit_dim(d: u32) -> Result<u32, Error> {

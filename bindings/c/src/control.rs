@@ -8,7 +8,7 @@ use gmmdet_ipc::control;
 
 use crate::args;
 use crate::qos::qos_arg;
-use crate::scorer::gmmdet_model_info;
+use crate::scorer::{gmmdet_model_info, model_info};
 use crate::status::{gmmdet_status, guard, Error, GMMDET_OK, GMMDET_TIMEOUT};
 
 /// # Safety
@@ -41,16 +41,7 @@ pub unsafe extern "C" fn gmmdet_served_model(
         let model_id = u64::from_str_radix(&status.model_id, 16).map_err(|e| {
             Error::Transport(format!("the scorer's model id {:?}: {e}", status.model_id))
         })?;
-        *out = gmmdet_model_info {
-            logit_dim: served.logit_dim,
-            head: served.head,
-            num_classes: served.num_classes,
-            has_threshold: served.threshold.is_some() as u32,
-            // As the scorer compares: the f64 threshold rounded to f32.
-            threshold: served.threshold.map_or(f32::NEG_INFINITY, |t| t as f32),
-            reserved: 0,
-            model_id,
-        };
+        *out = model_info(&served, model_id);
         Ok(GMMDET_OK)
     })
 }

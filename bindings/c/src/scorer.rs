@@ -7,7 +7,7 @@ use std::ffi::c_char;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use gmmdet_core::{Model, Scorer, Verdict};
-use gmmdet_ipc::schema::head_code;
+use gmmdet_ipc::control::ServedModel;
 
 use crate::args::{self, span};
 use crate::handle::{self, Handle};
@@ -76,14 +76,18 @@ impl Drop for InUse<'_> {
 }
 
 fn info_of(model: &Model, model_id: u64) -> gmmdet_model_info {
-    let threshold = model.threshold();
+    model_info(&ServedModel::of(model), model_id)
+}
+
+/// What a model (in process, or served: `gmmdet_served_model`) is, as C sees it.
+pub(crate) fn model_info(m: &ServedModel, model_id: u64) -> gmmdet_model_info {
     gmmdet_model_info {
-        logit_dim: model.dim() as u32,
-        head: head_code(model.meta().head),
-        num_classes: model.num_classes() as u32,
-        has_threshold: threshold.is_some() as u32,
+        logit_dim: m.logit_dim,
+        head: m.head,
+        num_classes: m.num_classes,
+        has_threshold: m.threshold.is_some() as u32,
         // As the scorer compares: the f64 threshold rounded to f32.
-        threshold: threshold.map_or(f32::NEG_INFINITY, |t| t as f32),
+        threshold: m.threshold.map_or(f32::NEG_INFINITY, |t| t as f32),
         reserved: 0,
         model_id,
     }

@@ -32,6 +32,15 @@ pub fn head_code(head: Head) -> u32 {
     }
 }
 
+/// The head of a wire code, `None` for a code that names none.
+pub fn head_of_code(code: u32) -> Option<Head> {
+    match code {
+        HEAD_SOFTMAX => Some(Head::Softmax),
+        HEAD_SIGMOID => Some(Head::Sigmoid),
+        _ => None,
+    }
+}
+
 /// Batch flag: logit dimension differs from the model's; every record has [`DIM_MISMATCH`].
 pub const BATCH_DIM_MISMATCH: u32 = 1 << 0;
 /// Batch flag: head differs from the model's; every record has [`DIM_MISMATCH`].
