@@ -3,18 +3,17 @@
 //! across scorer and detector restarts.
 
 use crate::common;
-use gmmdet_testkit::Ready;
 
 use std::io::BufRead;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::Receiver;
 use std::sync::Arc;
 use std::time::Duration;
 
 use common::{gmmdet, round_trip, sklearn_fixtures, unique_service, wait_until, ServeProcess};
 use gmmdet_core::model::Head;
 use gmmdet_ipc::{DetectorPublisher, Qos, VerdictSubscriber};
+use gmmdet_testkit::{Child as Proc, Ready, Stderr};
 use rustix::process::{kill_process, Pid, Signal};
 
 fn model() -> std::path::PathBuf {
@@ -32,37 +31,27 @@ fn raw_signal(child: &Child, sig: i32) {
     assert_eq!(r, 0, "kill {sig}: {}", std::io::Error::last_os_error());
 }
 
-/// A `gmmdet serve` child whose first line is not necessarily `ready:` (a standby).
-fn spawn_serve(service: &str, extra: &[&str]) -> (Child, Receiver<String>) {
-    Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "serve",
-            "--model",
-            model().to_str().unwrap(),
-            "--service",
-            service,
-        ])
+/// A `gmmdet serve` child of `model` whose first line is not necessarily `ready:` (a standby).
+fn spawn_serve(model: &std::path::Path, service: &str, extra: &[&str]) -> Proc {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_gmmdet"));
+    cmd.arg("serve")
+        .arg("--model")
+        .arg(model)
+        .args(["--service", service])
         .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
-        .pipe_lines()
+        .stderr(Stdio::null());
+    Proc::spawn(
+        &mut cmd,
+        Stderr::AsSet,
+        format!("gmmdet serve {service} {extra:?}"),
+    )
+    .unwrap()
 }
 
-trait PipeLines {
-    fn pipe_lines(self) -> (Child, Receiver<String>);
-}
-impl PipeLines for Child {
-    fn pipe_lines(mut self) -> (Child, Receiver<String>) {
-        let rx = gmmdet_testkit::child::lines_of(self.stdout.take().expect("piped"));
-        (self, rx)
-    }
-}
-
-fn next_line(rx: &Receiver<String>) -> String {
-    rx.recv_timeout(Duration::from_secs(20))
-        .expect("a line from the child")
+fn next_line(p: &Proc) -> String {
+    p.stdout
+        .recv_timeout(Duration::from_secs(20))
+        .unwrap_or_else(|_| panic!("{}: no line", p.what()))
 }
 
 #[test]
@@ -318,8 +307,8 @@ fn a_second_scorer_is_refused_naming_the_live_one() {
 fn a_standby_takes_over_when_the_live_scorer_is_killed() {
     let service = unique_service("standby");
     let first = ServeProcess::start(&model(), &service, &[]);
-    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
-    let line = next_line(&out);
+    let mut standby = spawn_serve(&model(), &service, &["--standby"]);
+    let line = next_line(&standby);
     assert!(
         line.starts_with("standby:") && line.contains(&first.proc.child.id().to_string()),
         "{line}"
@@ -329,7 +318,7 @@ fn a_standby_takes_over_when_the_live_scorer_is_killed() {
     assert!(round_trip(&det, &mut sub, 0));
     assert!(round_trip(&det, &mut sub, 1));
     signal(&first.proc.child, Signal::KILL);
-    let line = next_line(&out);
+    let line = next_line(&standby);
     assert!(Ready::parse(&line).is_some(), "{line}");
     let mut f = 2;
     assert!(
@@ -340,8 +329,7 @@ fn a_standby_takes_over_when_the_live_scorer_is_killed() {
         "the standby answers"
     );
     assert_eq!(sub.scorer_restarts(), 1);
-    signal(&standby, Signal::TERM);
-    assert!(standby.wait().unwrap().success());
+    assert!(standby.end(Signal::TERM).unwrap().success());
     // And a scorer whose predecessor died starts cleanly without --standby.
     let again = ServeProcess::start(&model(), &service, &[]);
     assert!(round_trip(&det, &mut sub, 1000));
@@ -352,10 +340,9 @@ fn a_standby_takes_over_when_the_live_scorer_is_killed() {
 fn a_standby_stopped_before_taking_over_exits_cleanly() {
     let service = unique_service("standby-stop");
     let first = ServeProcess::start(&model(), &service, &[]);
-    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
-    assert!(next_line(&out).starts_with("standby:"));
-    signal(&standby, Signal::TERM);
-    assert!(standby.wait().unwrap().success());
+    let mut standby = spawn_serve(&model(), &service, &["--standby"]);
+    assert!(next_line(&standby).starts_with("standby:"));
+    assert!(standby.end(Signal::TERM).unwrap().success());
     first.stop();
 }
 
@@ -450,29 +437,24 @@ fn absurd_flags_are_usage_errors_not_panics() {
 /// two cores leave the subscribers time to drain theirs (a starved subscriber drops batches on
 /// the verdict leg, and one dropped after a detector's last frame is seen by no frame gap).
 struct Detector {
-    child: Child,
-    out: Receiver<String>,
+    proc: Proc,
 }
 
 impl Detector {
     fn start(service: &str, id: u64) -> Self {
-        let (child, out) = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-            .args(["synthetic-detector", "--service", service, "--classes", "6"])
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_gmmdet"));
+        cmd.args(["synthetic-detector", "--service", service, "--classes", "6"])
             .args(["--detections", "4", "--rate", "2000"])
-            .args(["--detector-id", &id.to_string()])
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap()
-            .pipe_lines();
-        assert!(Ready::parse(&next_line(&out)).is_some());
-        Self { child, out }
+            .args(["--detector-id", &id.to_string()]);
+        let mut proc = Proc::spawn(&mut cmd, Stderr::AsSet, format!("detector {id}")).unwrap();
+        proc.wait_ready(Duration::from_secs(20)).unwrap();
+        Self { proc }
     }
 
     /// SIGTERM; returns the frames it published.
     fn stop(mut self) -> u64 {
-        signal(&self.child, Signal::TERM);
-        assert!(self.child.wait().unwrap().success());
-        let line = next_line(&self.out);
+        assert!(self.proc.end(Signal::TERM).unwrap().success());
+        let line = next_line(&self.proc);
         line.strip_prefix("published ")
             .and_then(|s| s.strip_suffix(" frames"))
             .and_then(|s| s.parse().ok())
@@ -663,8 +645,8 @@ fn drain(sub: &mut VerdictSubscriber, quiet: Duration) -> Vec<u64> {
 fn a_removed_lock_file_never_gives_a_service_two_scorers() {
     let service = unique_service("unlocked");
     let first = ServeProcess::start(&model(), &service, &[]);
-    let (mut standby, out) = spawn_serve(&service, &["--standby"]);
-    assert!(next_line(&out).starts_with("standby:"));
+    let mut standby = spawn_serve(&model(), &service, &["--standby"]);
+    assert!(next_line(&standby).starts_with("standby:"));
     let lock = lock_file(&service);
     std::fs::remove_file(&lock).unwrap();
     std::thread::sleep(Duration::from_millis(1500)); // the standby polls every 50 ms
@@ -679,7 +661,7 @@ fn a_removed_lock_file_never_gives_a_service_two_scorers() {
     );
     assert_eq!(sub.scorers(), 1);
     assert!(
-        out.try_recv().is_err(),
+        standby.stdout.try_recv().is_err(),
         "the standby did not go live beside the scorer"
     );
     // A new scorer without --standby is refused too.
@@ -699,7 +681,7 @@ fn a_removed_lock_file_never_gives_a_service_two_scorers() {
     assert!(lock.exists(), "the lock file is there again");
     // The live one dies: the standby takes over, alone.
     signal(&first.proc.child, Signal::KILL);
-    assert!(Ready::parse(&next_line(&out)).is_some());
+    assert!(Ready::parse(&next_line(&standby)).is_some());
     let mut f = 10;
     assert!(
         (0..50).any(|_| {
@@ -709,8 +691,7 @@ fn a_removed_lock_file_never_gives_a_service_two_scorers() {
         "the standby answers"
     );
     assert_eq!(sub.scorers(), 1);
-    signal(&standby, Signal::TERM);
-    assert!(standby.wait().unwrap().success());
+    assert!(standby.end(Signal::TERM).unwrap().success());
 }
 
 /// After `gmmdet reload --model m2` the primary is killed: the standby, started with m1, takes
@@ -725,21 +706,8 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
     let id = |p: &std::path::Path| gmmdet_ipc::schema::fnv1a(&std::fs::read(p).unwrap());
     let service = unique_service("failover-model");
     let first = ServeProcess::start(&m1, &service, &[]);
-    let (mut standby, out) = Command::new(env!("CARGO_BIN_EXE_gmmdet"))
-        .args([
-            "serve",
-            "--model",
-            m1.to_str().unwrap(),
-            "--service",
-            &service,
-        ])
-        .arg("--standby")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
-        .pipe_lines();
-    assert!(next_line(&out).starts_with("standby:"));
+    let mut standby = spawn_serve(&m1, &service, &["--standby"]);
+    assert!(next_line(&standby).starts_with("standby:"));
     let r = gmmdet(&[
         "reload",
         "--service",
@@ -752,12 +720,12 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
     let mut sub = VerdictSubscriber::new(&service, Qos::default()).unwrap();
     assert!(round_trip(&det, &mut sub, 0));
     signal(&first.proc.child, Signal::KILL);
-    let said = next_line(&out);
+    let said = next_line(&standby);
     assert!(
         said.starts_with("standby: taking over with") && said.contains("m2.safetensors"),
         "{said}"
     );
-    assert!(Ready::parse(&next_line(&out)).is_some());
+    assert!(Ready::parse(&next_line(&standby)).is_some());
     let mut f = 0;
     let model_id = (0..50).find_map(|_| {
         f += 1;
@@ -767,8 +735,7 @@ fn a_standby_takes_over_with_the_model_the_primary_served() {
             .map(|b| b.header().model_id)
     });
     assert_eq!(model_id, Some(id(&m2)), "m2 serves (m1 is {:x})", id(&m1));
-    signal(&standby, Signal::TERM);
-    assert!(standby.wait().unwrap().success());
+    assert!(standby.end(Signal::TERM).unwrap().success());
 }
 
 /// The `ready:` line a supervisor reads says the threshold as a number, or that there is none
